@@ -1,0 +1,1 @@
+"""Services of the Chinese poker robot cell: arm, camera, detector, strategy, conductor."""

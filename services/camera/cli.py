@@ -1,0 +1,4 @@
+"""``poker-camera``."""
+from services.core.cli import not_built
+
+main = not_built("poker-camera")

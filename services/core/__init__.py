@@ -1,0 +1,1 @@
+"""Shared code of every service: cards, config, errors, the Zenoh service helper."""

@@ -1,0 +1,87 @@
+"""What every console script shares: the common options, config overrides, and a run loop
+that stops cleanly on Ctrl-C or SIGTERM."""
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from contextlib import ExitStack
+from dataclasses import replace
+from typing import Callable, Sequence
+
+import zenoh
+
+from .config import CellConfig, ZenohMode, load_config
+from .errors import PokerError
+from .zservice import open_session
+
+Starter = Callable[[zenoh.Session, CellConfig, ExitStack], None]
+
+
+def common_parser(prog: str, description: str) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser.add_argument("--config", help="cell config file (TOML); default: the simulated cell")
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                        help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable)")
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                        help="Zenoh endpoint to listen on (repeatable)")
+    parser.add_argument("--mode", choices=[m.value for m in ZenohMode], help="Zenoh mode")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> CellConfig:
+    """Load the config file and apply the command line's Zenoh overrides."""
+    config = load_config(args.config)
+    zenoh_settings = config.zenoh
+    if args.mode:
+        zenoh_settings = replace(zenoh_settings, mode=ZenohMode(args.mode))
+    if args.connect:
+        zenoh_settings = replace(zenoh_settings, connect=tuple(args.connect))
+    if args.listen:
+        zenoh_settings = replace(zenoh_settings, listen=tuple(args.listen))
+    return replace(config, zenoh=zenoh_settings)
+
+
+def setup_logging(verbose: bool) -> None:
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+def wait_for_stop(stop: threading.Event | None = None) -> None:
+    """Block until SIGINT or SIGTERM (or ``stop`` is set)."""
+    stop = stop or threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while not stop.wait(0.2):
+            pass
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def run_service(prog: str, description: str, start: Starter, argv: Sequence[str] | None = None) -> int:
+    """The body of every service script: parse, load config, open a session, start, wait, close."""
+    args = common_parser(prog, description).parse_args(argv)
+    setup_logging(args.verbose)
+    try:
+        config = config_from_args(args)
+        with ExitStack() as stack:
+            session = stack.enter_context(open_session(config.zenoh))
+            start(session, config, stack)
+            logging.getLogger(f"poker.{prog}").info("%s running on %s (Ctrl-C to stop)", prog, config.prefix)
+            wait_for_stop()
+    except (PokerError, zenoh.ZError) as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def not_built(prog: str) -> Callable[[], int]:
+    """Entry point for a service whose body is not built yet: says so and fails."""
+    def main() -> int:
+        print(f"{prog}: this service is not built yet", file=sys.stderr)
+        return 3
+    return main

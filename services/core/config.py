@@ -1,0 +1,175 @@
+"""The cell's configuration: one TOML file, loaded into frozen, typed objects at start.
+
+Every section has defaults that run the simulated cell; a bad file fails at load with a
+message that names the file, the dotted key and what was expected.
+"""
+from __future__ import annotations
+
+import enum
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from .errors import ConfigError
+from .typed import Invalid, build
+
+Pose = tuple[float, float, float, float, float, float]
+Vec3 = tuple[float, float, float]
+
+
+class ZenohMode(enum.Enum):
+    PEER = "peer"
+    CLIENT = "client"
+    ROUTER = "router"
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    """Zenoh settings, inline or as a path to a Zenoh JSON5 file (then the inline ones are unused)."""
+
+    mode: ZenohMode = ZenohMode.PEER
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    config_file: str | None = None
+
+    def check(self) -> None:
+        for endpoint in self.listen + self.connect:
+            if "/" not in endpoint:
+                raise Invalid("listen" if endpoint in self.listen else "connect",
+                              f"endpoint {endpoint!r} is not of the form proto/host:port")
+
+
+@dataclass(frozen=True)
+class RouterConfig:
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+
+
+class ArmBackend(enum.Enum):
+    SIM = "sim"
+    MODBUS = "modbus"
+
+
+@dataclass(frozen=True)
+class ModbusConfig:
+    host: str = "127.0.0.1"
+    port: int = 502
+    unit_id: int = 1
+    timeout_s: float = 2.0
+    heartbeat_s: float = 0.5
+    reconnect_max_s: float = 5.0
+    move_timeout_s: float = 60.0
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    backend: ArmBackend
+    speed_percent: int = 100
+    modbus: ModbusConfig = field(default_factory=ModbusConfig)
+
+    def check(self) -> None:
+        if not 5 <= self.speed_percent <= 100:
+            raise Invalid("speed_percent", f"expected 5..100, got {self.speed_percent}")
+
+
+class CameraBackend(enum.Enum):
+    SIM = "sim"
+    OPENCV = "opencv"
+    FILES = "files"
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    width: int = 1280
+    height: int = 960
+    fov_y_deg: float = 50.0
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    backend: CameraBackend
+    intrinsics: Intrinsics = field(default_factory=Intrinsics)
+    device: str = "0"
+    folder: str = ""
+    jpeg_quality: int = 92
+    stream_hz: float = 0.0
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    model: str = "models/cards-detector.onnx"
+    confidence: float = 0.1
+    nms_iou: float = 0.45
+    # The rows of the rack's visible corner indices in the photo, as [y_min, y_max] pixel bands.
+    y_bands: tuple[tuple[float, float], ...] = ()
+    annotated_dir: str = "runs/detector"
+
+
+class StrategyName(enum.Enum):
+    GREEDY = "greedy"
+    OPTIMAL = "optimal"
+
+
+@dataclass(frozen=True)
+class StrategyConfig:
+    strategy: StrategyName = StrategyName.OPTIMAL
+    tables: str = ""
+    monte_carlo_s: float = 0.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class ConductorConfig:
+    journal: str = "runs/journal.sqlite"
+    confirm: bool = False
+    photo_attempts: int = 3
+    out_dir: str = "runs/latest"
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """The whole cell. ``source`` is the file it came from (for messages)."""
+
+    table: str = "t1"
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    router: RouterConfig = field(default_factory=RouterConfig)
+    arm: ArmConfig = field(default_factory=lambda: ArmConfig(backend=ArmBackend.SIM))
+    camera: CameraConfig = field(default_factory=lambda: CameraConfig(backend=CameraBackend.SIM))
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    strategy: StrategyConfig = field(default_factory=StrategyConfig)
+    conductor: ConductorConfig = field(default_factory=ConductorConfig)
+    source: str = field(default="<defaults>", compare=False)
+
+    @property
+    def prefix(self) -> str:
+        return f"poker/{self.table}"
+
+    def check(self) -> None:
+        if not self.table or any(c in self.table for c in "/*$#?@ "):
+            raise Invalid("table", f"expected a plain name without / * $ # ? @ or spaces, got {self.table!r}")
+
+
+def load_config(path: str | Path | None) -> CellConfig:
+    """Load and validate a cell config file; ``None`` gives the defaults (the simulated cell)."""
+    if path is None:
+        return CellConfig()
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        config = build(CellConfig, data)
+    except Invalid as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    config = replace(config, source=str(path))
+    if config.zenoh.config_file:
+        zpath = Path(config.zenoh.config_file)
+        if not zpath.is_absolute():
+            zpath = path.parent / zpath
+        if not zpath.exists():
+            raise ConfigError(f"{path}: zenoh.config_file: file {zpath} not found")
+        config = replace(config, zenoh=replace(config.zenoh, config_file=str(zpath)))
+    return config

@@ -1,0 +1,245 @@
+"""The Zenoh face every service shares: session, state, commands, events, liveliness, calls.
+
+Key expressions (DESIGN.md): ``{prefix}/{service}/state`` (queryable + published on change),
+``{prefix}/{service}/event/{name}``, ``{prefix}/{service}/@cmd/{verb}`` (JSON in, JSON out, or
+an error reply ``{"error", "message"}``), ``{prefix}/@alive/{service}`` (liveliness token).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import zenoh
+
+from .config import ZenohConfig
+from .errors import NoSuchService, PokerError, RemoteError, Timeout
+from .typed import Invalid, build
+
+JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+def zenoh_config(settings: ZenohConfig) -> zenoh.Config:
+    """A Zenoh config from the cell's settings: its JSON5 file, or the inline values."""
+    if settings.config_file:
+        return zenoh.Config.from_file(settings.config_file)
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(settings.mode.value))
+    conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    return conf
+
+
+def open_session(settings: ZenohConfig) -> zenoh.Session:
+    return zenoh.open(zenoh_config(settings))
+
+
+@dataclass(frozen=True)
+class Binary:
+    """A non-JSON payload (a JPEG) with its encoding and an optional JSON attachment."""
+
+    data: bytes
+    encoding: str = "image/jpeg"
+    meta: dict | None = None
+
+
+def _dumps(obj: Any) -> bytes:
+    return json.dumps(obj, separators=(",", ":")).encode()
+
+
+def _error_wire(exc: BaseException) -> dict:
+    if isinstance(exc, PokerError):
+        return exc.to_wire()
+    return {"error": "internal", "message": f"{type(exc).__name__}: {exc}"}
+
+
+class Service:
+    """One service's Zenoh face on a session. Handlers know nothing of Zenoh.
+
+    A command handler takes the validated request (a dataclass, or ``Binary`` for commands that
+    take raw payloads, or nothing) and returns a JSON-able value or a ``Binary``; a raised
+    ``PokerError`` becomes an error reply with its code, any other exception an ``internal``
+    error reply that is logged. Each verb has its own worker thread, so a long command never
+    blocks state queries or other verbs.
+    """
+
+    def __init__(self, session: zenoh.Session, prefix: str, name: str):
+        self.session = session
+        self.prefix = prefix
+        self.name = name
+        self.log = logging.getLogger(f"poker.{name}")
+        self._lock = threading.Lock()
+        self._state: dict = {}
+        self._closed = False
+        self._entities: list = []
+        self._workers: list[threading.Thread] = []
+        self._state_key = f"{prefix}/{name}/state"
+        self._entities.append(session.declare_queryable(self._state_key, self._answer_state))
+        self._token = session.liveliness().declare_token(f"{prefix}/@alive/{name}")
+
+    # --- state and events -------------------------------------------------------------
+    @property
+    def state(self) -> dict:
+        with self._lock:
+            return json.loads(json.dumps(self._state))
+
+    def update_state(self, **changes: Any) -> None:
+        """Merge ``changes`` into the state; publish the whole state if anything changed."""
+        with self._lock:
+            new = {**self._state, **changes}
+            if new == self._state:
+                return
+            self._state = new
+            payload = _dumps(new)
+        if not self._closed:
+            self.session.put(self._state_key, payload, encoding=JSON)
+
+    def _answer_state(self, query: zenoh.Query) -> None:
+        with query:
+            with self._lock:
+                payload = _dumps(self._state)
+            query.reply(self._state_key, payload, encoding=JSON)
+
+    def event(self, name: str, body: dict) -> None:
+        if not self._closed:
+            self.session.put(f"{self.prefix}/{self.name}/event/{name}", _dumps(body), encoding=JSON)
+
+    def publish(self, suffix: str, item: Binary) -> None:
+        if not self._closed:
+            self.session.put(f"{self.prefix}/{self.name}/{suffix}", item.data, encoding=item.encoding,
+                             attachment=_dumps(item.meta) if item.meta is not None else None)
+
+    # --- commands -----------------------------------------------------------------------
+    def command(self, verb: str, handler: Callable, request: type | None = None,
+                binary: bool = False) -> None:
+        """Serve ``{prefix}/{name}/@cmd/{verb}``. ``request`` is the dataclass of the JSON body
+        (``None``: an empty body or ``{}``); ``binary=True`` hands the raw payload over."""
+        key = f"{self.prefix}/{self.name}/@cmd/{verb}"
+        queryable = self.session.declare_queryable(key, zenoh.handlers.FifoChannel(64))
+        self._entities.append(queryable)
+        worker = threading.Thread(target=self._serve, args=(queryable, verb, handler, request, binary),
+                                  name=f"{self.name}-{verb}", daemon=True)
+        worker.start()
+        self._workers.append(worker)
+
+    def _serve(self, queryable, verb, handler, request, binary) -> None:
+        for query in queryable:
+            with query:
+                self._answer(query, verb, handler, request, binary)
+
+    def _answer(self, query, verb, handler, request, binary) -> None:
+        try:
+            result = handler(*self._arguments(query, request, binary))
+        except Exception as exc:  # a handler never kills the service
+            if not isinstance(exc, PokerError):
+                self.log.exception("command %s failed", verb)
+            else:
+                self.log.info("command %s refused: %s", verb, exc)
+            query.reply_err(_dumps(_error_wire(exc)), encoding=JSON)
+            return
+        if isinstance(result, Binary):
+            query.reply(query.key_expr, result.data, encoding=result.encoding,
+                        attachment=_dumps(result.meta) if result.meta is not None else None)
+        else:
+            query.reply(query.key_expr, _dumps(result), encoding=JSON)
+
+    @staticmethod
+    def _arguments(query, request, binary) -> tuple:
+        raw = query.payload.to_bytes() if query.payload is not None else b""
+        if binary:
+            return (Binary(raw, str(query.encoding)),)
+        try:
+            body = json.loads(raw) if raw.strip() else {}
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise Invalid("", f"request is not valid JSON: {exc}") from None
+        if not isinstance(body, dict):
+            raise Invalid("", f"request must be a JSON object, got {type(body).__name__}")
+        if request is None:
+            if body:
+                raise Invalid(sorted(body)[0], "unknown key (this command takes no fields)")
+            return ()
+        return (build(request, body),)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._token.undeclare()
+        for entity in self._entities:
+            entity.undeclare()
+        for worker in self._workers:
+            worker.join(timeout=1.0)
+
+
+
+class Client:
+    """Calls other services' commands and reads their state.
+
+    ``call`` returns the reply (a dict, or ``Binary``) or raises: ``NoSuchService`` (nothing
+    answered and the service's liveliness token is absent), ``Timeout``, or ``RemoteError``
+    carrying the error reply's code.
+    """
+
+    def __init__(self, session: zenoh.Session, prefix: str):
+        self.session = session
+        self.prefix = prefix
+
+    def alive(self, service: str, timeout: float = 1.0) -> bool:
+        replies = self.session.liveliness().get(f"{self.prefix}/@alive/{service}", timeout=timeout)
+        return any(reply.ok is not None for reply in replies)
+
+    def call(self, service: str, verb: str, request: dict | Binary | None = None,
+             timeout: float = 5.0) -> Any:
+        key = f"{self.prefix}/{service}/@cmd/{verb}"
+        if isinstance(request, Binary):
+            payload, encoding = request.data, request.encoding
+        else:
+            payload, encoding = _dumps(request or {}), JSON
+        replies = list(self.session.get(key, payload=payload, encoding=encoding, timeout=timeout))
+        if not replies:
+            if not self.alive(service):
+                raise NoSuchService(f"no service {service!r} on {self.prefix} (no reply, no liveliness token)")
+            raise RemoteError("unknown_command", f"service {service!r} has no command {verb!r}")
+        return self._decode(replies[0], key, timeout)
+
+    def state(self, service: str, timeout: float = 2.0) -> dict:
+        key = f"{self.prefix}/{service}/state"
+        replies = list(self.session.get(key, timeout=timeout))
+        if not replies:
+            raise NoSuchService(f"no service {service!r} on {self.prefix} (no state queryable)")
+        return self._decode(replies[0], key, timeout)
+
+    @staticmethod
+    def _decode(reply: zenoh.Reply, key: str, timeout: float) -> Any:
+        if reply.ok is not None:
+            sample = reply.ok
+            data = sample.payload.to_bytes()
+            encoding = str(sample.encoding)
+            if encoding.startswith("application/json"):
+                return json.loads(data)
+            meta = json.loads(sample.attachment.to_bytes()) if sample.attachment is not None else None
+            return Binary(data, encoding, meta)
+        raw = reply.err.payload.to_bytes()
+        try:
+            body = json.loads(raw)
+            return_code, message = body["error"], body.get("message", "")
+        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError):
+            if raw.strip() == b"Timeout":
+                raise Timeout(f"{key}: no reply within {timeout:g} s") from None
+            raise RemoteError("internal", f"{key}: unreadable error reply {raw[:200]!r}") from None
+        raise RemoteError(return_code, message)
+
+
+def wait_until(predicate: Callable[[], bool], timeout: float, interval: float = 0.02) -> bool:
+    """Poll ``predicate`` until it holds or ``timeout`` seconds pass; return its last value."""
+    deadline = time.monotonic() + timeout
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(interval)

@@ -1,0 +1,4 @@
+"""``poker-detector``."""
+from services.core.cli import not_built
+
+main = not_built("poker-detector")

@@ -1,0 +1,46 @@
+"""Shared fixtures: real Zenoh sessions on 127.0.0.1, multicast scouting off."""
+from __future__ import annotations
+
+import socket
+import sys
+from pathlib import Path
+
+import pytest
+
+from services.core.config import ZenohConfig, ZenohMode
+from services.core.zservice import open_session
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def router_endpoint():
+    """A Python Zenoh router on a free loopback port; yields its endpoint."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with open_session(ZenohConfig(mode=ZenohMode.ROUTER, listen=(endpoint,))):
+        yield endpoint
+
+
+@pytest.fixture
+def sessions(router_endpoint):
+    """A factory of client sessions connected to the router, all closed at the end."""
+    opened = []
+
+    def make():
+        session = open_session(ZenohConfig(mode=ZenohMode.CLIENT, connect=(router_endpoint,)))
+        opened.append(session)
+        return session
+
+    yield make
+    for session in reversed(opened):
+        session.close()
+
+
+def python_command(*args: str) -> list[str]:
+    return [sys.executable, *args]
