@@ -1,4 +1,116 @@
-"""``poker-detector``."""
-from services.core.cli import not_built
+"""``poker-detector``: the detector service, and its data, training and evaluation commands.
 
-main = not_built("poker-detector")
+    poker-detector [serve] [--config FILE]            run the service
+    poker-detector synth --out DIR --count N --seed S  write a synthetic YOLO-format dataset
+    poker-detector train [--data DIR]... [--out DIR]   train (and export) the project's detector
+    poker-detector eval [--data DIR] [--model M]       mAP on a YOLO-format dataset
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from services.core.errors import PokerError
+
+DEFAULT_MODEL = "models/cards-detector.onnx"
+
+
+def _synth(args) -> int:
+    from .synthetic import write_yolo_dataset
+    from sim.cardface import STYLE_NAMES
+
+    styles = tuple(args.styles.split(",")) if args.styles else STYLE_NAMES
+    unknown = set(styles) - set(STYLE_NAMES)
+    if unknown:
+        raise PokerError(f"unknown card style {sorted(unknown)[0]!r} (known: {', '.join(STYLE_NAMES)})")
+    yaml = write_yolo_dataset(Path(args.out), args.count, args.seed, styles=styles)
+    print(f"wrote {args.count} scenes: {yaml}")
+    return 0
+
+
+def _train(args) -> int:
+    from .train import TrainSettings, train
+
+    data = args.data or []
+    synthetic = args.synthetic
+    if not data:  # the synthetic recipe of the shipped model
+        root = Path(args.workdir)
+        from .synthetic import write_yolo_dataset
+
+        for name, count, seed in (("synth-train", args.count, args.seed), ("synth-val", 400, args.seed + 1)):
+            if not (root / name / "data.yaml").exists():
+                write_yolo_dataset(root / name, count, seed)
+        data, val = [str(root / "synth-train")], args.val or str(root / "synth-val")
+    else:
+        val = args.val
+    if args.synthetic_ratio > 0 and not synthetic:
+        from .synthetic import write_yolo_dataset
+
+        synthetic = str(Path(args.workdir) / "synth-mix")
+        if not (Path(synthetic) / "data.yaml").exists():
+            write_yolo_dataset(Path(synthetic), max(200, args.count // 10), args.seed + 2)
+    settings = TrainSettings(train=data, val=val, out=args.out, epochs=args.epochs, batch=args.batch,
+                             seed=args.seed, threads=args.threads, steps_per_epoch=args.steps,
+                             init=args.init, synthetic=synthetic, synthetic_ratio=args.synthetic_ratio,
+                             extra={"command": " ".join(sys.argv)})
+    result = train(settings)
+    print(json.dumps({"onnx": result["onnx"], "train_wall_s": result["train_wall_s"],
+                      "final": result["history"][-1]}))
+    return 0
+
+
+def _eval(args) -> int:
+    from .evaluation import evaluate_command
+
+    return evaluate_command(args)
+
+
+def _serve(argv) -> int:
+    from .service import main as serve_main
+
+    return serve_main(argv)
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in ("synth", "train", "eval"):
+        return _serve(argv[1:] if argv and argv[0] == "serve" else argv)
+    parser = argparse.ArgumentParser(prog="poker-detector")
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("synth", help="write a synthetic YOLO-format dataset")
+    p.add_argument("--out", required=True)
+    p.add_argument("--count", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--styles", help="comma-separated card styles (default: all)")
+    p = sub.add_parser("train", help="train the project's detector and export it to ONNX")
+    p.add_argument("--data", action="append", help="YOLO-format dataset (repeatable); default: synthetic")
+    p.add_argument("--val", help="validation dataset")
+    p.add_argument("--out", default="runs/train")
+    p.add_argument("--workdir", default="data", help="where synthetic datasets are written")
+    p.add_argument("--count", type=int, default=9000, help="synthetic training scenes")
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--steps", type=int, default=0, help="steps per epoch (0: one pass)")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--from", dest="init", help="fine-tune from this model (.onnx with its .pt, or .pt)")
+    p.add_argument("--synthetic", help="synthetic dataset to mix in")
+    p.add_argument("--synthetic-ratio", type=float, default=0.0, help="share of synthetic images per batch")
+    p = sub.add_parser("eval", help="evaluate a model")
+    p.add_argument("--data", help="YOLO-format dataset (default: a held-out synthetic set)")
+    p.add_argument("--model", default=DEFAULT_MODEL)
+    p.add_argument("--rack-photos", type=int, default=100, help="twin rack photos for the exact-13 rate")
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    try:
+        return {"synth": _synth, "train": _train, "eval": _eval}[args.cmd](args)
+    except (PokerError, FileNotFoundError) as exc:
+        print(f"poker-detector {args.cmd}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,104 @@
+"""The project's own small card-corner detector (torch; used for training and export only).
+
+Anchor-free, two levels (strides 8 and 16), decoupled heads; exported with the decode inside
+the graph in the YOLOv8 layout ``[1, 4 + nc, N]`` (cx, cy, w, h in input pixels, class
+scores after sigmoid), so one decoder serves this model and users' Ultralytics exports.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+STRIDES = (8, 16)
+
+
+def conv(c_in: int, c_out: int, k: int = 3, s: int = 1, groups: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(c_in, c_out, k, s, k // 2, groups=groups, bias=False),
+                         nn.BatchNorm2d(c_out), nn.SiLU())
+
+
+def separable(c_in: int, c_out: int, s: int = 1) -> nn.Sequential:
+    """Depthwise 3x3 then pointwise 1x1: most of the accuracy of a 3x3 conv at a tenth of its cost."""
+    return nn.Sequential(conv(c_in, c_in, 3, s, groups=c_in), conv(c_in, c_out, 1))
+
+
+class Residual(nn.Module):
+    def __init__(self, c: int):
+        super().__init__()
+        self.body = separable(c, c)
+
+    def forward(self, x):
+        return x + self.body(x)
+
+
+class Head(nn.Module):
+    def __init__(self, c: int, nc: int):
+        super().__init__()
+        self.cls = nn.Sequential(separable(c, c), separable(c, c), nn.Conv2d(c, nc, 1))
+        self.reg = nn.Sequential(separable(c, c), separable(c, c), nn.Conv2d(c, 4, 1))
+        nn.init.constant_(self.cls[-1].bias, -4.6)  # prior 1 % so early losses stay sane
+
+    def forward(self, x):
+        return self.reg(x), self.cls(x)
+
+
+class CornerNet(nn.Module):
+    """Outputs raw per-level (ltrb, logits) maps; ``decode`` turns them into boxes."""
+
+    def __init__(self, nc: int = 52, width: int = 64):
+        super().__init__()
+        w = width
+        self.nc = nc
+        # space-to-depth first: no full-resolution activations, which dominate CPU training time
+        self.stem = nn.Sequential(nn.PixelUnshuffle(4), conv(48, 32, 3), Residual(32))
+        self.p3 = nn.Sequential(conv(32, w, 3, 2), Residual(w), Residual(w), Residual(w))
+        self.p4 = nn.Sequential(conv(w, 2 * w, 3, 2), Residual(2 * w), Residual(2 * w), Residual(2 * w))
+        self.lat4 = conv(2 * w, w, 1)
+        self.fuse3 = conv(2 * w, w, 1)
+        self.heads = nn.ModuleList([Head(w, nc), Head(w, nc)])
+
+    def forward(self, x):
+        c3 = self.p3(self.stem(x))
+        f4 = self.lat4(self.p4(c3))
+        f3 = self.fuse3(torch.cat([c3, F.interpolate(f4, scale_factor=2.0, mode="nearest")], 1))
+        return [head(f) for head, f in zip(self.heads, (f3, f4))]
+
+
+def grid_points(h: int, w: int, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cell centres [N, 2] and their strides [N] for an input of h x w, levels in order."""
+    points, strides = [], []
+    for s in STRIDES:
+        ys, xs = torch.meshgrid(torch.arange(h // s, device=device), torch.arange(w // s, device=device), indexing="ij")
+        points.append(torch.stack([xs, ys], -1).reshape(-1, 2).float().add(0.5).mul(s))
+        strides.append(torch.full((points[-1].shape[0],), float(s), device=device))
+    return torch.cat(points), torch.cat(strides)
+
+
+def flatten(outputs) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-level maps to ltrb distances [B, N, 4] (in strides) and logits [B, N, nc]."""
+    ltrb = torch.cat([r.flatten(2) for r, _ in outputs], 2).transpose(1, 2)
+    logits = torch.cat([c.flatten(2) for _, c in outputs], 2).transpose(1, 2)
+    return ltrb, logits
+
+
+def ltrb_to_boxes(ltrb: torch.Tensor, points: torch.Tensor, strides: torch.Tensor) -> torch.Tensor:
+    d = F.softplus(ltrb) * strides[None, :, None]
+    return torch.cat([points[None] - d[..., :2], points[None] + d[..., 2:]], -1)
+
+
+class Exported(nn.Module):
+    """The network with its decode, for a fixed input size: [1, 4 + nc, N] (YOLOv8 layout)."""
+
+    def __init__(self, net: CornerNet, h: int, w: int):
+        super().__init__()
+        self.net = net
+        points, strides = grid_points(h, w)
+        self.register_buffer("points", points)
+        self.register_buffer("strides", strides)
+
+    def forward(self, x):
+        ltrb, logits = flatten(self.net(x))
+        boxes = ltrb_to_boxes(ltrb, self.points, self.strides)
+        cxcywh = torch.cat([(boxes[..., :2] + boxes[..., 2:]) / 2, boxes[..., 2:] - boxes[..., :2]], -1)
+        return torch.cat([cxcywh, logits.sigmoid()], -1).transpose(1, 2)

@@ -1,0 +1,229 @@
+"""Seeded synthetic scenes for the detector: cards from the project's renderer in every style,
+laid out like the rack (rows, lower index hidden behind a board) or scattered, on generated
+backgrounds, with perspective, rotation, scale, occlusion, blur, noise, lighting and colour
+changes. Boxes surround the corner indices, as in the Roboflow playing-cards dataset; a box is
+kept only where at least 90 % of it is visible.
+
+``write_yolo_dataset`` writes such scenes as a YOLO-format folder (``data.yaml``, ``images/``,
+``labels/``) that this project and Ultralytics both train on.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from services.core.cards import DETECTOR_CLASSES, Card, class_index
+from sim.cardface import CARD_PX, STYLE_NAMES, render_back, render_face
+
+VISIBLE_FRACTION = 0.9
+
+
+@dataclass
+class Scene:
+    image: np.ndarray  # BGR uint8
+    boxes: np.ndarray  # [N, 4] x1 y1 x2 y2 pixels
+    classes: np.ndarray  # [N] detector class index
+
+
+def _background(rng: np.random.Generator, w: int, h: int) -> np.ndarray:
+    kind = rng.integers(5)
+    if kind == 0:  # smooth noise
+        small = rng.integers(0, 256, (rng.integers(2, 12), rng.integers(2, 12), 3), dtype=np.uint8)
+        img = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
+    elif kind == 1:  # gradient
+        c0, c1 = rng.integers(0, 256, 3), rng.integers(0, 256, 3)
+        t = np.linspace(0, 1, w if rng.random() < 0.5 else h)
+        line = (c0[None] * (1 - t[:, None]) + c1[None] * t[:, None]).astype(np.uint8)
+        img = np.broadcast_to(line[None] if len(t) == w else line[:, None], (h, w, 3)).copy()
+    elif kind == 2:  # wood / fabric stripes
+        base = rng.integers(40, 220, 3)
+        yy, xx = np.mgrid[0:h, 0:w]
+        angle = rng.uniform(0, math.pi)
+        freq = rng.uniform(0.02, 0.3)
+        wave = np.sin((xx * math.cos(angle) + yy * math.sin(angle)) * freq + rng.uniform(0, 6))
+        img = np.clip(base[None, None] * (0.8 + 0.2 * wave[..., None]), 0, 255).astype(np.uint8)
+    elif kind == 3:  # clutter of shapes
+        img = np.full((h, w, 3), rng.integers(0, 256, 3), np.uint8)
+        for _ in range(rng.integers(5, 30)):
+            colour = tuple(int(c) for c in rng.integers(0, 256, 3))
+            p = tuple(int(v) for v in (rng.integers(0, w), rng.integers(0, h)))
+            if rng.random() < 0.5:
+                cv2.circle(img, p, int(rng.integers(5, 80)), colour, -1 if rng.random() < 0.6 else 3)
+            else:
+                q = tuple(int(v) for v in (rng.integers(0, w), rng.integers(0, h)))
+                cv2.rectangle(img, p, q, colour, -1 if rng.random() < 0.5 else 4)
+    else:  # felt: a plain colour
+        img = np.full((h, w, 3), rng.integers(0, 256, 3), np.uint8)
+    return _add_noise(rng, img, rng.uniform(2, 18), channels=1 if rng.random() < 0.5 else 3)
+
+
+def _add_noise(rng, img: np.ndarray, sigma: float, channels: int = 3) -> np.ndarray:
+    noise = rng.standard_normal((*img.shape[:2], channels), dtype=np.float32) * np.float32(sigma)
+    return np.clip(img.astype(np.float32) + noise, 0, 255).astype(np.uint8)
+
+
+def _card_homography(rng, cx, cy, scale, angle_deg, jitter) -> np.ndarray:
+    """Homography from card pixels to scene pixels: centre, scale, rotation, corner jitter."""
+    w, h = CARD_PX
+    src = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
+    a = math.radians(angle_deg)
+    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    centred = (src - [w / 2, h / 2]) * scale
+    dst = centred @ rot.T + [cx, cy]
+    dst += rng.normal(0, jitter * scale * w, dst.shape)
+    return cv2.getPerspectiveTransform(src, dst.astype(np.float32))
+
+
+class _Canvas:
+    """Pastes cards and occluders, tracking which card owns each pixel."""
+
+    def __init__(self, background: np.ndarray):
+        self.image = background
+        self.owner = np.full(background.shape[:2], -1, np.int32)
+        self.labels: list[tuple[int, np.ndarray, int]] = []  # (owner id, quad, class)
+
+    def paste_card(self, face: np.ndarray, boxes, card: Card | None, H: np.ndarray) -> None:
+        h, w = self.image.shape[:2]
+        ident = len(self.labels) + 1000 * (card is None)
+        fh, fw = face.shape[:2]
+        corners = cv2.perspectiveTransform(np.float32([[[0, 0], [fw, 0], [fw, fh], [0, fh]]]), H)[0]
+        x0, y0 = np.maximum(np.floor(corners.min(0)).astype(int), 0)
+        x1, y1 = np.minimum(np.ceil(corners.max(0)).astype(int) + 1, [w, h])
+        if x1 > x0 and y1 > y0:  # warp into the card's own region of the scene only
+            Hroi = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64) @ H
+            size = (int(x1 - x0), int(y1 - y0))
+            shrink = abs(np.linalg.det(H[:2, :2])) < 1
+            warped = cv2.warpPerspective(face, Hroi, size, flags=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+            mask = cv2.warpPerspective(((face.sum(2) > 0) * 255).astype(np.uint8), Hroi, size)
+            alpha = mask.astype(np.float32)[..., None] / 255
+            roi = self.image[y0:y1, x0:x1]
+            self.image[y0:y1, x0:x1] = (roi * (1 - alpha) + warped * alpha).astype(np.uint8)
+            self.owner[y0:y1, x0:x1][mask > 127] = ident
+        if card is None:
+            return
+        for bx1, by1, bx2, by2 in boxes:
+            quad = cv2.perspectiveTransform(np.float32([[[bx1, by1], [bx2, by1], [bx2, by2], [bx1, by2]]]), H)[0]
+            self.labels.append((ident, quad, class_index(card)))
+
+    def occlude(self, poly: np.ndarray, colour) -> None:
+        cv2.fillPoly(self.image, [poly.astype(np.int32)], colour, cv2.LINE_AA)
+        cv2.fillPoly(self.owner, [poly.astype(np.int32)], -2)
+
+    def visible_labels(self) -> tuple[np.ndarray, np.ndarray]:
+        h, w = self.owner.shape
+        boxes, classes = [], []
+        for ident, quad, cls in self.labels:
+            x1, y1 = quad.min(0)
+            x2, y2 = quad.max(0)
+            if x1 < 0 or y1 < 0 or x2 > w or y2 > h:
+                continue
+            ox, oy = int(x1), int(y1)
+            region = np.zeros((int(y2) - oy + 2, int(x2) - ox + 2), np.uint8)
+            cv2.fillPoly(region, [np.round(quad - [ox, oy]).astype(np.int32)], 1)
+            owner = self.owner[oy:oy + region.shape[0], ox:ox + region.shape[1]]
+            region = region[:owner.shape[0], :owner.shape[1]]
+            area = region.sum()
+            if area < 20 or (owner[region > 0] == ident).sum() < VISIBLE_FRACTION * area:
+                continue
+            boxes.append([x1, y1, x2, y2])
+            classes.append(cls)
+        return np.array(boxes, np.float32).reshape(-1, 4), np.array(classes, np.int64)
+
+
+def _rack_layout(rng, canvas: _Canvas, deck: list[Card], style: str, w: int, h: int) -> None:
+    scale = rng.uniform(0.24, 0.6)  # card px per face px (face: 4 px/mm)
+    cw, ch = CARD_PX[0] * scale, CARD_PX[1] * scale
+    rows = rng.integers(1, 3)
+    pitch = cw * rng.uniform(0.95, 1.25)
+    row_gap = ch * rng.uniform(0.55, 0.8)
+    top = rng.uniform(-0.1 * ch, h - rows * row_gap - 0.3 * ch)
+    board = tuple(int(c) for c in rng.integers(0, 256, 3))
+    for row in range(rows):
+        n = int(rng.integers(4, 9))
+        left = rng.uniform(-0.3 * cw, max(0.0, w - n * pitch))
+        cy = top + row * row_gap + ch / 2
+        for i in range(n):
+            if not deck:
+                return
+            card = deck.pop()
+            face, boxes = render_face(card, style)
+            H = _card_homography(rng, left + i * pitch + cw / 2, cy + rng.normal(0, 2), scale,
+                                 rng.normal(0, 3), 0.015)
+            canvas.paste_card(face, boxes, card, H)
+        board_top = cy + ch * rng.uniform(0.05, 0.3)
+        canvas.occlude(np.array([[0, board_top], [w, board_top + rng.normal(0, 5)], [w, cy + ch * 0.55],
+                                 [0, cy + ch * 0.55]]), board)
+
+
+def _scatter_layout(rng, canvas: _Canvas, deck: list[Card], style: str, w: int, h: int) -> None:
+    for _ in range(int(rng.integers(2, 8))):
+        scale = rng.uniform(0.24, 0.65)
+        card = deck.pop()
+        face_down = rng.random() < 0.1
+        face, boxes = (render_back(style), ()) if face_down else render_face(card, style)
+        H = _card_homography(rng, rng.uniform(0, w), rng.uniform(0, h), scale, rng.uniform(-180, 180), 0.03)
+        canvas.paste_card(face, boxes, None if face_down else card, H)
+
+
+def _photometric(rng, img: np.ndarray) -> np.ndarray:
+    h, w = img.shape[:2]
+    out = img.astype(np.float32)
+    out = out * np.float32(rng.uniform(0.6, 1.3)) + np.float32(rng.uniform(-30, 30))
+    out *= rng.uniform(0.85, 1.15, 3).astype(np.float32)[None, None]
+    if rng.random() < 0.5:  # uneven lighting
+        small = rng.uniform(0.6, 1.3, (3, 3)).astype(np.float32)
+        out *= cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)[..., None]
+    out = np.clip(out, 0, 255).astype(np.uint8)
+    if rng.random() < 0.35:
+        k = int(rng.choice([3, 5]))
+        out = cv2.GaussianBlur(out, (k, k), 0)
+    if rng.random() < 0.5:
+        out = _add_noise(rng, out, rng.uniform(2, 10))
+    if rng.random() < 0.6:
+        ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(40, 96))])
+        out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    return out
+
+
+def make_scene(rng: np.random.Generator, size: tuple[int, int] = (640, 480),
+               styles: tuple[str, ...] = STYLE_NAMES) -> Scene:
+    """One synthetic scene of ``size`` (w, h)."""
+    w, h = size
+    canvas = _Canvas(_background(rng, w, h))
+    deck = [Card.from_index(int(i)) for i in rng.permutation(52)]
+    style = str(rng.choice(styles))
+    if rng.random() < 0.6:
+        _rack_layout(rng, canvas, deck, style, w, h)
+    else:
+        _scatter_layout(rng, canvas, deck, style, w, h)
+    boxes, classes = canvas.visible_labels()
+    return Scene(_photometric(rng, canvas.image), boxes, classes)
+
+
+def write_yolo_dataset(out: Path, count: int, seed: int, size=(640, 480),
+                       styles: tuple[str, ...] = STYLE_NAMES, progress: bool = True) -> Path:
+    """Write ``count`` seeded scenes as a YOLO-format dataset folder; returns its data.yaml."""
+    out = Path(out)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "labels").mkdir(parents=True, exist_ok=True)
+    w, h = size
+    for i in range(count):
+        scene = make_scene(np.random.default_rng([seed, i]), size, styles)
+        name = f"scene_{i:06d}"
+        cv2.imwrite(str(out / "images" / f"{name}.jpg"), scene.image, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        lines = [f"{c} {(b[0] + b[2]) / 2 / w:.6f} {(b[1] + b[3]) / 2 / h:.6f} {(b[2] - b[0]) / w:.6f} {(b[3] - b[1]) / h:.6f}"
+                 for b, c in zip(scene.boxes, scene.classes)]
+        (out / "labels" / f"{name}.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
+        if progress and (i + 1) % max(1, count // 50) == 0:
+            print(f"\rsynthetic scenes {i + 1}/{count}", end="", file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    yaml = out / "data.yaml"
+    names = "\n".join(f"  {i}: {n}" for i, n in enumerate(DETECTOR_CLASSES))
+    yaml.write_text(f"path: {out.resolve()}\ntrain: images\nval: images\nnc: {len(DETECTOR_CLASSES)}\nnames:\n{names}\n")
+    return yaml

@@ -1,0 +1,318 @@
+"""Training the project's own detector on the CPU, and its export to ONNX (YOLOv8 layout).
+
+Deterministic given the seed: data order, crops and initial weights come from seeded RNGs.
+Writes to ``out``: ``last.pt`` after every epoch (nothing lost on a crash), ``log.jsonl`` and
+``log.csv`` (losses and mAP per epoch), ``training.png`` (the curves), and the exported model.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from services.core.cards import DETECTOR_CLASSES
+from .dataset import Item, load_dataset
+from .decode import Layout, decode, nms
+from .metrics import Evaluator
+from .model import STRIDES, CornerNet, Exported, flatten, grid_points, ltrb_to_boxes
+
+EXPORT_HW = (480, 640)
+
+
+@dataclass
+class TrainSettings:
+    train: list[str]
+    val: str | None
+    out: str
+    epochs: int = 12
+    batch: int = 16
+    crop: int = 320
+    lr: float = 3e-3
+    seed: int = 0
+    width: int = 64
+    threads: int = 2
+    steps_per_epoch: int = 0  # 0: one crop per training image per epoch
+    val_images: int = 200
+    init: str | None = None  # fine-tune from this checkpoint (.pt, or an .onnx with a .pt beside it)
+    synthetic: str | None = None  # mixed in with ``synthetic_ratio`` (share of each batch)
+    synthetic_ratio: float = 0.0
+    export_hw: tuple[int, int] = EXPORT_HW
+    model_name: str = "cards-detector"
+    extra: dict = field(default_factory=dict)
+
+
+# --- data ----------------------------------------------------------------------------------
+def random_crop(rng: np.random.Generator, image: np.ndarray, boxes: np.ndarray, classes: np.ndarray, size: int):
+    """A random square crop at a random scale, resized to ``size``; boxes cut by it are dropped."""
+    h, w = image.shape[:2]
+    scale = math.exp(rng.uniform(math.log(0.7), math.log(1.4)))
+    side = size / scale
+    x0 = rng.uniform(min(0.0, w - side), max(0.0, w - side))
+    y0 = rng.uniform(min(0.0, h - side), max(0.0, h - side))
+    M = np.array([[scale, 0, -x0 * scale], [0, scale, -y0 * scale]], np.float32)
+    out = cv2.warpAffine(image, M, (size, size), flags=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR,
+                         borderValue=(114, 114, 114))
+    b = boxes * scale - np.array([x0, y0, x0, y0], np.float32) * scale
+    clipped = np.clip(b, 0, size)
+    area = (b[:, 2:] - b[:, :2]).prod(1)
+    keep = (clipped[:, 2:] - clipped[:, :2]).clip(0).prod(1) >= 0.9 * area
+    return out, clipped[keep], classes[keep]
+
+
+class Batches:
+    """Seeded batches of crops from one or two datasets."""
+
+    def __init__(self, items: list[Item], synthetic: list[Item] | None, settings: TrainSettings):
+        self.items, self.synthetic, self.s = items, synthetic or [], settings
+
+    def epoch(self, epoch: int):
+        s = self.s
+        rng = np.random.default_rng([s.seed, epoch])
+        steps = s.steps_per_epoch or max(1, len(self.items) // s.batch)
+        n_syn = int(round(s.batch * s.synthetic_ratio)) if self.synthetic else 0
+        for _ in range(steps):
+            picks = [self.items[i] for i in rng.integers(0, len(self.items), s.batch - n_syn)]
+            picks += [self.synthetic[i] for i in rng.integers(0, len(self.synthetic), n_syn)] if n_syn else []
+            images, targets = [], []
+            for item in picks:
+                img = cv2.imread(str(item.image), cv2.IMREAD_COLOR)
+                img, boxes, classes = random_crop(rng, img, item.boxes, item.classes, s.crop)
+                images.append(img)
+                targets.append((torch.from_numpy(boxes), torch.from_numpy(classes)))
+            x = torch.from_numpy(np.stack(images)[..., ::-1].copy()).permute(0, 3, 1, 2).float().div(255)
+            yield x, targets
+
+
+# --- assignment and loss -------------------------------------------------------------------
+def assign(points, strides, gt_boxes, radius: float = 2.5):
+    """Centre-prior assignment: a cell is positive for a box when its centre lies inside the box,
+    within ``radius`` strides of the box centre, on the level that suits the box size; a cell
+    claimed by several boxes goes to the smallest. Returns (gt index per cell or -1)."""
+    n = points.shape[0]
+    owner = torch.full((n,), -1, dtype=torch.long)
+    if len(gt_boxes) == 0:
+        return owner
+    wh = gt_boxes[:, 2:] - gt_boxes[:, :2]
+    centre = (gt_boxes[:, :2] + gt_boxes[:, 2:]) / 2
+    level_stride = torch.where(wh.max(1).values <= 64, float(STRIDES[0]), float(STRIDES[1]))
+    inside = ((points[:, None] > gt_boxes[None, :, :2]) & (points[:, None] < gt_boxes[None, :, 2:])).all(-1)
+    near = ((points[:, None] - centre[None]).abs() < radius * strides[:, None, None]).all(-1)
+    on_level = strides[:, None] == level_stride[None]
+    ok = inside & near & on_level
+    # every box gets at least its nearest cell on its level
+    dist = ((points[:, None] - centre[None]) ** 2).sum(-1) + (~on_level) * 1e12
+    ok[dist.argmin(0), torch.arange(len(gt_boxes))] = True
+    area = wh.prod(1)
+    cost = torch.where(ok, area[None].expand(n, -1), torch.full_like(dist, float("inf")))
+    best = cost.min(1)
+    owner[torch.isfinite(best.values)] = best.indices[torch.isfinite(best.values)]
+    return owner
+
+
+def giou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    lt, rb = torch.max(a[:, :2], b[:, :2]), torch.min(a[:, 2:], b[:, 2:])
+    inter = (rb - lt).clamp(min=0).prod(1)
+    union = (a[:, 2:] - a[:, :2]).prod(1) + (b[:, 2:] - b[:, :2]).prod(1) - inter
+    iou = inter / union.clamp(min=1e-6)
+    enclose = (torch.max(a[:, 2:], b[:, 2:]) - torch.min(a[:, :2], b[:, :2])).prod(1)
+    return iou - (enclose - union) / enclose.clamp(min=1e-6)
+
+
+def detection_loss(outputs, targets, nc: int):
+    ltrb, logits = flatten(outputs)
+    h, w = outputs[0][0].shape[2] * STRIDES[0], outputs[0][0].shape[3] * STRIDES[0]
+    points, strides = grid_points(h, w)
+    boxes = ltrb_to_boxes(ltrb, points, strides)
+    cls_target = torch.zeros_like(logits)
+    pred_pos, gt_pos = [], []
+    for b, (gt_boxes, gt_classes) in enumerate(targets):
+        owner = assign(points, strides, gt_boxes)
+        pos = owner >= 0
+        cls_target[b, pos, gt_classes[owner[pos]]] = 1.0
+        pred_pos.append(boxes[b, pos])
+        gt_pos.append(gt_boxes[owner[pos]])
+    n_pos = max(1, sum(len(p) for p in pred_pos))
+    cls_loss = F.binary_cross_entropy_with_logits(logits, cls_target, reduction="sum") / n_pos
+    pred_pos, gt_pos = torch.cat(pred_pos), torch.cat(gt_pos)
+    box_loss = (1 - giou(pred_pos, gt_pos)).mean() if len(pred_pos) else logits.sum() * 0
+    return cls_loss + 5.0 * box_loss, cls_loss.detach(), box_loss.detach()
+
+
+# --- evaluation ------------------------------------------------------------------------------
+@torch.no_grad()
+def evaluate(net: CornerNet, items: list[Item], hw=EXPORT_HW) -> dict:
+    """mAP of ``net`` on dataset items, through the same decode and NMS as the service."""
+    from .decode import Letterbox
+
+    was_training = net.training
+    net.eval()
+    head = Exported(net, *hw)
+    ev = Evaluator()
+    for item in items:
+        image = cv2.imread(str(item.image), cv2.IMREAD_COLOR)
+        lb = Letterbox.fit(image.shape[:2], hw)
+        x = torch.from_numpy(lb.apply(image, hw)[..., ::-1].copy()).permute(2, 0, 1)[None].float().div(255)
+        dets = nms(decode(head(x).numpy(), Layout.YOLOV8, 0.001, top_k=3000), 0.45)
+        dets = dets.take(np.arange(min(300, len(dets))))
+        ev.add(lb.unmap(dets.boxes), dets.scores, dets.classes, item.boxes, item.classes)
+    net.train(was_training)
+    return ev.summary()
+
+
+# --- export ----------------------------------------------------------------------------------
+def export_onnx(net: CornerNet, path: Path, hw=EXPORT_HW, names=DETECTOR_CLASSES, extra: dict | None = None) -> Path:
+    """Export with the decode inside, YOLOv8 layout, class names and stride in the metadata."""
+    import onnx
+
+    net = copy.deepcopy(net).eval()
+    model = Exported(net, *hw)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(model, torch.zeros(1, 3, *hw), str(path), dynamo=False, opset_version=17,
+                      input_names=["images"], output_names=["output0"])
+    proto = onnx.load(str(path))
+    meta = {"names": str({i: n for i, n in enumerate(names)}), "stride": str(max(STRIDES)),
+            "imgsz": str(list(hw)), "task": "detect", "author": "poker-robot",
+            "description": "card corner-index detector (52 classes, Roboflow playing-cards order)",
+            **{k: str(v) for k, v in (extra or {}).items()}}
+    del proto.metadata_props[:]
+    for key, value in meta.items():
+        proto.metadata_props.add(key=key, value=value)
+    onnx.save(proto, str(path))
+    return path
+
+
+# --- the loop --------------------------------------------------------------------------------
+def _load_init(net: CornerNet, init: str) -> None:
+    path = Path(init)
+    if path.suffix == ".onnx":
+        path = path.with_suffix(".pt")
+    if not path.exists():
+        raise FileNotFoundError(f"{init}: no checkpoint to start from (expected {path})")
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    net.load_state_dict(state["ema"] if "ema" in state else state)
+
+
+def _ema_decay(updates: int) -> float:
+    return 0.9995 * (1 - math.exp(-updates / 1000))
+
+
+def _lr_at(step: int, total: int, base: float, warmup: int = 300) -> float:
+    if step < warmup:
+        return base * (step + 1) / warmup
+    t = (step - warmup) / max(1, total - warmup)
+    return base * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * t)))
+
+
+def train(settings: TrainSettings, log=print) -> dict:
+    s = settings
+    torch.manual_seed(s.seed)
+    torch.set_num_threads(s.threads)
+    out = Path(s.out)
+    out.mkdir(parents=True, exist_ok=True)
+    items = [it for path in s.train for it in load_dataset(path)]
+    synthetic = load_dataset(s.synthetic) if s.synthetic and s.synthetic_ratio > 0 else None
+    val = load_dataset(s.val)[: s.val_images] if s.val else []
+    net = CornerNet(len(DETECTOR_CLASSES), s.width)
+    if s.init:
+        _load_init(net, s.init)
+    ema = copy.deepcopy(net).eval()
+    opt = torch.optim.AdamW(net.parameters(), lr=s.lr, weight_decay=5e-4)
+    batches = Batches(items, synthetic, s)
+    steps_per_epoch = s.steps_per_epoch or max(1, len(items) // s.batch)
+    total = steps_per_epoch * s.epochs
+    log(f"training on {len(items)} images ({sum(len(i.classes) for i in items)} boxes), "
+        f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters, {s.epochs} epochs x {steps_per_epoch} steps")
+    history, step, started = [], 0, time.time()
+    for epoch in range(s.epochs):
+        net.train()
+        sums = np.zeros(3)
+        for i, (x, targets) in enumerate(batches.epoch(epoch)):
+            for g in opt.param_groups:
+                g["lr"] = _lr_at(step, total, s.lr)
+            loss, cls_loss, box_loss = detection_loss(net(x), targets, len(DETECTOR_CLASSES))
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+            opt.step()
+            step += 1
+            d = _ema_decay(step)
+            with torch.no_grad():
+                for e, p in zip(ema.state_dict().values(), net.state_dict().values()):
+                    e.copy_(e * d + p.detach() * (1 - d)) if e.dtype.is_floating_point else e.copy_(p)
+            sums += [loss.item(), cls_loss.item(), box_loss.item()]
+            _progress(epoch, s.epochs, i + 1, steps_per_epoch, sums / (i + 1), step, total, started)
+        print(file=sys.stderr)
+        record = {"epoch": epoch + 1, "loss": sums[0] / steps_per_epoch, "cls_loss": sums[1] / steps_per_epoch,
+                  "box_loss": sums[2] / steps_per_epoch, "lr": opt.param_groups[0]["lr"],
+                  "elapsed_s": round(time.time() - started, 1)}
+        if val:
+            metrics = evaluate(ema, val, s.export_hw)
+            record.update(map50=metrics["map50"], map50_95=metrics["map50_95"])
+        history.append(record)
+        log(json.dumps(record))
+        torch.save({"ema": ema.state_dict(), "model": net.state_dict(), "epoch": epoch + 1,
+                    "settings": asdict(s)}, out / "last.pt")
+        _write_logs(out, history)
+    onnx_path = export_onnx(ema, out / f"{s.model_name}.onnx", s.export_hw,
+                            extra={"seed": s.seed, "epochs": s.epochs, **s.extra})
+    torch.save({"ema": ema.state_dict(), "width": s.width}, out / f"{s.model_name}.pt")
+    return {"onnx": str(onnx_path), "history": history, "train_wall_s": round(time.time() - started, 1)}
+
+
+def _progress(epoch, epochs, i, steps, means, step, total, started) -> None:
+    elapsed = time.time() - started
+    eta = elapsed / step * (total - step)
+    width = 24
+    filled = int(width * i / steps)
+    print(f"\repoch {epoch + 1}/{epochs} [{'#' * filled}{'.' * (width - filled)}] {i}/{steps} "
+          f"loss {means[0]:.3f} (cls {means[1]:.3f} box {means[2]:.3f}) "
+          f"eta {int(eta // 60)}m{int(eta % 60):02d}s", end="", file=sys.stderr, flush=True)
+
+
+def _write_logs(out: Path, history: list[dict]) -> None:
+    (out / "log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in history))
+    keys = list(dict.fromkeys(k for r in history for k in r))
+    (out / "log.csv").write_text(",".join(keys) + "\n" + "".join(
+        ",".join(str(r.get(k, "")) for k in keys) + "\n" for r in history))
+    cv2.imwrite(str(out / "training.png"), plot_history(history))
+
+
+def plot_history(history: list[dict], size=(900, 420)) -> np.ndarray:
+    """Losses (left axis, log scale) and mAP (right axis) per epoch, drawn with OpenCV."""
+    w, h = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    m = 50
+    cv2.rectangle(img, (m, m // 2), (w - m, h - m), (0, 0, 0), 1)
+    epochs = [r["epoch"] for r in history]
+    x_of = lambda e: m + (w - 2 * m) * (e - 1) / max(1, max(epochs) - 1)  # noqa: E731
+    series = [("loss", (200, 0, 0), True), ("cls_loss", (200, 150, 0), True), ("box_loss", (0, 150, 200), True),
+              ("map50", (0, 160, 0), False), ("map50_95", (0, 0, 200), False)]
+    losses = [r[k] for r in history for k, _, is_loss in series if is_loss and k in r]
+    lo, hi = math.log10(max(1e-4, min(losses))), math.log10(max(losses) + 1e-9)
+    for k, colour, is_loss in series:
+        pts = [(x_of(r["epoch"]), r[k]) for r in history if k in r]
+        if not pts:
+            continue
+        if is_loss:
+            ys = [h - m - (h - 1.5 * m) * (math.log10(max(v, 1e-4)) - lo) / max(1e-6, hi - lo) for _, v in pts]
+        else:
+            ys = [h - m - (h - 1.5 * m) * v for _, v in pts]
+        poly = np.array([[int(x), int(y)] for (x, _), y in zip(pts, ys)], np.int32)
+        cv2.polylines(img, [poly], False, colour, 2, cv2.LINE_AA)
+        for p in poly:
+            cv2.circle(img, tuple(int(v) for v in p), 3, colour, -1)
+        cv2.putText(img, f"{k} {pts[-1][1]:.3f}", (int(poly[-1][0]) - 160, int(poly[-1][1]) - 6),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
+    cv2.putText(img, "epoch", (w // 2 - 20, h - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    cv2.putText(img, "losses (log)  /  mAP (0..1)", (m, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    return img
