@@ -1,4 +1,7 @@
-"""``poker-arm``."""
-from services.core.cli import not_built
+"""``poker-arm``: the arm service."""
+import sys
 
-main = not_built("poker-arm")
+from .service import main
+
+if __name__ == "__main__":
+    sys.exit(main())

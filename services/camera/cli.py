@@ -1,4 +1,7 @@
-"""``poker-camera``."""
-from services.core.cli import not_built
+"""``poker-camera``: the camera service."""
+import sys
 
-main = not_built("poker-camera")
+from .service import main
+
+if __name__ == "__main__":
+    sys.exit(main())

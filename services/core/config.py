@@ -82,7 +82,7 @@ class CameraBackend(enum.Enum):
 class Intrinsics:
     width: int = 1280
     height: int = 960
-    fov_y_deg: float = 50.0
+    fov_y_deg: float = 60.0
 
 
 @dataclass(frozen=True)
@@ -127,6 +127,53 @@ class ConductorConfig:
 
 
 @dataclass(frozen=True)
+class GeometryConfig:
+    """Where things are in the cell, base frame, mm / deg. Poses are TCP (suction cup tip) poses.
+
+    The rack stands facing the camera at the photo pose: its slots are laid out in the camera's
+    own frame, ``rack_distance_mm`` along the optical axis, so the photo shows them upright and
+    nearly rectangular. Slots 0..5 are the lower (near) row, 6..12 the upper (far) row.
+    """
+
+    photo_pose: Pose = (100.0, 610.0, 250.0, 125.0, 0.0, 45.0)
+    home_pose: Pose = (300.0, 100.0, 450.0, 180.0, 0.0, 90.0)
+    middle_pose: Pose = (380.0, 100.0, 300.0, 180.0, 0.0, 45.0)
+    tool: Pose = (0.0, 0.0, 90.0, 0.0, 0.0, 0.0)
+    camera_mount: Pose = (0.0, 0.0, 0.0, 0.0, 0.0, 180.0)
+    table_z: float = 0.0
+    box_xy: tuple[float, float] = (250.0, -330.0)
+    box_yaw_deg: float = 0.0
+    rack_distance_mm: float = 330.0
+    rack_pitch_mm: float = 66.0
+    rack_rows: tuple[int, int] = (6, 7)
+    rack_row_y_mm: tuple[float, float] = (35.0, -70.0)  # card centres, image-down, in the camera frame
+    rack_row_z_mm: tuple[float, float] = (-20.0, 20.0)  # towards / away from the camera
+    rack_board_fraction: float = 0.38  # share of each card's height hidden behind the board
+    play_xy: dict[str, tuple[float, float]] = field(default_factory=lambda: {
+        "front": (600.0, 140.0), "middle": (505.0, 175.0), "back": (410.0, 175.0)})
+    play_pitch_mm: float = 70.0
+    approach_mm: float = 50.0
+    workspace_min: Vec3 = (-300.0, -700.0, -2.0)
+    workspace_max: Vec3 = (900.0, 900.0, 1000.0)
+
+    def check(self) -> None:
+        if sum(self.rack_rows) != 13:
+            raise Invalid("rack_rows", f"the rack holds 13 cards, the rows give {sum(self.rack_rows)}")
+        if set(self.play_xy) != {"front", "middle", "back"}:
+            raise Invalid("play_xy", "expected the places front, middle and back")
+        if any(lo >= hi for lo, hi in zip(self.workspace_min, self.workspace_max)):
+            raise Invalid("workspace_min", "every minimum must be below its maximum")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    seed: int = 0
+    render_scale: float = 1.0  # render this much larger, then downscale: sharp corner indices
+    card_style: str = "classic"
+    time_scale: float = 0.0  # 0: as fast as possible; 1: real time (wall time follows robot time)
+
+
+@dataclass(frozen=True)
 class CellConfig:
     """The whole cell. ``source`` is the file it came from (for messages)."""
 
@@ -138,6 +185,8 @@ class CellConfig:
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     strategy: StrategyConfig = field(default_factory=StrategyConfig)
     conductor: ConductorConfig = field(default_factory=ConductorConfig)
+    cell: GeometryConfig = field(default_factory=GeometryConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
     source: str = field(default="<defaults>", compare=False)
 
     @property

@@ -1,0 +1,158 @@
+"""The arm's domain layer: the safety envelope, skill execution, and the arm's state.
+
+Every motion is checked before it reaches the backend: inside the configured workspace box,
+not below the table, and reachable by the TM5-900 within its joint limits (closed-form IK);
+a skill is checked whole before its first motion, so a refused skill moves nothing.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Callable
+
+import numpy as np
+
+from services.core.cell import PLACE_SIZES, Geometry
+from services.core.config import CellConfig
+from services.core.errors import BadRequest, Fault, NotReady, SkillFailed, UnreachablePose
+from . import skills
+from .backend import ArmBackend, ArmReading
+from .kinematics import JOINT_LIMITS, Tool, forward, inverse, matrix_to_pose, pose_to_matrix
+from .trajectory import interpolate
+
+PATH_SAMPLES = 12
+
+
+class ArmController:
+    def __init__(self, config: CellConfig, backend: ArmBackend, on_change: Callable[[dict], None] = lambda s: None):
+        self.config = config
+        self.geometry = Geometry(config.cell)
+        self.tool = Tool(config.cell.tool)
+        self.backend = backend
+        self.on_change = on_change
+        self._busy = threading.Lock()
+        self.activity = "idle"
+        self.last_error: str | None = None
+
+    # --- the envelope ----------------------------------------------------------------------
+    def check_pose(self, T: np.ndarray, current_joints, label: str = "") -> np.ndarray:
+        """The joint solution for TCP ``T``, or UnreachablePose naming the pose and why."""
+        pose = matrix_to_pose(T)
+        where = f"{label + ': ' if label else ''}pose [{', '.join(f'{v:.1f}' for v in pose)}]"
+        lo, hi = np.array(self.config.cell.workspace_min), np.array(self.config.cell.workspace_max)
+        p = T[:3, 3]
+        if p[2] < self.config.cell.table_z + lo[2]:
+            raise UnreachablePose(f"{where} is below the table (z {p[2]:.1f} mm)")
+        outside = [f"{axis} {v:.1f} not in [{a:.0f}, {b:.0f}]" for axis, v, a, b in zip("xyz", p, lo, hi) if not a <= v <= b]
+        if outside:
+            raise UnreachablePose(f"{where} is outside the workspace ({'; '.join(outside)})")
+        joints = inverse(pose, current_joints, self.tool)
+        if joints is None:
+            raise UnreachablePose(f"{where} is out of the arm's reach within its joint limits")
+        self._check_path(current_joints, joints, where)
+        return joints
+
+    def _check_path(self, start, goal, where: str) -> None:
+        floor = self.config.cell.table_z + self.config.cell.workspace_min[2]
+        for q in interpolate(start, goal, PATH_SAMPLES)[1:-1]:
+            z = (forward(q) @ self.tool.matrix)[2, 3]
+            if z < floor:
+                raise UnreachablePose(f"{where}: the way there passes below the table (z {z:.0f} mm)")
+
+    def check_joints(self, joints) -> np.ndarray:
+        q = np.asarray(joints, float)
+        bad = [f"J{i + 1} {v:.1f} not within +/-{lim:.0f}" for i, (v, lim) in enumerate(zip(q, JOINT_LIMITS)) if abs(v) > lim]
+        if bad:
+            raise UnreachablePose(f"joints {q.round(1).tolist()}: {'; '.join(bad)}")
+        self.check_pose(forward(q) @ self.tool.matrix, q, "joint target")
+        return q
+
+    # --- running -----------------------------------------------------------------------------
+    def state(self) -> dict:
+        r: ArmReading = self.backend.read()
+        return {"pose": r.pose, "joints": r.joints, "gripper": "closed" if r.gripper_closed else "open",
+                "busy": self._busy.locked(), "activity": self.activity, "fault": r.fault,
+                "connected": r.connected, "robot_time_s": r.robot_time_s, "last_error": self.last_error, **r.extra}
+
+    def _run(self, activity: str, plan: list[skills.Step]) -> dict:
+        if not self._busy.acquire(blocking=False):
+            raise NotReady(f"the arm is busy ({self.activity})")
+        try:
+            reading = self.backend.read()
+            if reading.fault:
+                raise Fault(f"the arm is in fault: {reading.fault}; clear it first")
+            joints = np.array(reading.joints)
+            solutions = []
+            for step in plan:  # validate the whole plan before the first motion
+                if isinstance(step, skills.Move):
+                    joints = self.check_pose(step.target, joints, step.label)
+                    solutions.append(joints)
+            self.activity = activity
+            self.on_change(self.state())
+            started, robot_before = time.monotonic(), reading.robot_time_s
+            events = self._execute(plan, solutions)
+            self.last_error = None
+            return {"done": activity, "events": events, "wall_s": round(time.monotonic() - started, 3),
+                    "robot_s": round(self.backend.read().robot_time_s - robot_before, 3)}
+        except Exception as exc:
+            self.last_error = f"{activity}: {exc}"
+            raise
+        finally:
+            self.activity = "idle"
+            self._busy.release()
+            self.on_change(self.state())
+
+    def _execute(self, plan, solutions) -> list[str]:
+        speed = self.config.arm.speed_percent
+        events, moves = [], iter(solutions)
+        for step in plan:
+            if isinstance(step, skills.Move):
+                self.backend.move_pose(matrix_to_pose(step.target).tolist(), next(moves).tolist(), speed)
+                continue
+            seen = self.backend.grip(step.closed)
+            if seen not in ("none", "unknown"):
+                events.append(seen)
+            if step.expect and seen != "unknown" and not step.satisfied_by(seen):
+                wanted = step.expect + (f" to {step.to}" if step.to else "")
+                raise SkillFailed(f"{step.label}: expected the sucker to have {wanted} a card, "
+                                  f"but it reports {seen!r}")
+        return events
+
+    # --- commands ---------------------------------------------------------------------------
+    def move_pose(self, pose) -> dict:
+        return self._run("move", [skills.Move(pose_to_matrix(pose), "move")])
+
+    def move_joints(self, joints) -> dict:
+        q = self.check_joints(joints)
+        return self._run("move", [skills.Move(forward(q) @ self.tool.matrix, "move")])
+
+    def grip(self, closed: bool) -> dict:
+        return self._run("grip", [skills.Grip(closed, label="grip")])
+
+    def get_card(self, slot: int, stack: int | None = None) -> dict:
+        _check_slot(slot)
+        stack = 13 - slot if stack is None else stack
+        if not 1 <= stack <= 13:
+            raise BadRequest(f"stack {stack}: the get-card box holds 1..13 cards")
+        return self._run(f"get_card {slot}", skills.get_card(self.geometry, slot, stack))
+
+    def play_card(self, slot: int, place: str, index: int) -> dict:
+        _check_slot(slot)
+        if place not in PLACE_SIZES:
+            raise BadRequest(f"place {place!r} is not one of front, middle, back")
+        if not 0 <= index < PLACE_SIZES[place]:
+            raise BadRequest(f"index {index} is outside the {place}'s 0..{PLACE_SIZES[place] - 1}")
+        return self._run(f"play_card {slot}->{place}{index}", skills.play_card(self.geometry, slot, place, index))
+
+    def photo_pose(self) -> dict:
+        return self._run("photo_pose", skills.photo_pose(self.geometry))
+
+    def clear_fault(self) -> dict:
+        self.backend.clear_fault()
+        self.on_change(self.state())
+        return {"fault": self.backend.read().fault}
+
+
+def _check_slot(slot: int) -> None:
+    if not 0 <= slot < 13:
+        raise BadRequest(f"slot {slot} is not a rack slot 0..12")

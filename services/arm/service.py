@@ -1,0 +1,98 @@
+"""The arm service: ``{prefix}/arm/@cmd/{move,grip,get_card,photo_pose,play_card,clear_fault}``
+and ``{prefix}/arm/state``. With ``arm.backend = "sim"`` it also hosts the twin's Zenoh face."""
+from __future__ import annotations
+
+import sys
+from contextlib import ExitStack
+from dataclasses import dataclass
+
+import zenoh
+
+from services.core.cli import run_service
+from services.core.config import ArmBackend as Kind, CellConfig
+from services.core.zservice import Service
+from .backend import make_backend
+from .controller import ArmController
+
+Six = tuple[float, float, float, float, float, float]
+
+
+@dataclass(frozen=True)
+class MoveRequest:
+    pose: Six | None = None
+    joints: Six | None = None
+
+    def check(self) -> None:
+        if (self.pose is None) == (self.joints is None):
+            raise ValueError("give exactly one of 'pose' [x, y, z, rx, ry, rz] or 'joints' [6]")
+
+
+@dataclass(frozen=True)
+class GripRequest:
+    closed: bool
+
+
+@dataclass(frozen=True)
+class GetCardRequest:
+    slot: int
+    stack: int | None = None  # cards in the get-card box; default 13 - slot
+
+
+@dataclass(frozen=True)
+class PlayCardRequest:
+    slot: int
+    place: str
+    index: int
+
+
+class ArmService:
+    def __init__(self, session: zenoh.Session, config: CellConfig, twin=None):
+        self.sim = None
+        if config.arm.backend is Kind.SIM and twin is None:
+            from sim.twin import Twin
+
+            twin = self._own_twin = Twin(config)
+        else:
+            self._own_twin = None
+        self.backend = make_backend(config, twin)
+        self.service = Service(session, config.prefix, "arm")
+        if config.arm.backend is Kind.SIM and self._own_twin is not None:
+            from sim.service import SimService
+
+            self.sim = SimService(session, config, twin)
+        self.controller = ArmController(config, self.backend, self._changed)
+        c = self.controller
+        self.service.command("move", lambda r: c.move_pose(r.pose) if r.pose else c.move_joints(r.joints), MoveRequest)
+        self.service.command("grip", lambda r: c.grip(r.closed), GripRequest)
+        self.service.command("get_card", lambda r: c.get_card(r.slot, r.stack), GetCardRequest)
+        self.service.command("play_card", lambda r: c.play_card(r.slot, r.place, r.index), PlayCardRequest)
+        self.service.command("photo_pose", c.photo_pose)
+        self.service.command("clear_fault", c.clear_fault)
+        self._changed(c.state())
+
+    def _changed(self, state: dict) -> None:
+        self.service.update_state(**state)
+        if self.sim is not None:
+            self.sim.refresh()
+
+    def close(self) -> None:
+        if self.sim is not None:
+            self.sim.close()
+        self.service.close()
+        self.backend.close()
+        if self._own_twin is not None:
+            self._own_twin.close()
+
+
+def start(session: zenoh.Session, config: CellConfig, stack: ExitStack) -> ArmService:
+    service = ArmService(session, config)
+    stack.callback(service.close)
+    return service
+
+
+def main(argv=None) -> int:
+    return run_service("poker-arm", "TM5-900 arm service", start, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

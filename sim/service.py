@@ -1,0 +1,63 @@
+"""The twin's Zenoh face: ``{prefix}/sim/@cmd/deal``, ``{prefix}/sim/@cmd/render`` (a JPEG) and
+``{prefix}/sim/state`` (where every card is). Hosted by ``poker-sim`` alone, or by the arm
+service when ``arm.backend = "sim"``."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import zenoh
+
+from services.arm.kinematics import pose_to_matrix
+from services.core.cards import parse_cards
+from services.core.config import CellConfig
+from services.core.errors import BadRequest
+from services.core.zservice import Binary, Service
+from .twin import Twin
+
+
+@dataclass(frozen=True)
+class DealRequest:
+    cards: tuple[str, ...] | None = None
+    seed: int | None = None
+
+    def check(self) -> None:
+        if (self.cards is None) == (self.seed is None):
+            raise ValueError("give either 'cards' (13 cards) or 'seed'")
+
+
+@dataclass(frozen=True)
+class RenderRequest:
+    pose: tuple[float, float, float, float, float, float] | None = None  # a camera pose; default: eye-in-hand
+
+
+class SimService:
+    def __init__(self, session: zenoh.Session, config: CellConfig, twin: Twin):
+        self.twin = twin
+        self.config = config
+        self.service = Service(session, config.prefix, "sim")
+        self.service.command("deal", self.deal, DealRequest)
+        self.service.command("render", self.render, RenderRequest)
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Publish the twin's state (called after anything that may have moved a card)."""
+        self.service.update_state(**self.twin.state())
+
+    def deal(self, request: DealRequest) -> dict:
+        cards = parse_cards(request.cards, count=13) if request.cards is not None else None
+        dealt = self.twin.deal(cards, seed=request.seed)
+        self.refresh()
+        return {"dealt": [str(c) for c in dealt]}
+
+    def render(self, request: RenderRequest) -> Binary:
+        camera = pose_to_matrix(request.pose) if request.pose is not None else None
+        image = self.twin.render(camera)
+        ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.config.camera.jpeg_quality])
+        if not ok:
+            raise BadRequest("the render could not be encoded")
+        h, w = image.shape[:2]
+        return Binary(jpeg.tobytes(), "image/jpeg", {"width": w, "height": h, "source": "twin"})
+
+    def close(self) -> None:
+        self.service.close()

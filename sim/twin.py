@@ -1,0 +1,280 @@
+"""The PyBullet twin of the cell: the TM5-900, the table, the get-card box, the card rack, the
+play area, 13 textured cards, the suction-ball sucker, and the eye-in-hand camera.
+
+Resting cards are static at computed poses; only the carried card moves (kinematically attached
+to the cup). The twin owns its physics client (no global state) and a seeded RNG.
+"""
+from __future__ import annotations
+
+import functools
+import math
+import tempfile
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pybullet
+from pybullet_utils.bullet_client import BulletClient
+
+from services.arm.kinematics import forward
+from services.core.cards import Card, full_deck
+from services.core.cell import CARD_H, CARD_T, CARD_W, PLACE_SIZES, Geometry
+from services.core.config import CellConfig, Intrinsics
+from services.core.errors import BadRequest
+from .cardface import CARD_PX, render_back, render_face
+from .urdf import write_urdf
+
+CONTACT_MM = 1.5  # the cup "touches" a card within this distance of its surface
+LAND_MM = 40.0  # a released card lands in a slot or place whose pose is this close
+
+
+@dataclass
+class CardState:
+    where: str  # box | rack | cup | play | table
+    pose: np.ndarray  # 4x4, mm
+    slot: int | None = None
+    place: str | None = None
+    index: int | None = None
+
+    def to_json(self) -> dict:
+        out = {"where": self.where}
+        if self.where in ("rack",):
+            out["slot"] = self.slot
+        if self.where == "play":
+            out["place"], out["index"] = self.place, self.index
+        if self.where == "box":
+            out["index"] = self.index
+        return out
+
+
+def _quaternion(R: np.ndarray) -> list[float]:
+    w = math.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+    x = math.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2
+    y = math.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2
+    z = math.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2
+    x = math.copysign(x, R[2, 1] - R[1, 2])
+    y = math.copysign(y, R[0, 2] - R[2, 0])
+    z = math.copysign(z, R[1, 0] - R[0, 1])
+    return [x, y, z, w]
+
+
+def _card_obj(path: Path) -> Path:
+    """A card as two quads: +z shows the left half of the atlas (face), -z the right (back)."""
+    w, h, t = CARD_W / 2000, CARD_H / 2000, CARD_T / 2000
+    path.write_text(
+        f"v {-w} {-h} {t}\nv {w} {-h} {t}\nv {w} {h} {t}\nv {-w} {h} {t}\n"
+        f"v {-w} {-h} {-t}\nv {w} {-h} {-t}\nv {w} {h} {-t}\nv {-w} {h} {-t}\n"
+        "vt 0 0\nvt 0.5 0\nvt 0.5 1\nvt 0 1\nvt 1 0\nvt 0.5 0\nvt 0.5 1\nvt 1 1\n"
+        "vn 0 0 1\nvn 0 0 -1\n"
+        "f 1/1/1 2/2/1 3/3/1\nf 1/1/1 3/3/1 4/4/1\n"
+        "f 5/5/2 7/7/2 6/6/2\nf 5/5/2 8/8/2 7/7/2\n")
+    return path
+
+
+def _locked(method):
+    """The twin is shared by the arm, the camera and its own Zenoh face, each on its own thread."""
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        with self.lock:
+            return method(self, *args, **kwargs)
+    return wrapper
+
+
+class Twin:
+    """The simulated cell. All lengths in mm at this interface (PyBullet works in metres)."""
+
+    def __init__(self, config: CellConfig):
+        self.lock = threading.RLock()
+        self.config = config
+        self.geometry = Geometry(config.cell)
+        self.intrinsics: Intrinsics = config.camera.intrinsics
+        self.rng = np.random.default_rng(config.sim.seed)
+        self._dir = tempfile.TemporaryDirectory(prefix="poker-twin-")
+        self.workdir = Path(self._dir.name)
+        self.client = BulletClient(connection_mode=pybullet.DIRECT)
+        self.joints = np.zeros(6)
+        self.gripper_closed = False
+        self.attached: Card | None = None
+        self._attach_offset = np.eye(4)
+        self.cards: dict[Card, CardState] = {}
+        self._bodies: dict[Card, int] = {}
+        self._textures: dict[tuple[Card, str], int] = {}
+        self._build_scene()
+        self._card_mesh = _card_obj(self.workdir / "card.obj")
+
+    # --- the scene ---------------------------------------------------------------------------
+    def _box(self, centre_mm, half_mm, rgba, R=np.eye(3)) -> int:
+        c = self.client
+        vis = c.createVisualShape(pybullet.GEOM_BOX, halfExtents=[v / 1000 for v in half_mm], rgbaColor=rgba)
+        return c.createMultiBody(0, -1, vis, [v / 1000 for v in centre_mm], _quaternion(R))
+
+    def _build_scene(self) -> None:
+        g, cell = self.geometry, self.config.cell
+        z0 = cell.table_z
+        self._box((300, 100, z0 - 10), (900, 900, 10), [0.15, 0.35, 0.2, 1])  # felt table
+        bx, by = cell.box_xy
+        for dx, dy, hx, hy in ((0, CARD_H / 2 + 4, CARD_W / 2 + 8, 4), (0, -CARD_H / 2 - 4, CARD_W / 2 + 8, 4),
+                               (CARD_W / 2 + 4, 0, 4, CARD_H / 2), (-CARD_W / 2 - 4, 0, 4, CARD_H / 2)):
+            self._box((bx + dx, by + dy, z0 + 6), (hx, hy, 6), [0.45, 0.3, 0.15, 1])
+        for row in range(2):  # the rack: a back plate per row and the board hiding the lower indices
+            first = 0 if row == 0 else cell.rack_rows[0]
+            n = cell.rack_rows[row]
+            mid = (g.slot_card(first)[:3, 3] + g.slot_card(first + n - 1)[:3, 3]) / 2
+            R = g.slot_card(first)[:3, :3]
+            half_w = (n - 1) * cell.rack_pitch_mm / 2 + CARD_W / 2 + 10
+            back = mid - R[:, 2] * 4
+            self._box(back, (half_w, CARD_H / 2 + 6, 2), [0.2, 0.2, 0.22, 1], R)
+            h = CARD_H * cell.rack_board_fraction
+            board = mid + R @ np.array([0.0, -CARD_H / 2 + h / 2 - 4, 4.0])
+            self._box(board, (half_w, h / 2 + 4, 1.5), [0.75, 0.55, 0.3, 1], R)
+        urdf = write_urdf(self.workdir / "tm5_900.urdf", cell.tool[2])
+        self.robot = self.client.loadURDF(str(urdf), useFixedBase=True)
+
+    def _texture(self, card: Card, style: str) -> int:
+        key = (card, style)
+        if key not in self._textures:
+            face, _ = render_face(card, style)
+            atlas = np.concatenate([face, render_back(style)], 1)
+            atlas[np.all(atlas == 0, axis=2)] = (40, 90, 50)  # the rounded corners show the felt
+            path = self.workdir / f"{card}-{style}.png"
+            cv2.imwrite(str(path), atlas)
+            self._textures[key] = self.client.loadTexture(str(path))
+        return self._textures[key]
+
+    # --- dealing -----------------------------------------------------------------------------
+    @_locked
+    def deal(self, cards: list[Card] | None = None, seed: int | None = None, style: str | None = None) -> list[Card]:
+        """Reset the cell (arm home, every card off the table) and stack 13 cards face down in the
+        box; the last card of the list is the top one."""
+        if cards is None:
+            rng = np.random.default_rng(seed) if seed is not None else self.rng
+            cards = [full_deck()[int(i)] for i in rng.permutation(52)[:13]]
+        if len(cards) != 13 or len(set(cards)) != 13:
+            raise BadRequest("a deal is 13 distinct cards")
+        for body in self._bodies.values():
+            self.client.removeBody(body)
+        self._bodies.clear()
+        self.cards.clear()
+        self.attached = None
+        self.gripper_closed = False
+        style = style or self.config.sim.card_style
+        vis = self.client.createVisualShape(pybullet.GEOM_MESH, fileName=str(self._card_mesh))
+        for k, card in enumerate(cards):
+            body = self.client.createMultiBody(0, -1, vis, [0, 0, -1])
+            self.client.changeVisualShape(body, -1, textureUniqueId=self._texture(card, style), rgbaColor=[1, 1, 1, 1])
+            self._bodies[card] = body
+            self._set_card(card, CardState("box", self.geometry.box_card(k), index=k))
+        return list(cards)
+
+    def _set_card(self, card: Card, state: CardState) -> None:
+        self.cards[card] = state
+        T = state.pose
+        self.client.resetBasePositionAndOrientation(self._bodies[card], (T[:3, 3] / 1000).tolist(), _quaternion(T[:3, :3]))
+
+    # --- the arm and the sucker ----------------------------------------------------------------
+    @property
+    def tcp(self) -> np.ndarray:
+        return forward(self.joints) @ self.geometry.tool
+
+    @_locked
+    def set_joints(self, joints) -> None:
+        self.joints = np.asarray(joints, float)
+        for i, q in enumerate(np.radians(self.joints)):
+            self.client.resetJointState(self.robot, i, q)
+        if self.attached is not None:
+            self._set_card(self.attached, CardState("cup", self.tcp @ self._attach_offset))
+
+    @_locked
+    def grip(self, closed: bool) -> str:
+        """Close (squeeze the ball) or open the gripper. Opening on a card sucks it; closing with
+        a card on the cup squirts it off and it lands in the slot or place below. Returns what
+        happened: "picked CARD", "released CARD to ...", or "none"."""
+        was_closed, self.gripper_closed = self.gripper_closed, closed
+        if closed and not was_closed and self.attached is not None:
+            card, self.attached = self.attached, None
+            state = self._landing(self.cards[card].pose)
+            self._set_card(card, state)
+            return f"released {card} to {state.where}"
+        if not closed and was_closed and self.attached is None:
+            card = self._touched_card()
+            if card is not None:
+                self.attached = card
+                self._attach_offset = np.linalg.inv(self.tcp) @ self.cards[card].pose
+                self._set_card(card, CardState("cup", self.cards[card].pose))
+                return f"picked {card}"
+        return "none"
+
+    def _touched_card(self) -> Card | None:
+        """The card under the cup: the nearest surface within CONTACT_MM, only a top card of a stack."""
+        tip = self.tcp[:3, 3]
+        best, best_dist = None, CONTACT_MM
+        box_top = max((s.index for s in self.cards.values() if s.where == "box"), default=-1)
+        for card, state in self.cards.items():
+            if state.where == "cup" or (state.where == "box" and state.index != box_top):
+                continue
+            local = np.linalg.inv(state.pose) @ np.append(tip, 1.0)
+            inside = abs(local[0]) <= CARD_W / 2 and abs(local[1]) <= CARD_H / 2
+            dist = abs(abs(local[2]) - CARD_T / 2)
+            if inside and dist <= best_dist:
+                best, best_dist = card, dist
+        return best
+
+    def _landing(self, pose: np.ndarray) -> CardState:
+        g = self.geometry
+        centre = pose[:3, 3]
+        targets = [("rack", g.slot_card(s), {"slot": s}) for s in range(13)]
+        targets += [("play", g.place_card(p, i), {"place": p, "index": i}) for p, n in PLACE_SIZES.items() for i in range(n)]
+        occupied = {(s.where, s.slot, s.place, s.index) for s in self.cards.values()}
+        for where, target, extra in sorted(targets, key=lambda t: np.linalg.norm(t[1][:3, 3] - centre)):
+            if np.linalg.norm(target[:3, 3] - centre) > LAND_MM:
+                break
+            key = (where, extra.get("slot"), extra.get("place"), extra.get("index"))
+            if key not in occupied:
+                return CardState(where, target, **extra)
+        flat = np.eye(4)  # it falls on the table, face up, where it was let go
+        flat[:2, 3] = centre[:2]
+        flat[2, 3] = self.config.cell.table_z + CARD_T / 2
+        return CardState("table", flat)
+
+    # --- state and camera -----------------------------------------------------------------------
+    @_locked
+    def state(self) -> dict:
+        return {"cards": {str(c): s.to_json() for c, s in self.cards.items()},
+                "gripper": "closed" if self.gripper_closed else "open",
+                "attached": str(self.attached) if self.attached else None}
+
+    @_locked
+    def render(self, camera: np.ndarray | None = None) -> np.ndarray:
+        """A BGR photo from ``camera`` (4x4 camera frame, mm; default: the eye-in-hand camera)."""
+        cam = self.geometry.camera_frame(self.tcp) if camera is None else camera
+        scale = self.config.sim.render_scale
+        w, h = self.intrinsics.width, self.intrinsics.height
+        rw, rh = int(round(w * scale)), int(round(h * scale))
+        _, _, rgba, _, _ = self.client.getCameraImage(rw, rh, *self._view(cam), renderer=pybullet.ER_TINY_RENDERER,
+                                                       lightDirection=[0.3, -0.4, 1.0], shadow=0)
+        bgr = cv2.cvtColor(np.asarray(rgba, np.uint8).reshape(rh, rw, 4), cv2.COLOR_RGBA2BGR)
+        return cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA) if (rw, rh) != (w, h) else bgr
+
+    @_locked
+    def segmentation(self, camera: np.ndarray) -> np.ndarray:
+        """Which body each pixel of a photo from ``camera`` shows (for visibility checks)."""
+        w, h = self.intrinsics.width, self.intrinsics.height
+        seg = self.client.getCameraImage(w, h, *self._view(camera), renderer=pybullet.ER_TINY_RENDERER)[4]
+        return np.asarray(seg, np.int64).reshape(h, w) & ((1 << 24) - 1)
+
+    def body_of(self, card: Card) -> int:
+        return self._bodies[card]
+
+    def _view(self, camera: np.ndarray) -> tuple[list, list]:
+        """PyBullet view and projection matrices of a camera frame (x right, y down, z forward)."""
+        eye = camera[:3, 3] / 1000
+        view = self.client.computeViewMatrix(eye.tolist(), (eye + camera[:3, 2]).tolist(), (-camera[:3, 1]).tolist())
+        proj = self.client.computeProjectionMatrixFOV(self.intrinsics.fov_y_deg,
+                                                      self.intrinsics.width / self.intrinsics.height, 0.02, 4.0)
+        return view, proj
+
+    def close(self) -> None:
+        self.client.disconnect()
+        self._dir.cleanup()
