@@ -166,6 +166,19 @@ class GeometryConfig:
 
 
 @dataclass(frozen=True)
+class CalibrationConfig:
+    """The paper's camera-to-base map for photos at the photo pose: B = T C, pixels to base x, y."""
+
+    camera_to_base: tuple[tuple[float, float, float], ...] = ()
+    residual_mm: float | None = None
+    points: int = 0
+
+    def check(self) -> None:
+        if self.camera_to_base and len(self.camera_to_base) != 3:
+            raise Invalid("camera_to_base", "expected 3 rows of 3 numbers")
+
+
+@dataclass(frozen=True)
 class SimConfig:
     seed: int = 0
     render_scale: float = 1.0  # render this much larger, then downscale: sharp corner indices
@@ -187,6 +200,7 @@ class CellConfig:
     conductor: ConductorConfig = field(default_factory=ConductorConfig)
     cell: GeometryConfig = field(default_factory=GeometryConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     source: str = field(default="<defaults>", compare=False)
 
     @property

@@ -32,12 +32,21 @@ class Residual(nn.Module):
         return x + self.body(x)
 
 
+RANKS, SUITS = 13, 4
+CLS_CHANNELS = 1 + RANKS + SUITS  # objectness, rank logits, suit logits
+
+
 class Head(nn.Module):
-    def __init__(self, c: int, nc: int):
+    """Per cell: box distances, and a card as objectness x P(rank) x P(suit) -- factorised, so
+    the rank glyphs and the suit glyphs are each learnt from every card that shows them."""
+
+    def __init__(self, c: int):
         super().__init__()
-        self.cls = nn.Sequential(separable(c, c), separable(c, c), nn.Conv2d(c, nc, 1))
+        self.cls = nn.Sequential(separable(c, c), separable(c, c), nn.Conv2d(c, CLS_CHANNELS, 1))
         self.reg = nn.Sequential(separable(c, c), separable(c, c), nn.Conv2d(c, 4, 1))
-        nn.init.constant_(self.cls[-1].bias, -4.6)  # prior 1 % so early losses stay sane
+        with torch.no_grad():
+            self.cls[-1].bias.zero_()
+            self.cls[-1].bias[0] = -4.6  # objectness prior 1 % so early losses stay sane
 
     def forward(self, x):
         return self.reg(x), self.cls(x)
@@ -56,7 +65,7 @@ class CornerNet(nn.Module):
         self.p4 = nn.Sequential(conv(w, 2 * w, 3, 2), Residual(2 * w), Residual(2 * w), Residual(2 * w))
         self.lat4 = conv(2 * w, w, 1)
         self.fuse3 = conv(2 * w, w, 1)
-        self.heads = nn.ModuleList([Head(w, nc), Head(w, nc)])
+        self.heads = nn.ModuleList([Head(w), Head(w)])
 
     def forward(self, x):
         c3 = self.p3(self.stem(x))
@@ -76,7 +85,7 @@ def grid_points(h: int, w: int, device=None) -> tuple[torch.Tensor, torch.Tensor
 
 
 def flatten(outputs) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-level maps to ltrb distances [B, N, 4] (in strides) and logits [B, N, nc]."""
+    """Per-level maps to ltrb distances [B, N, 4] (in strides) and logits [B, N, CLS_CHANNELS]."""
     ltrb = torch.cat([r.flatten(2) for r, _ in outputs], 2).transpose(1, 2)
     logits = torch.cat([c.flatten(2) for _, c in outputs], 2).transpose(1, 2)
     return ltrb, logits
@@ -85,6 +94,24 @@ def flatten(outputs) -> tuple[torch.Tensor, torch.Tensor]:
 def ltrb_to_boxes(ltrb: torch.Tensor, points: torch.Tensor, strides: torch.Tensor) -> torch.Tensor:
     d = F.softplus(ltrb) * strides[None, :, None]
     return torch.cat([points[None] - d[..., :2], points[None] + d[..., 2:]], -1)
+
+
+def class_scores(logits: torch.Tensor) -> torch.Tensor:
+    """[B, N, 52] scores in the detector's class order (DETECTOR_CLASSES) from factorised logits."""
+    obj = logits[..., :1].sigmoid()
+    rank = logits[..., 1:1 + RANKS].softmax(-1)
+    suit = logits[..., 1 + RANKS:].softmax(-1)
+    by_index = (rank.unsqueeze(-1) * suit.unsqueeze(-2)).flatten(-2)  # rank-major: Card.index order
+    return obj * by_index.index_select(-1, _CLASS_TO_INDEX)
+
+
+def _class_to_index() -> torch.Tensor:
+    from services.core.cards import DETECTOR_CLASSES, parse_card
+
+    return torch.tensor([parse_card(name).index for name in DETECTOR_CLASSES], dtype=torch.long)
+
+
+_CLASS_TO_INDEX = _class_to_index()
 
 
 class Exported(nn.Module):
@@ -101,4 +128,4 @@ class Exported(nn.Module):
         ltrb, logits = flatten(self.net(x))
         boxes = ltrb_to_boxes(ltrb, self.points, self.strides)
         cxcywh = torch.cat([(boxes[..., :2] + boxes[..., 2:]) / 2, boxes[..., 2:] - boxes[..., :2]], -1)
-        return torch.cat([cxcywh, logits.sigmoid()], -1).transpose(1, 2)
+        return torch.cat([cxcywh, class_scores(logits)], -1).transpose(1, 2)

@@ -23,7 +23,7 @@ from services.core.cards import DETECTOR_CLASSES
 from .dataset import Item, load_dataset
 from .decode import Layout, decode, nms
 from .metrics import Evaluator
-from .model import STRIDES, CornerNet, Exported, flatten, grid_points, ltrb_to_boxes
+from .model import _CLASS_TO_INDEX, RANKS, STRIDES, CornerNet, Exported, flatten, grid_points, ltrb_to_boxes
 
 EXPORT_HW = (480, 640)
 
@@ -128,23 +128,32 @@ def giou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def detection_loss(outputs, targets, nc: int):
+    """Objectness BCE on every cell, rank and suit cross-entropy and GIoU on the positives."""
     ltrb, logits = flatten(outputs)
     h, w = outputs[0][0].shape[2] * STRIDES[0], outputs[0][0].shape[3] * STRIDES[0]
     points, strides = grid_points(h, w)
     boxes = ltrb_to_boxes(ltrb, points, strides)
-    cls_target = torch.zeros_like(logits)
-    pred_pos, gt_pos = [], []
+    obj_target = torch.zeros(logits.shape[:2])
+    pred_pos, gt_pos, logit_pos, cls_pos = [], [], [], []
     for b, (gt_boxes, gt_classes) in enumerate(targets):
         owner = assign(points, strides, gt_boxes)
         pos = owner >= 0
-        cls_target[b, pos, gt_classes[owner[pos]]] = 1.0
+        obj_target[b, pos] = 1.0
         pred_pos.append(boxes[b, pos])
         gt_pos.append(gt_boxes[owner[pos]])
-    n_pos = max(1, sum(len(p) for p in pred_pos))
-    cls_loss = F.binary_cross_entropy_with_logits(logits, cls_target, reduction="sum") / n_pos
-    pred_pos, gt_pos = torch.cat(pred_pos), torch.cat(gt_pos)
-    box_loss = (1 - giou(pred_pos, gt_pos)).mean() if len(pred_pos) else logits.sum() * 0
-    return cls_loss + 5.0 * box_loss, cls_loss.detach(), box_loss.detach()
+        logit_pos.append(logits[b, pos])
+        cls_pos.append(gt_classes[owner[pos]])
+    n_pos = max(1, int(obj_target.sum()))
+    obj_loss = F.binary_cross_entropy_with_logits(logits[..., 0], obj_target, reduction="sum") / n_pos
+    pred_pos, gt_pos, logit_pos = torch.cat(pred_pos), torch.cat(gt_pos), torch.cat(logit_pos)
+    card = _CLASS_TO_INDEX[torch.cat(cls_pos)]  # detector class -> Card.index = rank * 4 + suit
+    if len(pred_pos):
+        cls_loss = F.cross_entropy(logit_pos[:, 1:1 + RANKS], card // 4) + F.cross_entropy(logit_pos[:, 1 + RANKS:], card % 4)
+        box_loss = (1 - giou(pred_pos, gt_pos)).mean()
+    else:
+        cls_loss = box_loss = logits.sum() * 0
+    cls_total = obj_loss + cls_loss
+    return cls_total + 5.0 * box_loss, cls_total.detach(), box_loss.detach()
 
 
 # --- evaluation ------------------------------------------------------------------------------

@@ -1,0 +1,80 @@
+"""YOLO ONNX models through OpenCV's DNN module: YOLOv5, YOLOv8/YOLO11 and end-to-end exports,
+told apart by output shape; class names from the model's metadata, a names file, or the
+Roboflow playing-cards order, mapped to the project's cards."""
+from __future__ import annotations
+
+import ast
+import json
+import threading
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from services.core.cards import DETECTOR_CLASSES, card_from_class_name, class_index
+from services.core.errors import CardError, ConfigError
+from .decode import Detections, Letterbox, Layout, decode, detect_layout, nms, to_blob
+
+
+def read_metadata(path: Path) -> tuple[dict, tuple[int, int] | None]:
+    """(metadata_props, input (h, w) when fixed) of an ONNX file."""
+    import onnx
+
+    model = onnx.load(str(path), load_external_data=False)
+    meta = {p.key: p.value for p in model.metadata_props}
+    dims = [d.dim_value for d in model.graph.input[0].type.tensor_type.shape.dim]
+    hw = (dims[2], dims[3]) if len(dims) == 4 and dims[2] > 0 and dims[3] > 0 else None
+    return meta, hw
+
+
+def parse_names(text: str) -> list[str]:
+    """Names as Ultralytics writes them ("{0: 'a', ...}"), a JSON/Python list, or one per line."""
+    text = text.strip()
+    if text.startswith(("{", "[")):
+        value = ast.literal_eval(text) if not text.startswith("[\"") else json.loads(text)
+        return [value[k] for k in sorted(value)] if isinstance(value, dict) else list(value)
+    return [line.strip() for line in text.splitlines() if line.strip()]
+
+
+class Model:
+    """One loaded model. ``detect`` returns raw detections (NMS applied, no rack filters) in the
+    image's pixels with the project's class indices (DETECTOR_CLASSES order)."""
+
+    def __init__(self, path: str | Path, names_file: str | Path | None = None, input_hw: tuple[int, int] | None = None):
+        path = Path(path)
+        if not path.exists():
+            raise ConfigError(f"detector model {path} not found")
+        meta, graph_hw = read_metadata(path)
+        if names_file:
+            names = parse_names(Path(names_file).read_text())
+        elif "names" in meta:
+            names = parse_names(meta["names"])
+        else:
+            names = list(DETECTOR_CLASSES)
+        try:
+            self.class_map = np.array([class_index(card_from_class_name(n)) for n in names], np.int64)
+        except CardError as exc:
+            raise ConfigError(f"{path}: a class name of the model is not a card ({exc})") from None
+        imgsz = ast.literal_eval(meta["imgsz"]) if "imgsz" in meta else None
+        self.input_hw = input_hw or graph_hw or (tuple(imgsz) if isinstance(imgsz, (list, tuple)) else (imgsz, imgsz)
+                                                 if imgsz else (640, 640))
+        self.path = path
+        self.meta = meta
+        self.net = cv2.dnn.readNetFromONNX(str(path))
+        self._lock = threading.Lock()  # one forward at a time per net
+        self.layout: Layout | None = None
+
+    def forward(self, image: np.ndarray) -> tuple[np.ndarray, Letterbox]:
+        lb = Letterbox.fit(image.shape[:2], self.input_hw)
+        blob = to_blob(lb.apply(image, self.input_hw))
+        with self._lock:
+            self.net.setInput(blob)
+            out = self.net.forward()
+        return out, lb
+
+    def detect(self, image: np.ndarray, confidence: float = 0.1, iou: float = 0.45) -> Detections:
+        out, lb = self.forward(image)
+        if self.layout is None:
+            self.layout = detect_layout(tuple(out.shape), len(self.class_map))
+        dets = nms(decode(out, self.layout, confidence), iou, class_aware=True)
+        return Detections(lb.unmap(dets.boxes), dets.scores, self.class_map[dets.classes])

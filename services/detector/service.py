@@ -1,0 +1,115 @@
+"""The detector service: ``{prefix}/detector/@cmd/detect`` takes a JPEG (an empty payload asks
+the camera for one) and answers the 13 cards with their boxes, confidences and rack slots, or
+what was wrong; the annotated photo is written and published on ``{prefix}/detector/annotated``."""
+from __future__ import annotations
+
+import sys
+import time
+from contextlib import ExitStack
+from pathlib import Path
+
+import cv2
+import numpy as np
+import zenoh
+
+from services.camera.twin import decode_jpeg
+from services.core.cards import DETECTOR_CLASSES
+from services.core.cell import Geometry
+from services.core.cli import run_service
+from services.core.config import CellConfig
+from services.core.errors import BadRequest
+from services.core.zservice import Binary, Client, Service
+from .annotate import annotate
+from .filters import read_rack
+from .inference import Model
+
+
+class RackReader:
+    """Model + the paper's filters + the cell geometry: a rack photo in, the 13 cards out."""
+
+    def __init__(self, config: CellConfig, model: Model | None = None):
+        self.config = config
+        settings = config.detector
+        self.model = model or Model(settings.model)
+        geometry = Geometry(config.cell)
+        intrinsics = config.camera.intrinsics
+        self.slot_pixels = geometry.slot_index_pixels(intrinsics)
+        self.bands = list(settings.y_bands) or geometry.index_bands(intrinsics)
+        rows = config.calibration.camera_to_base
+        self.camera_to_base = np.array(rows) if rows else None
+        self.intrinsics = intrinsics
+
+    def read(self, image: np.ndarray) -> tuple[dict, np.ndarray]:
+        started = time.perf_counter()
+        sx = self.intrinsics.width / image.shape[1]
+        sy = self.intrinsics.height / image.shape[0]
+        dets = self.model.detect(image, self.config.detector.confidence, self.config.detector.nms_iou)
+        dets.boxes = dets.boxes * np.array([sx, sy, sx, sy], np.float32)  # into the calibrated frame size
+        result = read_rack(dets, self.bands, self.slot_pixels)
+        cards = []
+        for box, score, cls, slot in zip(result.dets.boxes, result.dets.scores, result.dets.classes, result.slots):
+            entry = {"card": DETECTOR_CLASSES[cls], "box": [round(float(v), 1) for v in box],
+                     "confidence": round(float(score), 4), "slot": int(slot)}
+            if self.camera_to_base is not None:
+                cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+                bx, by, _ = self.camera_to_base @ np.array([cx, cy, 1.0])
+                entry["base"] = [round(float(bx), 1), round(float(by), 1)]
+            cards.append(entry)
+        cards.sort(key=lambda c: c["slot"])
+        reply = {"ok": result.ok, "cards": cards, "problem": result.problem,
+                 "ms": round((time.perf_counter() - started) * 1e3, 1)}
+        scale_back = np.array([1 / sx, 1 / sy, 1 / sx, 1 / sy])
+        return reply, annotate(image, [{**c, "box": (np.array(c["box"]) * scale_back).tolist()} for c in cards],
+                               result.problem)
+
+
+class DetectorService:
+    def __init__(self, session: zenoh.Session, config: CellConfig, reader: RackReader | None = None):
+        self.config = config
+        self.reader = reader or RackReader(config)
+        self.client = Client(session, config.prefix)
+        self.service = Service(session, config.prefix, "detector")
+        self.out = Path(config.detector.annotated_dir)
+        self.count = 0
+        self.service.update_state(model=str(self.reader.model.path), input=list(self.reader.model.input_hw),
+                                  confidence=config.detector.confidence, bands=self.reader.bands, detections=0,
+                                  last=None)
+        self.service.command("detect", self.detect, binary=True)
+
+    def detect(self, payload: Binary) -> dict:
+        if not payload.data:
+            frame = self.client.call("camera", "capture", timeout=15.0)
+            if not isinstance(frame, Binary):
+                raise BadRequest("the camera did not answer with an image")
+            payload = frame
+        elif not payload.encoding.startswith("image/"):
+            raise BadRequest(f"detect takes a JPEG (encoding image/jpeg), got {payload.encoding!r}")
+        image = decode_jpeg(payload.data)
+        reply, annotated = self.reader.read(image)
+        self.count += 1
+        self.out.mkdir(parents=True, exist_ok=True)
+        path = self.out / f"detect-{self.count:04d}.jpg"
+        cv2.imwrite(str(path), annotated)
+        ok, jpeg = cv2.imencode(".jpg", annotated, [cv2.IMWRITE_JPEG_QUALITY, 90])
+        self.service.publish("annotated", Binary(jpeg.tobytes(), "image/jpeg", {"ok": reply["ok"], "problem": reply["problem"]}))
+        reply["annotated"] = str(path)
+        self.service.update_state(detections=self.count, last={"ok": reply["ok"], "problem": reply["problem"],
+                                                                "cards": len(reply["cards"]), "ms": reply["ms"]})
+        return reply
+
+    def close(self) -> None:
+        self.service.close()
+
+
+def start(session: zenoh.Session, config: CellConfig, stack: ExitStack) -> DetectorService:
+    service = DetectorService(session, config)
+    stack.callback(service.close)
+    return service
+
+
+def main(argv=None) -> int:
+    return run_service("poker-detector", "card detector service", start, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

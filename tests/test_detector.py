@@ -1,0 +1,176 @@
+"""The detector: decoding of the three YOLO ONNX layouts, the paper's filters and acceptance
+rule, metrics, datasets, and a short training run that exports a loadable model."""
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from services.core.cards import DETECTOR_CLASSES
+from services.detector.decode import Detections, Layout, detect_layout
+from services.detector.filters import in_bands, one_per_class, one_per_corner, read_rack
+from services.detector.inference import Model
+
+NC = 52
+# two known boxes (x1, y1, x2, y2 in model input pixels) with their classes and scores
+BOXES = np.array([[100, 50, 130, 100], [300, 200, 320, 240]], np.float32)
+CLASSES = [DETECTOR_CLASSES.index("AS"), DETECTOR_CLASSES.index("10H")]
+SCORES = [0.9, 0.6]
+
+
+class Constant(torch.nn.Module):
+    """A 'model' whose head always answers ``out``: enough to test the decoders end to end."""
+
+    def __init__(self, out: np.ndarray):
+        super().__init__()
+        self.register_buffer("out", torch.from_numpy(out))
+
+    def forward(self, x):
+        return self.out + 0 * x.mean()
+
+
+def export(tmp_path, out: np.ndarray, names=DETECTOR_CLASSES, hw=(480, 640)):
+    path = tmp_path / "model.onnx"
+    torch.onnx.export(Constant(out.astype(np.float32)), torch.zeros(1, 3, *hw), str(path), dynamo=False, opset_version=17)
+    proto = onnx.load(str(path))
+    proto.metadata_props.add(key="names", value=str({i: n for i, n in enumerate(names)}))
+    onnx.save(proto, str(path))
+    return path
+
+
+def cxcywh(b):
+    return [(b[0] + b[2]) / 2, (b[1] + b[3]) / 2, b[2] - b[0], b[3] - b[1]]
+
+
+def v8_output(n=100, order=DETECTOR_CLASSES):
+    out = np.zeros((1, 4 + NC, n), np.float32)
+    out[0, :4, :] = 10
+    for k, (box, cls, score) in enumerate(zip(BOXES, CLASSES, SCORES)):
+        out[0, :4, k] = cxcywh(box)
+        out[0, 4 + order.index(DETECTOR_CLASSES[cls]), k] = score
+    return out
+
+
+def v5_output(n=100):
+    out = np.zeros((1, n, 5 + NC), np.float32)
+    out[0, :, 2:4] = 10
+    for k, (box, cls, score) in enumerate(zip(BOXES, CLASSES, SCORES)):
+        out[0, k, :4] = cxcywh(box)
+        out[0, k, 4] = 1.0
+        out[0, k, 5 + cls] = score
+    return out
+
+
+def e2e_output():
+    out = np.zeros((1, 300, 6), np.float32)
+    for k, (box, cls, score) in enumerate(zip(BOXES, CLASSES, SCORES)):
+        out[0, k] = [*box, score, cls]
+    return out
+
+
+@pytest.mark.parametrize("make,layout", [(v8_output, Layout.YOLOV8), (v5_output, Layout.YOLOV5), (e2e_output, Layout.END_TO_END)])
+def test_each_onnx_layout_decodes_to_the_known_boxes(tmp_path, make, layout):
+    model = Model(export(tmp_path, make()))
+    dets = model.detect(np.zeros((480, 640, 3), np.uint8), confidence=0.1)
+    assert model.layout is layout
+    assert np.allclose(dets.boxes, BOXES, atol=0.01) and dets.classes.tolist() == CLASSES
+    assert np.allclose(dets.scores, SCORES, atol=1e-5)
+
+
+def test_letterbox_maps_boxes_back_to_the_photo(tmp_path):
+    model = Model(export(tmp_path, v8_output()))
+    dets = model.detect(np.zeros((960, 1280, 3), np.uint8))  # twice the model input: ratio 0.5
+    assert np.allclose(dets.boxes, BOXES * 2, atol=0.05)
+    square = Model(export(tmp_path, v8_output(), hw=(640, 640)))
+    dets = square.detect(np.zeros((480, 640, 3), np.uint8))  # padded 80 px top and bottom
+    assert np.allclose(dets.boxes, BOXES - [0, 80, 0, 80], atol=0.05)
+
+
+def test_class_names_from_metadata_map_by_name(tmp_path):
+    shuffled = list(np.random.default_rng(0).permutation(DETECTOR_CLASSES))
+    shuffled = [n.lower().replace("10", "T") for n in shuffled]  # other case, T for ten
+    model = Model(export(tmp_path, v8_output(order=[n.upper().replace("T", "10") for n in shuffled]), names=shuffled))
+    dets = model.detect(np.zeros((480, 640, 3), np.uint8))
+    assert dets.classes.tolist() == CLASSES
+
+
+def test_layout_detection_refuses_other_shapes():
+    assert detect_layout((1, 56, 3549), 52) is Layout.YOLOV8
+    assert detect_layout((1, 10647, 57), 52) is Layout.YOLOV5
+    assert detect_layout((1, 300, 6), 52) is Layout.END_TO_END
+    with pytest.raises(ValueError, match="fits no YOLO layout"):
+        detect_layout((1, 10, 10), 52)
+
+
+def dets(rows):
+    """Detections from (x1, y1, x2, y2, score, class name) rows."""
+    a = np.array([r[:5] for r in rows], np.float32).reshape(-1, 5)
+    return Detections(a[:, :4], a[:, 4], np.array([DETECTOR_CLASSES.index(r[5]) for r in rows], np.int64))
+
+
+def names(d):
+    return [DETECTOR_CLASSES[c] for c in d.classes]
+
+
+def test_filter_different_classes_on_one_corner_keeps_the_most_confident():
+    d = one_per_corner(dets([(10, 10, 30, 50, 0.4, "8S"), (11, 9, 31, 51, 0.7, "6S"), (100, 10, 120, 50, 0.5, "AS")]))
+    assert sorted(names(d)) == ["6S", "AS"]
+
+
+def test_filter_two_boxes_of_one_class_keeps_the_most_confident():
+    d = one_per_class(dets([(10, 10, 30, 50, 0.4, "8S"), (300, 300, 320, 340, 0.9, "8S"), (100, 10, 120, 50, 0.5, "AS")]))
+    assert sorted(names(d)) == ["8S", "AS"] and 0.9 in d.scores.round(2)
+
+
+def test_filter_keeps_only_boxes_in_the_rack_bands():
+    d = in_bands(dets([(10, 10, 30, 50, 0.4, "8S"), (10, 200, 30, 240, 0.9, "9S"), (10, 500, 30, 540, 0.9, "KD")]),
+                 [(0, 60), (480, 560)])
+    assert names(d) == ["8S", "KD"]
+
+
+def rack_of(cards, slot_pixels, extra=()):
+    rows = [(u - 10, v - 20, u + 10, v + 20, 0.9, c) for (u, v), c in zip(slot_pixels, cards)]
+    return dets(rows + list(extra))
+
+
+def test_the_13_card_acceptance_rule():
+    pixels = np.array([[100 + 80 * i, 500] for i in range(6)] + [[80 + 80 * i, 220] for i in range(7)], float)
+    bands = [(450, 550), (170, 270)]
+    hand = "AS KS QS JS 10S 9S 8S 7S 6S 5S 4S 3S 2S".split()
+    ok = read_rack(rack_of(hand, pixels), bands, pixels)
+    assert ok.ok and ok.problem is None and ok.slots.tolist() == list(range(13))
+    short = read_rack(rack_of(hand[:12], pixels), bands, pixels)
+    assert not short.ok and short.problem == "read 12 cards, expected 13"
+    # a second box of a card read twice is dropped, so the count tells what is missing
+    twice = read_rack(rack_of(hand[:12] + ["AS"], pixels), bands, pixels)
+    assert not twice.ok and "12 cards" in twice.problem
+    # the hidden lower index of a card, outside the bands, is ignored
+    lower = read_rack(rack_of(hand, pixels, [(500, 700, 520, 740, 0.99, "AD")]), bands, pixels)
+    assert lower.ok
+
+
+def test_metrics_perfect_and_wrong_predictions():
+    from services.detector.metrics import Evaluator
+
+    ev = Evaluator()
+    ev.add(BOXES, [0.9, 0.8], CLASSES, BOXES, CLASSES)
+    assert ev.summary()["map50"] == pytest.approx(1.0) and ev.summary()["map50_95"] == pytest.approx(1.0)
+    wrong = Evaluator()
+    wrong.add(BOXES, [0.9, 0.8], CLASSES[::-1], BOXES, CLASSES)
+    s = wrong.summary()
+    assert s["map50"] == 0.0 and s["confused_pairs"][0]["count"] == 1
+
+
+def test_short_training_run_exports_a_loadable_model(tmp_path):
+    from services.detector.synthetic import write_yolo_dataset
+    from services.detector.train import TrainSettings, train
+
+    data = write_yolo_dataset(tmp_path / "data", 6, seed=3, progress=False).parent
+    result = train(TrainSettings(train=[str(data)], val=str(data), out=str(tmp_path / "run"), epochs=1,
+                                 steps_per_epoch=2, batch=2, threads=1, val_images=2), log=lambda *_: None)
+    model = Model(result["onnx"])
+    assert model.input_hw == (480, 640) and model.layout is None
+    model.detect(np.zeros((480, 640, 3), np.uint8))
+    assert model.layout is Layout.YOLOV8
+    assert (tmp_path / "run" / "training.png").exists() and (tmp_path / "run" / "log.csv").read_text().startswith("epoch")
