@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import OrderedDict
 from typing import Callable
 
 import numpy as np
@@ -21,6 +22,7 @@ from .kinematics import JOINT_LIMITS, Tool, forward, inverse, matrix_to_pose, po
 from .trajectory import interpolate
 
 PATH_SAMPLES = 12
+REMEMBERED_OPS = 64
 
 
 class ArmController:
@@ -33,6 +35,7 @@ class ArmController:
         self._busy = threading.Lock()
         self.activity = "idle"
         self.last_error: str | None = None
+        self.completed: OrderedDict[str, dict] = OrderedDict()  # op id -> its reply
 
     # --- the envelope ----------------------------------------------------------------------
     def check_pose(self, T: np.ndarray, current_joints, label: str = "") -> np.ndarray:
@@ -72,9 +75,14 @@ class ArmController:
         r: ArmReading = self.backend.read()
         return {"pose": r.pose, "joints": r.joints, "gripper": "closed" if r.gripper_closed else "open",
                 "busy": self._busy.locked(), "activity": self.activity, "fault": r.fault,
-                "connected": r.connected, "robot_time_s": r.robot_time_s, "last_error": self.last_error, **r.extra}
+                "connected": r.connected, "robot_time_s": r.robot_time_s, "last_error": self.last_error,
+                "completed_ops": list(self.completed)[-8:], **r.extra}
 
-    def _run(self, activity: str, plan: list[skills.Step]) -> dict:
+    def _run(self, activity: str, plan: list[skills.Step], op: str | None = None) -> dict:
+        """Run a plan. ``op`` names the operation: asked again with the same op (after a lost
+        reply or a restarted caller), the arm answers what it did and does not move twice."""
+        if op is not None and op in self.completed:
+            return {**self.completed[op], "repeated": True}
         if not self._busy.acquire(blocking=False):
             raise NotReady(f"the arm is busy ({self.activity})")
         try:
@@ -92,8 +100,13 @@ class ArmController:
             started, robot_before = time.monotonic(), reading.robot_time_s
             events = self._execute(plan, solutions)
             self.last_error = None
-            return {"done": activity, "events": events, "wall_s": round(time.monotonic() - started, 3),
-                    "robot_s": round(self.backend.read().robot_time_s - robot_before, 3)}
+            reply = {"done": activity, "events": events, "wall_s": round(time.monotonic() - started, 3),
+                     "robot_s": round(self.backend.read().robot_time_s - robot_before, 3)}
+            if op is not None:
+                self.completed[op] = reply
+                while len(self.completed) > REMEMBERED_OPS:
+                    self.completed.popitem(last=False)
+            return reply
         except Exception as exc:
             self.last_error = f"{activity}: {exc}"
             raise
@@ -119,33 +132,35 @@ class ArmController:
         return events
 
     # --- commands ---------------------------------------------------------------------------
-    def move_pose(self, pose) -> dict:
-        return self._run("move", [skills.Move(pose_to_matrix(pose), "move")])
+    def move_pose(self, pose, op: str | None = None) -> dict:
+        return self._run("move", [skills.Move(pose_to_matrix(pose), "move")], op)
 
-    def move_joints(self, joints) -> dict:
+    def move_joints(self, joints, op: str | None = None) -> dict:
         q = self.check_joints(joints)
-        return self._run("move", [skills.Move(forward(q) @ self.tool.matrix, "move")])
+        return self._run("move", [skills.Move(forward(q) @ self.tool.matrix, "move")], op)
 
     def grip(self, closed: bool) -> dict:
         return self._run("grip", [skills.Grip(closed, label="grip")])
 
-    def get_card(self, slot: int, stack: int | None = None) -> dict:
+    def get_card(self, slot: int, stack: int | None = None, op: str | None = None) -> dict:
         _check_slot(slot)
         stack = 13 - slot if stack is None else stack
         if not 1 <= stack <= 13:
             raise BadRequest(f"stack {stack}: the get-card box holds 1..13 cards")
-        return self._run(f"get_card {slot}", skills.get_card(self.geometry, slot, stack))
+        return self._run(f"get_card {slot}", skills.get_card(self.geometry, slot, stack), op)
 
-    def play_card(self, slot: int, place: str, index: int) -> dict:
+    def play_card(self, slot: int, place: str, index: int, op: str | None = None) -> dict:
         _check_slot(slot)
         if place not in PLACE_SIZES:
             raise BadRequest(f"place {place!r} is not one of front, middle, back")
         if not 0 <= index < PLACE_SIZES[place]:
             raise BadRequest(f"index {index} is outside the {place}'s 0..{PLACE_SIZES[place] - 1}")
-        return self._run(f"play_card {slot}->{place}{index}", skills.play_card(self.geometry, slot, place, index))
+        return self._run(f"play_card {slot}->{place}{index}", skills.play_card(self.geometry, slot, place, index), op)
 
-    def photo_pose(self) -> dict:
-        return self._run("photo_pose", skills.photo_pose(self.geometry))
+    def photo_pose(self, offset: list[float] | None = None, op: str | None = None) -> dict:
+        """The photo pose, or the photo pose shifted by ``offset`` (mm, deg) for another look."""
+        pose = np.array(self.config.cell.photo_pose) + (np.asarray(offset, float) if offset is not None else 0.0)
+        return self._run("photo_pose", [skills.Move(pose_to_matrix(pose), "photo pose")], op)
 
     def clear_fault(self) -> dict:
         self.backend.clear_fault()

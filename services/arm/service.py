@@ -21,6 +21,7 @@ Six = tuple[float, float, float, float, float, float]
 class MoveRequest:
     pose: Six | None = None
     joints: Six | None = None
+    op: str | None = None  # an operation id: the same op is never executed twice
 
     def check(self) -> None:
         if (self.pose is None) == (self.joints is None):
@@ -36,6 +37,13 @@ class GripRequest:
 class GetCardRequest:
     slot: int
     stack: int | None = None  # cards in the get-card box; default 13 - slot
+    op: str | None = None
+
+
+@dataclass(frozen=True)
+class PhotoRequest:
+    offset: Six | None = None  # shift from the photo pose, for another look
+    op: str | None = None
 
 
 @dataclass(frozen=True)
@@ -43,6 +51,7 @@ class PlayCardRequest:
     slot: int
     place: str
     index: int
+    op: str | None = None
 
 
 class ArmService:
@@ -62,11 +71,12 @@ class ArmService:
             self.sim = SimService(session, config, twin)
         self.controller = ArmController(config, self.backend, self._changed)
         c = self.controller
-        self.service.command("move", lambda r: c.move_pose(r.pose) if r.pose else c.move_joints(r.joints), MoveRequest)
+        self.service.command("move", lambda r: c.move_pose(r.pose, r.op) if r.pose else c.move_joints(r.joints, r.op),
+                             MoveRequest)
         self.service.command("grip", lambda r: c.grip(r.closed), GripRequest)
-        self.service.command("get_card", lambda r: c.get_card(r.slot, r.stack), GetCardRequest)
-        self.service.command("play_card", lambda r: c.play_card(r.slot, r.place, r.index), PlayCardRequest)
-        self.service.command("photo_pose", c.photo_pose)
+        self.service.command("get_card", lambda r: c.get_card(r.slot, r.stack, r.op), GetCardRequest)
+        self.service.command("play_card", lambda r: c.play_card(r.slot, r.place, r.index, r.op), PlayCardRequest)
+        self.service.command("photo_pose", lambda r: c.photo_pose(r.offset, r.op), PhotoRequest)
         self.service.command("clear_fault", c.clear_fault)
         self._changed(c.state())
 

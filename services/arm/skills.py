@@ -97,10 +97,6 @@ def play_card(g: Geometry, slot: int, place: str, index: int) -> list[Step]:
     ]
 
 
-def photo_pose(g: Geometry) -> list[Step]:
-    return [_via(g.config.photo_pose, "photo pose")]
-
-
 def _shifted(T: np.ndarray, delta: np.ndarray) -> np.ndarray:
     out = T.copy()
     out[:3, 3] += delta

@@ -1,4 +1,7 @@
-"""``poker-conductor``."""
-from services.core.cli import not_built
+"""``poker-conductor``: the round conductor service."""
+import sys
 
-main = not_built("poker-conductor")
+from .service import main
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -77,11 +77,3 @@ def run_service(prog: str, description: str, start: Starter, argv: Sequence[str]
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     return 0
-
-
-def not_built(prog: str) -> Callable[[], int]:
-    """Entry point for a service whose body is not built yet: says so and fails."""
-    def main() -> int:
-        print(f"{prog}: this service is not built yet", file=sys.stderr)
-        return 3
-    return main

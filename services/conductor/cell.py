@@ -1,0 +1,82 @@
+"""The conductor's view of the cell over Zenoh: the ``Cell`` a round needs, as calls to the
+arm, camera, detector, strategy and (on the simulated cell) sim services."""
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from services.core.errors import NoSuchService, RemoteError
+from services.core.zservice import Binary, Client, Service
+from .pictures import hands_picture
+
+SKILL_TIMEOUT_S = 120.0
+
+
+class ZenohCell:
+    def __init__(self, client: Client, service: Service, out_dir: Path):
+        self.client = client
+        self.service = service
+        self.out_dir = Path(out_dir)
+        self._annotated: bytes | None = None
+        self._lock = threading.Lock()
+        self._sub = client.session.declare_subscriber(f"{client.prefix}/detector/annotated", self._on_annotated)
+
+    def _on_annotated(self, sample) -> None:
+        with self._lock:
+            self._annotated = sample.payload.to_bytes()
+
+    def deal(self, seed, cards):
+        if seed is None and cards is None:
+            return None  # a real cell: the players deal
+        request = {"seed": seed} if cards is None else {"cards": cards}
+        return self.client.call("sim", "deal", request, timeout=30)["dealt"]
+
+    def get_card(self, slot, op):
+        return self.client.call("arm", "get_card", {"slot": slot, "op": op}, timeout=SKILL_TIMEOUT_S)
+
+    def photo_pose(self, offset, op):
+        return self.client.call("arm", "photo_pose", {"offset": offset, "op": op}, timeout=SKILL_TIMEOUT_S)
+
+    def detect(self):
+        return self.client.call("detector", "detect", Binary(b"", "image/jpeg"), timeout=60)
+
+    def arrange(self, cards, slots):
+        return self.client.call("strategy", "arrange", {"cards": cards, "slots": slots}, timeout=30)
+
+    def play_card(self, slot, place, index, op):
+        return self.client.call("arm", "play_card", {"slot": slot, "place": place, "index": index, "op": op},
+                                timeout=SKILL_TIMEOUT_S)
+
+    def arm_state(self):
+        return self.client.state("arm")
+
+    def alive(self, service):
+        return self.client.alive(service)
+
+    def world(self):
+        try:
+            return self.client.state("sim")
+        except (NoSuchService, RemoteError):
+            return None
+
+    def show(self, round_state: dict) -> dict:
+        """Write (and publish) the pictures for the human double-check."""
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        picture = hands_picture(round_state["arrangement"], f"round {round_state['round']}")
+        cv2.imwrite(str(self.out_dir / "hands.png"), picture)
+        ok, png = cv2.imencode(".png", picture)
+        self.service.publish("hands", Binary(png.tobytes(), "image/png", {"round": round_state["round"]}))
+        written = {"hands": str(self.out_dir / "hands.png")}
+        with self._lock:
+            annotated = self._annotated
+        if annotated:
+            image = cv2.imdecode(np.frombuffer(annotated, np.uint8), cv2.IMREAD_COLOR)
+            cv2.imwrite(str(self.out_dir / "detection.jpg"), image)
+            written["detection"] = str(self.out_dir / "detection.jpg")
+        return written
+
+    def close(self) -> None:
+        self._sub.undeclare()

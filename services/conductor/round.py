@@ -1,0 +1,291 @@
+"""The paper's round as a state machine: wait for the deal; get-card thirteen times; photo
+pose; photo and detect (another look, up to a limit, then ask a person); arrange; show the result
+(and wait for a person's confirmation when asked to); play the front, the middle, the back.
+
+Every step goes through the journal, written before it is reported done. Failures are states:
+a service that disappears or an arm fault pauses the round with the reason, and the round goes
+on when the cause clears; a read that still fails after the last photo waits for a person.
+Domain logic only: the other services are reached through the ``Cell`` interface.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+from services.core.cell import PLACES, PLACE_SIZES
+from services.core.config import ConductorConfig
+from services.core.errors import NoSuchService, PokerError, RemoteError, Timeout
+from .journal import Journal
+
+# small shifts of the photo pose (mm, deg) for another look when a read fails
+NUDGES = ([0, 0, 0, 0, 0, 0], [6, -6, 0, 0, 0, 0], [-6, 6, 0, 0, 0, 0], [0, 0, 8, 0, 0, 0], [4, 4, -5, 0, 0, 1])
+WAITING_CODES = {"fault", "not_ready", "transport", "timeout", "no_such_service"}
+
+
+class Cell(Protocol):
+    """What a round needs from the rest of the cell (the service layer implements it)."""
+
+    def deal(self, seed: int | None, cards: list[str] | None) -> list[str] | None: ...
+    def get_card(self, slot: int, op: str) -> dict: ...
+    def photo_pose(self, offset: list[float], op: str) -> dict: ...
+    def detect(self) -> dict: ...
+    def arrange(self, cards: list[str], slots: dict[str, int]) -> dict: ...
+    def play_card(self, slot: int, place: str, index: int, op: str) -> dict: ...
+    def arm_state(self) -> dict: ...
+    def alive(self, service: str) -> bool: ...
+    def world(self) -> dict | None: ...
+    def show(self, round_state: dict) -> dict: ...
+
+
+class Aborted(Exception):
+    pass
+
+
+class Stopped(Exception):
+    """The conductor is shutting down: the round stays unfinished in the journal."""
+
+
+@dataclass
+class Hold:
+    reason: str
+    service: str | None = None  # resume by itself when this service is back
+    fault: bool = False  # resume by itself when the arm's fault is cleared
+
+
+SERVICE_OF_STEP = {"deal": "sim", "get": "arm", "photo": "arm", "detect": "detector", "arrange": "strategy", "play": "arm"}
+
+
+class Round:
+    def __init__(self, cell: Cell, journal: Journal, settings: ConductorConfig, notify: Callable[[dict], None]):
+        self.cell = cell
+        self.journal = journal
+        self.settings = settings
+        self.notify = notify
+        self._resume = threading.Event()
+        self._confirmed = threading.Event()
+        self._pause_asked = threading.Event()
+        self._abort = threading.Event()
+        self._stop = threading.Event()
+        self._manual_read: list[str] | None = None
+        self.round_id: int | None = None
+        self.state: dict = {"phase": "idle", "step": None, "cards": [], "arrangement": None, "last_error": None,
+                            "timings": {}, "round": None, "hold": None}
+
+    # --- controls (from the service layer, any thread) ----------------------------------------
+    def pause(self) -> None:
+        self._pause_asked.set()
+
+    def resume(self) -> None:
+        self._pause_asked.clear()
+        self._resume.set()
+
+    def abort(self) -> None:
+        self._abort.set()
+        self._resume.set()
+        self._confirmed.set()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._resume.set()
+        self._confirmed.set()
+
+    def confirm(self, read: list[str] | None = None) -> None:
+        if read is not None:
+            self._manual_read = list(read)
+            self._resume.set()
+        self._confirmed.set()
+
+    # --- the round -------------------------------------------------------------------------
+    def _publish(self, **changes) -> None:
+        self.state.update(changes)
+        self.notify(dict(self.state))
+
+    def run(self, round_id: int) -> dict:
+        """Play round ``round_id`` to its end (or continue it, after a restart)."""
+        self.round_id = round_id
+        record = self.journal.round(round_id)
+        request, facts = record["request"], record["facts"]
+        self.state["timings"] = facts.get("timings", {})
+        cards = self.journal.last_cards(round_id) or [{"card": None, "where": "box", "slot": None} for _ in range(13)]
+        self._publish(round=round_id, cards=cards, arrangement=facts.get("arrangement"), last_error=None)
+        try:
+            self._play(request)
+            self.journal.set_status(round_id, "done")
+            self._publish(phase="done", step=None)
+        except Aborted:
+            self.journal.set_status(round_id, "aborted")
+            self._publish(phase="aborted", step=None)
+        except Stopped:
+            self._publish(phase="stopped")
+        return dict(self.state)
+
+    def _play(self, request: dict) -> None:
+        rid = self.round_id
+        deal = self._phase("dealing", "deal", lambda: self._step("deal", lambda: {
+            "dealt": self.cell.deal(request.get("seed"), request.get("cards"))}))
+        dealt = deal.get("dealt")
+        if dealt:
+            self.journal.set_fact(rid, "deal", dealt)
+            for k, entry in enumerate(self.state["cards"]):
+                if entry["where"] == "box":
+                    entry["card"] = dealt[12 - k]  # the last card dealt lies on top
+        for slot in range(13):
+            self._phase("getting", "get_cards", lambda s=slot: self._step(
+                f"get {s}", lambda: self.cell.get_card(s, self._op(f"get {s}")),
+                moved=lambda s=s: self._card_to(s, {"where": "rack", "slot": s})))
+        read = self._read_cards()
+        arrangement = self._phase("arranging", "arrange", lambda: self._step(
+            "arrange", lambda: self.cell.arrange([read[s] for s in range(13)], {read[s]: s for s in range(13)})))
+        self.journal.set_fact(rid, "arrangement", arrangement)
+        self._publish(arrangement=arrangement)
+        shown = self._step("show", lambda: self.cell.show(dict(self.state)))
+        if self.settings.confirm:
+            self._phase("confirming", "confirm", lambda: self._step("confirm", self._wait_for_confirmation))
+        for place in PLACES:
+            for index, card in enumerate(arrangement[place]):
+                slot = arrangement["slots"][card]
+                name = f"play {place} {index}"
+                self._phase("playing", "play", lambda n=name, s=slot, p=place, i=index: self._step(
+                    n, lambda: self.cell.play_card(s, p, i, self._op(n)),
+                    moved=lambda: self._card_to(s, {"where": "play", "place": p, "index": i})))
+        self.journal.set_fact(rid, "shown", shown)
+
+    def _read_cards(self) -> dict[int, str]:
+        """Photo pose, photo, detect; another look on a failed read; then a person decides."""
+        done = self.journal.step(self.round_id, "read")
+        if done and done["status"] == "done":
+            return {int(k): v for k, v in done["detail"]["read"].items()}
+        self.journal.start_step(self.round_id, "read", {})
+        problem = None
+        while True:
+            for attempt in range(self.settings.photo_attempts):
+                self._phase("photo", "photo", lambda a=attempt: self._call(
+                    f"photo {a}", lambda: self.cell.photo_pose(NUDGES[a % len(NUDGES)], self._op(f"photo {a} {time.time():.0f}"))))
+                result = self._phase("detecting", "detect", lambda: self._call("detect", self.cell.detect))
+                self.state["detection"] = {k: result.get(k) for k in ("ok", "problem", "annotated")}
+                if result["ok"]:
+                    read = {c["slot"]: c["card"] for c in result["cards"]}
+                    return self._finish_read(read, result)
+                problem = result["problem"]
+                self._publish(last_error=f"photo {attempt + 1}: {problem}")
+            self._manual_read = None
+            self._wait(Hold(f"the cards could not be read after {self.settings.photo_attempts} photos ({problem}); "
+                            "confirm with the 13 cards in slot order, or resume to look again"), "waiting_for_person")
+            if self._manual_read is not None:
+                read = dict(enumerate(self._manual_read))
+                return self._finish_read(read, {"manual": True})
+
+    def _finish_read(self, read: dict[int, str], result: dict) -> dict[int, str]:
+        for slot, card in read.items():
+            self.state["cards"][slot]["card"] = card
+        detail = {"read": {str(k): v for k, v in read.items()}, "cards": result.get("cards"),
+                  "annotated": result.get("annotated")}
+        self.journal.finish_step(self.round_id, "read", detail, self.state["cards"])
+        self.journal.set_fact(self.round_id, "read", [read[s] for s in range(13)])
+        self._publish(cards=self.state["cards"])
+        return read
+
+    def _wait_for_confirmation(self) -> dict:
+        self._publish(phase="confirming", hold={"reason": "waiting for a person to confirm the hands"})
+        while not self._confirmed.wait(0.2):
+            self._halt_if_asked()
+        self._halt_if_asked()
+        self._publish(hold=None)
+        return {"confirmed": time.time()}
+
+    # --- step machinery -------------------------------------------------------------------------
+    def _op(self, name: str) -> str:
+        return f"round{self.round_id}:{name}"
+
+    def _phase(self, phase: str, timing: str, body: Callable[[], dict]) -> dict:
+        self._publish(phase=phase)
+        wall0 = time.monotonic()
+        robot0 = self._robot_time()
+        try:
+            return body()
+        finally:
+            t = self.state["timings"].setdefault(timing, {"wall_s": 0.0, "robot_s": 0.0})
+            t["wall_s"] = round(t["wall_s"] + time.monotonic() - wall0, 3)
+            robot1 = self._robot_time()
+            if robot0 is not None and robot1 is not None and robot1 >= robot0:
+                t["robot_s"] = round(t["robot_s"] + robot1 - robot0, 3)
+            self.journal.set_fact(self.round_id, "timings", self.state["timings"])
+
+    def _robot_time(self) -> float | None:
+        try:
+            return float(self.cell.arm_state()["robot_time_s"])
+        except (PokerError, KeyError, TypeError):
+            return None
+
+    def _step(self, name: str, action: Callable[[], dict], moved: Callable[[], None] | None = None) -> dict:
+        """Run a journaled step once: a step already done is not run again."""
+        done = self.journal.step(self.round_id, name)
+        if done and done["status"] == "done":
+            return done["detail"]
+        self.journal.start_step(self.round_id, name, {})
+        result = self._call(name, action)
+        if moved is not None:
+            moved()
+        self.journal.finish_step(self.round_id, name, result, self.state["cards"])
+        self._publish(cards=self.state["cards"])
+        return result
+
+    def _call(self, name: str, action: Callable[[], dict]) -> dict:
+        """``action``, retried after every hold until it succeeds or the round is aborted."""
+        while True:
+            self._checkpoint()
+            self._publish(step=name)
+            try:
+                return action()
+            except (NoSuchService, Timeout) as exc:
+                service = SERVICE_OF_STEP.get(name.split()[0])
+                self._wait(Hold(f"{name}: {exc}", service=service))
+            except RemoteError as exc:
+                if exc.code in WAITING_CODES:
+                    self._wait(Hold(f"{name}: {exc.message}", service=SERVICE_OF_STEP.get(name.split()[0]),
+                                    fault=exc.code == "fault"))
+                else:
+                    self._wait(Hold(f"{name} failed: {exc.code}: {exc.message}; resume to try again"), "waiting_for_person")
+
+    def _halt_if_asked(self) -> None:
+        if self._stop.is_set():
+            raise Stopped()
+        if self._abort.is_set():
+            raise Aborted()
+
+    def _checkpoint(self) -> None:
+        self._halt_if_asked()
+        if self._pause_asked.is_set():
+            self._wait(Hold("paused by a person"))
+
+    def _wait(self, hold: Hold, phase: str = "paused") -> None:
+        previous = self.state["phase"]
+        self._resume.clear()
+        self._publish(phase=phase, hold={"reason": hold.reason}, last_error=hold.reason)
+        while not self._resume.wait(0.2):
+            self._halt_if_asked()
+            if hold.service and not self._pause_asked.is_set() and self.cell.alive(hold.service):
+                if not hold.fault or not self._arm_fault():
+                    break
+            if hold.fault and not hold.service and not self._arm_fault():
+                break
+        self._halt_if_asked()
+        self._publish(phase=previous, hold=None)
+
+    def _arm_fault(self) -> bool:
+        try:
+            return bool(self.cell.arm_state().get("fault"))
+        except PokerError:
+            return True
+
+    def _card_to(self, slot: int, where: dict) -> None:
+        entry = self.state["cards"][slot]
+        self.state["cards"][slot] = {"card": entry["card"], "slot": slot, **where}
+
+
+def expected_places(arrangement: dict) -> dict[str, dict]:
+    """Where each card of an arrangement must end: ``{card: {"where": "play", "place", "index"}}``."""
+    return {card: {"where": "play", "place": place, "index": i}
+            for place in PLACES for i, card in enumerate(arrangement[place][:PLACE_SIZES[place]])}
