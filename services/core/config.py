@@ -184,6 +184,8 @@ class SimConfig:
     render_scale: float = 1.0  # render this much larger, then downscale: sharp corner indices
     card_style: str = "classic"
     time_scale: float = 0.0  # 0: as fast as possible; 1: real time (wall time follows robot time)
+    emulator_time_scale: float = 0.01  # the TM emulator's wall seconds per robot second of motion
+    emulator_listen: tuple[str, int] = ("127.0.0.1", 5020)  # where poker-sim serves the TM emulator
 
 
 @dataclass(frozen=True)
