@@ -23,6 +23,7 @@ from services.arm.kinematics import Tool, forward, inverse, matrix_to_pose
 from services.arm.trajectory import interpolate, joint_move_time
 from services.core.config import CellConfig
 
+logging.getLogger("pymodbus").setLevel(logging.WARNING)  # its debug log traces every frame
 log = logging.getLogger("poker.emulator")
 TICK_S = 0.01
 BIT_FCS = (1, 2, 5, 15)

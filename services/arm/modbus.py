@@ -23,6 +23,7 @@ from services.core.errors import Fault, Timeout, TransportError, UnreachablePose
 from . import tm_map as tm
 from .backend import ArmReading
 
+logging.getLogger("pymodbus").setLevel(logging.WARNING)  # its debug log traces every frame
 log = logging.getLogger("poker.arm.modbus")
 POLL_S = 0.02
 
@@ -87,18 +88,18 @@ class ModbusBackend:
             await asyncio.sleep(delay)
             delay = min(delay * 2, self.settings.reconnect_max_s)
         if not self.connected:
+            await self._sync_sequence()  # connected means: the controller answers, not just TCP
             self.connected = True
-            await self._sync_sequence()
 
     async def _sync_sequence(self) -> None:
         """Continue numbering after what the robot last took (a restarted PC never reuses one)."""
         regs = await self._read_holding(*tm.MB_ROBOT_AREA)
         self._seq = max(self._seq, regs[0])
 
-    async def _call(self, what: str, coro):
+    async def _call(self, what: str, request):
         """One Modbus request: transport failures raise TransportError, device faults DeviceError."""
         try:
-            reply = await coro
+            reply = await request()
         except (ModbusException, OSError, asyncio.TimeoutError) as exc:
             self.connected = False
             self._client.close()
@@ -109,26 +110,23 @@ class ModbusBackend:
         return reply
 
     async def _read_holding(self, address: int, count: int) -> list[int]:
-        reply = await self._call(f"read holding {address}+{count}",
-                                 self._client.read_holding_registers(address, count=count, device_id=self.settings.unit_id))
+        reply = await self._call(f"read holding {address}+{count}", lambda: self._client.read_holding_registers(address, count=count, device_id=self.settings.unit_id))
         if len(reply.registers) != count:
             raise DeviceError(f"read holding {address}: expected {count} registers, got {len(reply.registers)}")
         return reply.registers
 
     async def _read_input(self, address: int, count: int) -> list[int]:
-        reply = await self._call(f"read input {address}+{count}",
-                                 self._client.read_input_registers(address, count=count, device_id=self.settings.unit_id))
+        reply = await self._call(f"read input {address}+{count}", lambda: self._client.read_input_registers(address, count=count, device_id=self.settings.unit_id))
         if len(reply.registers) != count:
             raise DeviceError(f"read input {address}: expected {count} registers, got {len(reply.registers)}")
         return reply.registers
 
     async def _read_bits(self, address: int, count: int) -> list[bool]:
-        reply = await self._call(f"read inputs {address}+{count}",
-                                 self._client.read_discrete_inputs(address, count=count, device_id=self.settings.unit_id))
+        reply = await self._call(f"read inputs {address}+{count}", lambda: self._client.read_discrete_inputs(address, count=count, device_id=self.settings.unit_id))
         return list(reply.bits[:count])  # pymodbus pads bits to a multiple of 8
 
     async def _write(self, address: int, values: list[int]) -> None:
-        await self._call(f"write {address}", self._client.write_registers(address, values, device_id=self.settings.unit_id))
+        await self._call(f"write {address}", lambda: self._client.write_registers(address, values, device_id=self.settings.unit_id))
 
     # --- heartbeat and state -----------------------------------------------------------------------
     async def _heartbeat_loop(self) -> None:
@@ -186,6 +184,7 @@ class ModbusBackend:
                 ack, status, error, done = robot[0], robot[1], robot[2], robot[3]
                 if ack == seq and done == seq:
                     if status == tm.Status.ERROR:
+                        await self._refresh()  # why it stopped: e-stop, robot error, project stopped
                         self._raise_mailbox_error(tm.MailboxError(error), code)
                     return robot
                 if ack != seq and unsent:  # the robot never took it: (re)send, same number
@@ -204,7 +203,9 @@ class ModbusBackend:
         if error is tm.MailboxError.UNREACHABLE:
             raise UnreachablePose(f"the controller cannot reach the target of {code.name}")
         if error in (tm.MailboxError.STOPPED, tm.MailboxError.STALE_PC_HEARTBEAT, tm.MailboxError.NOT_CLEARED):
-            self.fault = self.fault or f"the robot program stopped {code.name}: {error.name.lower()}"
+            conditions = self._reading.extra.get("conditions") or []
+            why = "; ".join(conditions) if conditions else error.name.lower().replace("_", " ")
+            self.fault = f"the robot program stopped {code.name}: {why}"
             raise Fault(self.fault)
         raise DeviceError(f"the robot program refused {code.name}: {error.name.lower()}")
 
@@ -237,7 +238,7 @@ class ModbusBackend:
         return reading
 
     def stop(self) -> None:
-        self._run(self._call("stop", self._client.write_coil(tm.COIL_STOP, True, device_id=self.settings.unit_id)),
+        self._run(self._call("stop", lambda: self._client.write_coil(tm.COIL_STOP, True, device_id=self.settings.unit_id)),
                   self.settings.timeout_s * 2)
 
     def clear_fault(self) -> None:
@@ -249,8 +250,20 @@ class ModbusBackend:
         with self._command_lock:
             self._run(self._command(tm.Command.CLEAR_FAULT), self.settings.move_timeout_s)
 
+    def read_input_registers(self, address: int, count: int) -> list[int]:
+        """Input registers straight from the controller (diagnostics)."""
+        async def read():
+            await self._ensure_connected()
+            return await self._read_input(address, count)
+        return self._run(read(), self.settings.timeout_s * 4 + self.settings.reconnect_max_s * 3)
+
     def close(self) -> None:
-        self._heartbeat.cancel()
-        self._loop.call_soon_threadsafe(self._client.close)
-        self._loop.call_soon_threadsafe(self._loop.stop)
-        self._thread.join(timeout=5)
+        async def shutdown():
+            self._heartbeat.cancel()
+            self._client.close()
+            await asyncio.sleep(0)
+        try:
+            asyncio.run_coroutine_threadsafe(shutdown(), self._loop).result(5)
+        finally:
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(timeout=5)
