@@ -84,21 +84,29 @@ def play(args) -> int:
     config = replace(config, conductor=replace(config.conductor, journal=str(journal), out_dir=str(out)),
                      detector=replace(config.detector, annotated_dir=str(out / "detections")))
     endpoint = args.listen or config.router.listen[0]
-    client_settings = ZenohConfig(mode=ZenohMode.CLIENT, connect=(endpoint,))
+    with ExitStack() as stack:
+        print(f"router on {endpoint}; starting the twin and the services", flush=True)
+        client = start_cell(config, endpoint, stack)
+        return _summary(play_round(client, args.seed))
+
+
+def start_cell(config: CellConfig, endpoint: str, stack: ExitStack, services=SERVICES) -> Client:
+    """A router on ``endpoint`` and the services, each on its own session, in this process;
+    everything is closed by ``stack``. Returns a client on a session of its own."""
     from services.arm.service import ArmService
     from services.camera.service import CameraService
     from services.detector.service import DetectorService
     from services.strategy.service import StrategyService
     from .service import ConductorService
 
-    with ExitStack() as stack:
-        stack.enter_context(open_session(ZenohConfig(mode=ZenohMode.ROUTER, listen=(endpoint,))))
-        print(f"router on {endpoint}; starting the twin and the services", flush=True)
-        for factory in (ArmService, CameraService, DetectorService, StrategyService, ConductorService):
-            session = stack.enter_context(open_session(client_settings))
-            stack.callback(factory(session, config).close)
-        client = Client(stack.enter_context(open_session(client_settings)), config.prefix)
-        return _summary(play_round(client, args.seed))
+    factories = {"arm": ArmService, "camera": CameraService, "detector": DetectorService,
+                 "strategy": StrategyService, "conductor": ConductorService}
+    client_settings = ZenohConfig(mode=ZenohMode.CLIENT, connect=(endpoint,))
+    stack.enter_context(open_session(ZenohConfig(mode=ZenohMode.ROUTER, listen=(endpoint,))))
+    for name in services:
+        session = stack.enter_context(open_session(client_settings))
+        stack.callback(factories[name](session, config).close)
+    return Client(stack.enter_context(open_session(client_settings)), config.prefix)
 
 
 def up(args) -> int:

@@ -25,7 +25,12 @@ def _synth(args) -> int:
     unknown = set(styles) - set(STYLE_NAMES)
     if unknown:
         raise PokerError(f"unknown card style {sorted(unknown)[0]!r} (known: {', '.join(STYLE_NAMES)})")
-    yaml = write_yolo_dataset(Path(args.out), args.count, args.seed, styles=styles)
+    if args.twin:
+        from sim.photos import write_twin_dataset
+
+        yaml = write_twin_dataset(Path(args.out), args.count, args.seed, styles=styles)
+    else:
+        yaml = write_yolo_dataset(Path(args.out), args.count, args.seed, styles=styles)
     print(f"wrote {args.count} scenes: {yaml}")
     return 0
 
@@ -84,6 +89,7 @@ def main(argv=None) -> int:
     p.add_argument("--count", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--styles", help="comma-separated card styles (default: all)")
+    p.add_argument("--twin", action="store_true", help="labelled rack photos from the twin instead of scenes")
     p = sub.add_parser("train", help="train the project's detector and export it to ONNX")
     p.add_argument("--data", action="append", help="YOLO-format dataset (repeatable); default: synthetic")
     p.add_argument("--val", help="validation dataset")
