@@ -258,6 +258,12 @@ class Twin:
         return cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA) if (rw, rh) != (w, h) else bgr
 
     @_locked
+    def add_mark(self, pose: np.ndarray, bgr: tuple[int, int, int], half_mm: float = 5.0) -> int:
+        """A small flat coloured square at ``pose`` (for calibration photos)."""
+        rgba = [bgr[2] / 255, bgr[1] / 255, bgr[0] / 255, 1.0]
+        return self._box(pose[:3, 3], (half_mm, half_mm, 0.5), rgba, pose[:3, :3])
+
+    @_locked
     def segmentation(self, camera: np.ndarray) -> np.ndarray:
         """Which body each pixel of a photo from ``camera`` shows (for visibility checks)."""
         w, h = self.intrinsics.width, self.intrinsics.height

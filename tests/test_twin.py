@@ -180,3 +180,36 @@ def test_a_failed_pick_is_an_error_of_the_skill(cell):
     with pytest.raises(RemoteError) as err:
         client.call("sim", "deal", {"cards": ["AS"] * 13})
     assert err.value.code == "bad_request" and "AS is given twice" in err.value.message
+
+
+def test_camera_to_base_from_three_points_is_exact_and_least_squares_reports_residual():
+    from services.arm.calibration import fit
+
+    T = np.array([[0.4, -0.1, 120.0], [0.05, 0.38, -40.0], [0, 0, 1]])
+    pixels = np.array([[100.0, 100.0], [900.0, 120.0], [500.0, 700.0], [300.0, 400.0]])
+    base = (np.c_[pixels, np.ones(4)] @ T.T)[:, :2]
+    exact = fit(pixels[:3], base[:3])
+    assert np.allclose(exact.T, T) and exact.residual_mm < 1e-9
+    noisy = base + [[0.5, 0], [0, -0.5], [-0.5, 0], [0, 0.5]]
+    assert 0.1 < fit(pixels, noisy).residual_mm < 1.0
+    with pytest.raises(Exception, match="at least 3"):
+        fit(pixels[:2], base[:2])
+    with pytest.raises(Exception, match="collinear"):
+        fit([[0, 0], [1, 1], [2, 2]], base[:3])
+
+
+def test_calibrate_on_the_twin_stores_the_transform(tmp_path):
+    from services.arm.cli import main
+    from services.core.config import load_config
+
+    path = tmp_path / "cell.toml"
+    path.write_text('table = "t1"\n')
+    assert main(["calibrate", "--config", str(path)]) == 0
+    config = load_config(path)
+    assert config.calibration.points == 6 and config.calibration.residual_mm < 15
+    g = Geometry(config.cell)
+    T = np.array(config.calibration.camera_to_base)
+    for slot in (1, 8):  # a point the fit did not use maps close to where it is
+        centre = g.slot_card(slot)[:3, 3]
+        u, v = g.project(centre[None], config.camera.intrinsics)[0]
+        assert np.linalg.norm((T @ [u, v, 1])[:2] - centre[:2]) < 20
