@@ -134,14 +134,20 @@ def evaluate3(cards: np.ndarray) -> np.ndarray:
     return _walk(state_table(3), cards)
 
 
+@lru_cache(maxsize=None)
+def _state_list(size: int) -> list[int]:
+    return state_table(size).tolist()  # plain ints: one hand at a time without numpy overhead
+
+
 def evaluate(cards) -> int:
     """The value of one hand of 3 or 5 cards (``Card`` objects or indices)."""
-    idx = np.array([c if isinstance(c, (int, np.integer)) else c.index for c in cards])
-    if len(idx) == 5:
-        return int(evaluate5(idx))
-    if len(idx) == 3:
-        return int(evaluate3(idx))
-    raise ValueError(f"a hand has 3 or 5 cards, got {len(idx)}")
+    if len(cards) not in (3, 5):
+        raise ValueError(f"a hand has 3 or 5 cards, got {len(cards)}")
+    table = _state_list(len(cards))
+    state = 0
+    for c in cards:
+        state = table[state + (c if isinstance(c, (int, np.integer)) else c.index)]
+    return state
 
 
 def describe(value: int) -> str:
