@@ -91,3 +91,148 @@ def test_a_bad_start_request_is_refused(tmp_path):
         with pytest.raises(RemoteError) as err:
             client.call("conductor", "pause")
         assert err.value.code == "not_ready"
+
+
+def blind_model(path: Path) -> Path:
+    """A detector that reads nothing: the round then asks a person for the cards."""
+    import torch
+
+    from services.detector.model import CornerNet
+    from services.detector.train import export_onnx
+
+    torch.manual_seed(0)
+    return export_onnx(CornerNet(), path)
+
+
+def write_config(tmp_path: Path, model: Path, endpoint: str, extra: str = "") -> Path:
+    path = tmp_path / "cell.toml"
+    path.write_text(f'table = "t1"\n[zenoh]\nmode = "client"\nconnect = ["{endpoint}"]\n'
+                    f'[detector]\nmodel = "{model}"\nannotated_dir = "{tmp_path / "det"}"\n'
+                    f'[conductor]\njournal = "{tmp_path / "journal.sqlite"}"\nout_dir = "{tmp_path / "run"}"\n'
+                    f'photo_attempts = 1\n{extra}')
+    return path
+
+
+def spawn(name: str, config: Path) -> subprocess.Popen:
+    return subprocess.Popen([f"poker-{name}", "--config", str(config)], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def phase(client: Client) -> str | None:
+    """The conductor's phase, or None while no conductor answers (it is being restarted)."""
+    from services.core.errors import NoSuchService
+
+    try:
+        return client.state("conductor")["phase"]
+    except NoSuchService:
+        return None
+
+
+def finish_by_hand(client: Client, dealt: list[str]) -> None:
+    assert wait_until(lambda: phase(client) == "waiting_for_person", 120, 0.2)
+    client.call("conductor", "confirm", {"read": [dealt[12 - s] for s in range(13)]})
+
+
+def check_world(client: Client) -> None:
+    assert wait_until(lambda: phase(client) == "done", 180, 0.2), client.state("conductor")
+    world = client.state("sim")["cards"]
+    for card, where in expected_places(client.state("conductor")["arrangement"]).items():
+        assert world[card] == where
+
+
+def test_a_killed_conductor_continues_its_round(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config_path = write_config(tmp_path, blind_model(tmp_path / "blind.onnx"), endpoint)
+    config = load_config(config_path)
+    with ExitStack() as stack:
+        client = start_cell(config, endpoint, stack, services=("arm", "camera", "detector", "strategy"))
+        conductor = spawn("conductor", config_path)
+        try:
+            assert wait_until(lambda: client.alive("conductor"), 20)
+            dealt = client.call("sim", "deal", {"seed": 21})["dealt"]
+            client.call("conductor", "start", {"cards": dealt})
+            in_rack = lambda: sum(v["where"] == "rack" for v in client.state("sim")["cards"].values())  # noqa: E731
+            assert wait_until(lambda: in_rack() >= 7, 60, 0.01)
+            conductor.kill()
+            conductor.wait()
+            held = in_rack()
+            conductor = spawn("conductor", config_path)  # picks the round up from the journal
+            assert wait_until(lambda: client.alive("conductor"), 20)
+            finish_by_hand(client, dealt)
+            check_world(client)
+            assert held >= 7 and client.state("conductor")["round"] == 1
+        finally:
+            conductor.kill()
+
+
+def test_an_arm_service_that_dies_pauses_the_round_until_it_is_back(tmp_path):
+    """Over Modbus, so the twin (with the controller emulator) outlives the arm service."""
+    from services.core.config import ArmBackend
+    from sim.emulator import ControllerEmulator
+    from sim.service import SimService
+    from sim.twin import Twin
+
+    endpoint, port = f"tcp/127.0.0.1:{free_port()}", free_port()
+    extra = (f'[arm]\nbackend = "modbus"\n[arm.modbus]\nport = {port}\nheartbeat_s = 0.2\n'
+             f'[sim]\nemulator_listen = ["127.0.0.1", {port}]\n')
+    config_path = write_config(tmp_path, blind_model(tmp_path / "blind.onnx"), endpoint, extra)
+    config = load_config(config_path)
+    assert config.arm.backend is ArmBackend.MODBUS
+    with ExitStack() as stack:
+        client = start_cell(config, endpoint, stack, services=("camera", "detector", "strategy", "conductor"))
+        twin = Twin(config)
+        stack.callback(twin.close)
+        sim = SimService(stack.enter_context(open_session(ZenohConfig(mode=ZenohMode.CLIENT, connect=(endpoint,)))),
+                         config, twin)
+        stack.callback(sim.close)
+        emulator = ControllerEmulator(config, twin, on_change=sim.refresh)
+        stack.callback(emulator.close)
+        arm = spawn("arm", config_path)
+        try:
+            assert wait_until(lambda: client.alive("arm"), 20)
+            dealt = client.call("sim", "deal", {"seed": 5})["dealt"]
+            client.call("conductor", "start", {"cards": dealt})
+            assert wait_until(lambda: phase(client) == "waiting_for_person", 180, 0.2)
+            arm.kill()
+            arm.wait()
+            client.call("conductor", "confirm", {"read": [dealt[12 - s] for s in range(13)]})
+            assert wait_until(lambda: phase(client) == "paused", 30, 0.1)
+            assert "arm" in client.state("conductor")["hold"]["reason"]
+            arm = spawn("arm", config_path)
+            check_world(client)
+        finally:
+            arm.kill()
+
+
+def test_a_round_with_every_service_in_its_own_process(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config_path = write_config(tmp_path, blind_model(tmp_path / "blind.onnx"), endpoint)
+    router = subprocess.Popen(["poker-router", "--listen", endpoint], stdout=subprocess.PIPE, text=True)
+    router.stdout.readline()
+    procs = [spawn(name, config_path) for name in SERVICES]
+    try:
+        with open_session(ZenohConfig(mode=ZenohMode.CLIENT, connect=(endpoint,))) as session:
+            client = Client(session, "poker/t1")
+            assert wait_until(lambda: all(client.alive(s) for s in (*SERVICES, "sim")), 30)
+            dealt = client.call("sim", "deal", {"seed": 8})["dealt"]
+            client.call("conductor", "start", {"cards": dealt})
+            assert wait_until(lambda: phase(client) == "getting", 30, 0.05)
+            cli = ["zenoh", "--mode", "client", "--connect", endpoint, "--cfg", "scouting/multicast/enabled:false",
+                   "--cfg", "queries_default_timeout:3000", "get", "-s", "poker/t1/**", "--decoder", "json"]
+            out = subprocess.run(cli, capture_output=True, text=True, timeout=60)
+            states = [json.loads(line) for line in out.stdout.splitlines() if line.strip()]
+            assert any("phase" in s and "round" in s for s in states)  # conductor
+            assert any("joints" in s and "robot_time_s" in s for s in states)  # arm
+            assert any("cards" in s and isinstance(s["cards"], dict) for s in states)  # sim
+            assert any(s.get("strategy") == "optimal" for s in states)  # strategy
+            assert any("bands" in s for s in states) and any("backend" in s and "frames" in s for s in states)
+            finish_by_hand(client, dealt)
+            check_world(client)
+    finally:
+        for proc in procs + [router]:
+            proc.send_signal(signal.SIGINT)
+        for proc in procs + [router]:
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
