@@ -148,6 +148,10 @@ def test_the_13_card_acceptance_rule():
     # the hidden lower index of a card, outside the bands, is ignored
     lower = read_rack(rack_of(hand, pixels, [(500, 700, 520, 740, 0.99, "AD")]), bands, pixels)
     assert lower.ok
+    unsure = rack_of(hand, pixels)
+    unsure.scores[4] = 0.3
+    weak = read_rack(unsure, bands, pixels, accept_confidence=0.5)
+    assert not weak.ok and weak.problem == "10S in slot 4 read with confidence 0.30 < 0.50"
 
 
 def test_metrics_perfect_and_wrong_predictions():

@@ -100,6 +100,9 @@ class DetectorConfig:
     model: str = "models/cards-detector.onnx"
     confidence: float = 0.1
     nms_iou: float = 0.45
+    # a read is accepted only when every one of its 13 cards is at least this confident: an
+    # unsure card costs another photo, never a wrong card played
+    accept_confidence: float = 0.5
     # The rows of the rack's visible corner indices in the photo, as [y_min, y_max] pixel bands.
     y_bands: tuple[tuple[float, float], ...] = ()
     annotated_dir: str = "runs/detector"

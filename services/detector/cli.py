@@ -66,6 +66,13 @@ def _train(args) -> int:
     return 0
 
 
+def _export(args) -> int:
+    from .train import export_checkpoint
+
+    print(f"wrote {export_checkpoint(args.checkpoint, args.out)}")
+    return 0
+
+
 def _eval(args) -> int:
     from .evaluation import evaluate_command
 
@@ -80,7 +87,7 @@ def _serve(argv) -> int:
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] not in ("synth", "train", "eval"):
+    if not argv or argv[0] not in ("synth", "train", "eval", "export"):
         return _serve(argv[1:] if argv and argv[0] == "serve" else argv)
     parser = argparse.ArgumentParser(prog="poker-detector")
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -104,15 +111,19 @@ def main(argv=None) -> int:
     p.add_argument("--from", dest="init", help="fine-tune from this model (.onnx with its .pt, or .pt)")
     p.add_argument("--synthetic", help="synthetic dataset to mix in")
     p.add_argument("--synthetic-ratio", type=float, default=0.0, help="share of synthetic images per batch")
+    p = sub.add_parser("export", help="export a training checkpoint (its EMA weights) to ONNX")
+    p.add_argument("checkpoint")
+    p.add_argument("--out", default=DEFAULT_MODEL)
     p = sub.add_parser("eval", help="evaluate a model")
     p.add_argument("--data", help="YOLO-format dataset (default: a held-out synthetic set)")
     p.add_argument("--model", default=DEFAULT_MODEL)
     p.add_argument("--rack-photos", type=int, default=100, help="twin rack photos for the exact-13 rate")
+    p.add_argument("--holdout", type=int, default=300, help="held-out synthetic scenes (without --data)")
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     try:
-        return {"synth": _synth, "train": _train, "eval": _eval}[args.cmd](args)
+        return {"synth": _synth, "train": _train, "eval": _eval, "export": _export}[args.cmd](args)
     except (PokerError, FileNotFoundError) as exc:
         print(f"poker-detector {args.cmd}: {exc}", file=sys.stderr)
         return 2

@@ -4,7 +4,8 @@
    indices); applied first, so a box outside the bands never outranks a good one below;
 2. of boxes of different classes on one card corner, keep the most confident;
 3. of two boxes of one class, keep the most confident;
-then the read is accepted only with exactly 13 distinct cards, each in its own rack slot.
+then the read is accepted only with exactly 13 distinct cards, each in its own rack slot, and
+(beyond the paper) each at least ``accept_confidence`` sure.
 """
 from __future__ import annotations
 
@@ -70,7 +71,8 @@ def assign_slots(dets: Detections, slot_pixels: np.ndarray) -> np.ndarray:
     return np.linalg.norm(centres[:, None] - slot_pixels[None], axis=-1).argmin(1)
 
 
-def read_rack(dets: Detections, bands: list[tuple[float, float]], slot_pixels: np.ndarray | None) -> RackRead:
+def read_rack(dets: Detections, bands: list[tuple[float, float]], slot_pixels: np.ndarray | None,
+              accept_confidence: float = 0.0) -> RackRead:
     """Apply the filters and the acceptance rule; ``problem`` says what was wrong."""
     dets = one_per_class(one_per_corner(in_bands(dets, bands)))
     slots = assign_slots(dets, slot_pixels) if slot_pixels is not None else np.arange(len(dets))
@@ -82,4 +84,8 @@ def read_rack(dets: Detections, bands: list[tuple[float, float]], slot_pixels: n
         shared = int(np.flatnonzero(counts > 1)[0])
         names = [DETECTOR_CLASSES[c] for c, s in zip(dets.classes, slots) if s == shared]
         problem = f"slot {shared} has {len(names)} cards ({', '.join(names)}); slot {int(np.flatnonzero(counts == 0)[0])} has none"
+    elif len(dets) and dets.scores.min() < accept_confidence:
+        weakest = int(np.argmin(dets.scores))
+        problem = (f"{DETECTOR_CLASSES[dets.classes[weakest]]} in slot {int(slots[weakest])} read with confidence "
+                   f"{dets.scores[weakest]:.2f} < {accept_confidence:.2f}")
     return RackRead(dets, slots, problem is None, problem)

@@ -45,7 +45,7 @@ class RackReader:
         sy = self.intrinsics.height / image.shape[0]
         dets = self.model.detect(image, self.config.detector.confidence, self.config.detector.nms_iou)
         dets.boxes = dets.boxes * np.array([sx, sy, sx, sy], np.float32)  # into the calibrated frame size
-        result = read_rack(dets, self.bands, self.slot_pixels)
+        result = read_rack(dets, self.bands, self.slot_pixels, self.config.detector.accept_confidence)
         cards = []
         for box, score, cls, slot in zip(result.dets.boxes, result.dets.scores, result.dets.classes, result.slots):
             entry = {"card": DETECTOR_CLASSES[cls], "box": [round(float(v), 1) for v in box],

@@ -1,0 +1,119 @@
+"""``poker-detector eval``: the raw detector's mAP on a YOLO-format dataset (no rack filters),
+and the exact-13 read rate on seeded twin rack photos (filters and acceptance rule included)."""
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from services.core.config import CellConfig, DetectorConfig
+from .dataset import load_dataset
+from .inference import Model
+from .metrics import Evaluator
+
+HOLDOUT_SEED = 777_000  # never used for training data
+
+
+def evaluate_dataset(model: Model, items, confidence: float = 0.1, progress: bool = True) -> dict:
+    """mAP@0.5, mAP@0.5:0.95, precision and recall at ``confidence``, worst classes, confusions."""
+    ev = Evaluator(confidence=confidence)
+    for k, item in enumerate(items):
+        image = cv2.imread(str(item.image), cv2.IMREAD_COLOR)
+        dets = model.detect(image, confidence=0.001, iou=0.45)
+        keep = np.argsort(-dets.scores)[:300]
+        ev.add(dets.boxes[keep], dets.scores[keep], dets.classes[keep], item.boxes, item.classes)
+        if progress and (k + 1) % max(1, len(items) // 20) == 0:
+            print(f"\revaluating {k + 1}/{len(items)}", end="", file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    return ev.summary()
+
+
+def rack_read_rate(model: Model, photos: int, seed: int, attempts: int = 3, config: CellConfig | None = None,
+                   progress: bool = True) -> dict:
+    """On ``photos`` seeded random deals in the twin's rack: how often the 13 cards are read
+    exactly right from the first photo, and within ``attempts`` photos (nudging the camera as
+    the conductor does), and how often a wrong read was accepted."""
+    from services.conductor.round import NUDGES
+    from sim.photos import nudged_camera
+    from sim.twin import CardState, Twin
+    from .service import RackReader
+
+    config = config or CellConfig()
+    reader = RackReader(config, model)
+    twin = Twin(config)
+    rng = np.random.default_rng(seed)
+    first = within = wrong = 0
+    times, failures = [], []
+    styles = ("classic",)  # the twin's deck
+    try:
+        for k in range(photos):
+            cards = [c for c in twin.deal(seed=int(rng.integers(1 << 31)), style=styles[k % len(styles)])]
+            for slot, card in enumerate(cards):
+                twin._set_card(card, CardState("rack", twin.geometry.slot_card(slot), slot=slot))
+            truth = {slot: str(card) for slot, card in enumerate(cards)}
+            for attempt in range(attempts):
+                photo = twin.render(nudged_camera(twin.geometry, NUDGES[attempt % len(NUDGES)]))
+                t = time.perf_counter()
+                reply, _ = reader.read(photo)
+                times.append(time.perf_counter() - t)
+                if not reply["ok"]:
+                    if attempt == attempts - 1:
+                        failures.append(reply["problem"])
+                    continue
+                read = {c["slot"]: c["card"] for c in reply["cards"]}
+                if read != truth:
+                    wrong += 1
+                    failures.append(f"accepted a wrong read: {sorted(set(read.values()) - set(truth.values()))}")
+                    break
+                first += attempt == 0
+                within += 1
+                break
+            if progress:
+                print(f"\rrack photos {k + 1}/{photos}: first {first}, within {attempts} {within}, wrong {wrong}",
+                      end="", file=sys.stderr, flush=True)
+    finally:
+        twin.close()
+    if progress:
+        print(file=sys.stderr)
+    return {"photos": photos, "first_photo_rate": first / photos, f"within_{attempts}_rate": within / photos,
+            "wrong_accepted": wrong, "read_ms_median": round(float(np.median(times)) * 1e3, 1),
+            "failures": failures[:10]}
+
+
+def evaluate_command(args) -> int:
+    model = Model(args.model)
+    result: dict = {"model": str(args.model)}
+    if args.data:
+        result["dataset"] = str(args.data)
+        result.update(evaluate_dataset(model, load_dataset(args.data), DetectorConfig().confidence, not args.json))
+    else:
+        from .synthetic import write_yolo_dataset
+
+        with tempfile.TemporaryDirectory() as tmp:
+            write_yolo_dataset(Path(tmp), args.holdout, HOLDOUT_SEED, progress=not args.json)
+            result["dataset"] = f"held-out synthetic scenes ({args.holdout}, seed {HOLDOUT_SEED})"
+            result.update(evaluate_dataset(model, load_dataset(tmp), DetectorConfig().confidence, not args.json))
+        if args.rack_photos:
+            result["rack"] = rack_read_rate(model, args.rack_photos, args.seed, progress=not args.json)
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"{result['dataset']}: {result['images']} images, {result['boxes']} boxes")
+    print(f"  mAP@0.5 {result['map50']:.4f}   mAP@0.5:0.95 {result['map50_95']:.4f}   "
+          f"precision {result['precision']:.4f}   recall {result['recall']:.4f} (confidence {result['confidence']})")
+    print("  worst classes: " + ", ".join(f"{w['class']} {w['ap50']:.3f}" for w in result["worst_classes"]))
+    if result["confused_pairs"]:
+        print("  most confused: " + ", ".join(f"{p['truth']}->{p['predicted']} x{p['count']}" for p in result["confused_pairs"]))
+    if "rack" in result:
+        r = result["rack"]
+        print(f"twin rack photos ({r['photos']}): 13 cards read right from the first photo {r['first_photo_rate']:.1%}, "
+              f"within 3 photos {r['within_3_rate']:.1%}, wrong reads accepted {r['wrong_accepted']}, "
+              f"median read {r['read_ms_median']} ms")
+    return 0
+
