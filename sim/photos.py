@@ -82,5 +82,5 @@ def write_twin_dataset(out: Path, count: int, seed: int, config: CellConfig | No
     if progress:
         print(file=sys.stderr)
     names = "\n".join(f"  {i}: {n}" for i, n in enumerate(DETECTOR_CLASSES))
-    (out / "data.yaml").write_text(f"path: {out.resolve()}\ntrain: images\nval: images\nnc: 52\nnames:\n{names}\n")
+    (out / "data.yaml").write_text(f"train: images\nval: images\nnc: 52\nnames:\n{names}\n")
     return out / "data.yaml"

@@ -225,5 +225,5 @@ def write_yolo_dataset(out: Path, count: int, seed: int, size=(640, 480),
         print(file=sys.stderr)
     yaml = out / "data.yaml"
     names = "\n".join(f"  {i}: {n}" for i, n in enumerate(DETECTOR_CLASSES))
-    yaml.write_text(f"path: {out.resolve()}\ntrain: images\nval: images\nnc: {len(DETECTOR_CLASSES)}\nnames:\n{names}\n")
+    yaml.write_text(f"train: images\nval: images\nnc: {len(DETECTOR_CLASSES)}\nnames:\n{names}\n")
     return yaml
