@@ -13,9 +13,9 @@ from services.detector.dataset import DatasetError, load_dataset
 from services.detector.evaluation import evaluate_dataset
 from services.detector.inference import Model
 from services.detector.synthetic import write_yolo_dataset
-from conftest import ROOT
+from services.detector.inference import SHIPPED_MODEL
 
-MODEL = ROOT / "models" / "cards-detector.onnx"
+MODEL = SHIPPED_MODEL
 
 
 @pytest.fixture(scope="module")

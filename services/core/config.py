@@ -97,7 +97,7 @@ class CameraConfig:
 
 @dataclass(frozen=True)
 class DetectorConfig:
-    model: str = "models/cards-detector.onnx"
+    model: str = ""  # an ONNX file; empty: the model shipped with the project
     confidence: float = 0.1
     nms_iou: float = 0.45
     # a read is accepted only when every one of its 13 cards is at least this confident: an

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from services.core.errors import PokerError
 
-DEFAULT_MODEL = "models/cards-detector.onnx"
+from .inference import SHIPPED_MODEL as DEFAULT_MODEL
 
 
 def _synth(args) -> int:

@@ -16,6 +16,9 @@ from services.core.errors import CardError, ConfigError
 from .decode import Detections, Letterbox, Layout, decode, detect_layout, nms, to_blob
 
 
+SHIPPED_MODEL = Path(__file__).with_name("weights") / "cards-detector.onnx"
+
+
 def read_metadata(path: Path) -> tuple[dict, tuple[int, int] | None]:
     """(metadata_props, input (h, w) when fixed) of an ONNX file."""
     import onnx
@@ -40,8 +43,9 @@ class Model:
     """One loaded model. ``detect`` returns raw detections (NMS applied, no rack filters) in the
     image's pixels with the project's class indices (DETECTOR_CLASSES order)."""
 
-    def __init__(self, path: str | Path, names_file: str | Path | None = None, input_hw: tuple[int, int] | None = None):
-        path = Path(path)
+    def __init__(self, path: str | Path = "", names_file: str | Path | None = None,
+                 input_hw: tuple[int, int] | None = None):
+        path = Path(path) if path else SHIPPED_MODEL
         if not path.exists():
             raise ConfigError(f"detector model {path} not found")
         meta, graph_hw = read_metadata(path)

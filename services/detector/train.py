@@ -283,7 +283,8 @@ def train(settings: TrainSettings, log=print) -> dict:
                     "settings": asdict(s)}, out / "last.pt")
         _write_logs(out, history)
     onnx_path = export_onnx(ema, out / f"{s.model_name}.onnx", s.export_hw,
-                            extra={"seed": s.seed, "epochs": s.epochs, **s.extra})
+                            extra={"seed": s.seed, "epochs": s.epochs, "train_wall_s": round(time.time() - started),
+                                   **s.extra})
     torch.save({"ema": ema.state_dict(), "width": s.width}, out / f"{s.model_name}.pt")
     return {"onnx": str(onnx_path), "history": history, "train_wall_s": round(time.time() - started, 1)}
 
