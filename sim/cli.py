@@ -11,23 +11,25 @@ from services.core.cli import run_service
 from services.core.config import ArmBackend, CellConfig
 
 
-def start(session: zenoh.Session, config: CellConfig, stack: ExitStack) -> None:
+def host(session: zenoh.Session, config: CellConfig) -> ExitStack:
+    """The twin, its Zenoh face and (for the Modbus backend) the emulator; closed together."""
     from .service import SimService
     from .twin import Twin
 
+    stack = ExitStack()
     twin = Twin(config)
     stack.callback(twin.close)
     sim = SimService(session, config, twin)
     stack.callback(sim.close)
     if config.arm.backend is ArmBackend.MODBUS:
-        from .emulator import start_emulator
+        from .emulator import ControllerEmulator
 
-        emulator = start_emulator(config, twin, on_change=sim.refresh)
-        stack.callback(emulator.close)
+        stack.callback(ControllerEmulator(config, twin, on_change=sim.refresh).close)
+    return stack
 
 
 def main(argv=None) -> int:
-    return run_service("poker-sim", "PyBullet twin of the poker cell", start, argv)
+    return run_service("poker-sim", "PyBullet twin of the poker cell", host, argv)
 
 
 if __name__ == "__main__":

@@ -275,7 +275,3 @@ class ControllerEmulator:
         asyncio.run_coroutine_threadsafe(stop(), self._loop).result(10)
         self._loop.call_soon_threadsafe(self._loop.stop)
         self._thread.join(timeout=5)
-
-
-def start_emulator(config: CellConfig, twin, on_change: Callable[[], None] = lambda: None) -> ControllerEmulator:
-    return ControllerEmulator(config, twin, on_change)

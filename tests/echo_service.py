@@ -12,11 +12,10 @@ class EchoRequest:
     text: str
 
 
-def start(session, config, stack):
+def start(session, config):
     from services.core.zservice import Service
 
     service = Service(session, config.prefix, "echo")
-    stack.callback(service.close)
     service.update_state(calls=0)
 
     def echo(request: EchoRequest):
@@ -24,6 +23,7 @@ def start(session, config, stack):
         return {"echo": request.text}
 
     service.command("echo", echo, EchoRequest)
+    return service
 
 
 if __name__ == "__main__":

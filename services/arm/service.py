@@ -2,8 +2,6 @@
 and ``{prefix}/arm/state``. With ``arm.backend = "sim"`` it also hosts the twin's Zenoh face."""
 from __future__ import annotations
 
-import sys
-from contextlib import ExitStack
 from dataclasses import dataclass
 
 import zenoh
@@ -94,15 +92,5 @@ class ArmService:
             self._own_twin.close()
 
 
-def start(session: zenoh.Session, config: CellConfig, stack: ExitStack) -> ArmService:
-    service = ArmService(session, config)
-    stack.callback(service.close)
-    return service
-
-
 def main(argv=None) -> int:
-    return run_service("poker-arm", "TM5-900 arm service", start, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    return run_service("poker-arm", "TM5-900 arm service", ArmService, argv)

@@ -2,10 +2,8 @@
 turns publishing of frames on ``{prefix}/camera/frame`` on or off."""
 from __future__ import annotations
 
-import sys
 import threading
 import time
-from contextlib import ExitStack
 from dataclasses import dataclass
 
 import cv2
@@ -82,15 +80,5 @@ class CameraService:
         self.camera.close()
 
 
-def start(session: zenoh.Session, config: CellConfig, stack: ExitStack) -> CameraService:
-    service = CameraService(session, config)
-    stack.callback(service.close)
-    return service
-
-
 def main(argv=None) -> int:
-    return run_service("poker-camera", "camera service", start, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    return run_service("poker-camera", "camera service", CameraService, argv)

@@ -4,10 +4,8 @@ in the journal at start is continued."""
 from __future__ import annotations
 
 import json
-import sys
 import threading
 import time
-from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -136,15 +134,5 @@ class ConductorService:
         self.journal.close()
 
 
-def start(session: zenoh.Session, config: CellConfig, stack: ExitStack) -> ConductorService:
-    service = ConductorService(session, config)
-    stack.callback(service.close)
-    return service
-
-
 def main(argv=None) -> int:
-    return run_service("poker-conductor", "round conductor", start, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    return run_service("poker-conductor", "round conductor", ConductorService, argv)

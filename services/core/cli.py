@@ -9,7 +9,7 @@ import sys
 import threading
 from contextlib import ExitStack
 from dataclasses import replace
-from typing import Callable, Sequence
+from typing import Callable, Protocol, Sequence
 
 import zenoh
 
@@ -17,7 +17,11 @@ from .config import CellConfig, ZenohMode, load_config
 from .errors import PokerError
 from .zservice import open_session
 
-Starter = Callable[[zenoh.Session, CellConfig, ExitStack], None]
+class Closeable(Protocol):
+    def close(self) -> None: ...
+
+
+Factory = Callable[[zenoh.Session, CellConfig], Closeable]
 
 
 def common_parser(prog: str, description: str) -> argparse.ArgumentParser:
@@ -62,15 +66,16 @@ def wait_for_stop(stop: threading.Event | None = None) -> None:
             signal.signal(sig, handler)
 
 
-def run_service(prog: str, description: str, start: Starter, argv: Sequence[str] | None = None) -> int:
-    """The body of every service script: parse, load config, open a session, start, wait, close."""
+def run_service(prog: str, description: str, make: Factory, argv: Sequence[str] | None = None) -> int:
+    """The body of every service script: parse, load config, open a session, build the service
+    with ``make(session, config)``, wait for Ctrl-C or SIGTERM, close it, close the session."""
     args = common_parser(prog, description).parse_args(argv)
     setup_logging(args.verbose)
     try:
         config = config_from_args(args)
         with ExitStack() as stack:
             session = stack.enter_context(open_session(config.zenoh))
-            start(session, config, stack)
+            stack.callback(make(session, config).close)
             logging.getLogger(f"poker.{prog}").info("%s running on %s (Ctrl-C to stop)", prog, config.prefix)
             wait_for_stop()
     except (PokerError, zenoh.ZError) as exc:

@@ -3,9 +3,7 @@ the camera for one) and answers the 13 cards with their boxes, confidences and r
 what was wrong; the annotated photo is written and published on ``{prefix}/detector/annotated``."""
 from __future__ import annotations
 
-import sys
 import time
-from contextlib import ExitStack
 from pathlib import Path
 
 import cv2
@@ -101,15 +99,5 @@ class DetectorService:
         self.service.close()
 
 
-def start(session: zenoh.Session, config: CellConfig, stack: ExitStack) -> DetectorService:
-    service = DetectorService(session, config)
-    stack.callback(service.close)
-    return service
-
-
 def main(argv=None) -> int:
-    return run_service("poker-detector", "card detector service", start, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    return run_service("poker-detector", "card detector service", DetectorService, argv)

@@ -1,8 +1,6 @@
 """The strategy service: ``{prefix}/strategy/@cmd/arrange`` and ``{prefix}/strategy/state``."""
 from __future__ import annotations
 
-import sys
-from contextlib import ExitStack
 from dataclasses import dataclass
 
 import zenoh
@@ -49,15 +47,5 @@ class StrategyService:
         self.service.close()
 
 
-def start(session: zenoh.Session, config: CellConfig, stack: ExitStack) -> StrategyService:
-    service = StrategyService(session, config)
-    stack.callback(service.close)
-    return service
-
-
 def main(argv=None) -> int:
-    return run_service("poker-strategy", "Chinese poker strategy service", start, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    return run_service("poker-strategy", "Chinese poker strategy service", StrategyService, argv)
