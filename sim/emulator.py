@@ -19,7 +19,8 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 from pymodbus.server import ModbusTcpServer
 
 from services.arm import tm_map as tm
-from services.arm.kinematics import Tool, forward, inverse, matrix_to_pose
+from services.arm.kinematics import Tool, forward, inverse
+from services.core.poses import matrix_to_pose
 from services.arm.trajectory import interpolate, joint_move_time
 from services.core.config import CellConfig
 

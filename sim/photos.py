@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from services.arm.kinematics import pose_to_matrix
+from services.core.poses import pose_to_matrix
 from services.core.cards import DETECTOR_CLASSES, full_deck
 from services.core.cell import CARD_H, CARD_W, Geometry
 from services.core.config import CellConfig

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import cv2
 import zenoh
 
-from services.arm.kinematics import pose_to_matrix
+from services.core.poses import pose_to_matrix
 from services.core.cards import parse_cards
 from services.core.config import CellConfig
 from services.core.errors import BadRequest

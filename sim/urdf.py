@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.arm.kinematics import DH, JOINT_LIMITS, JOINT_SPEEDS, matrix_to_pose, rot_x, rot_z
+from services.arm.kinematics import DH, JOINT_LIMITS, JOINT_SPEEDS
+from services.core.poses import matrix_to_pose, rot_x, rot_z
 
 RADIUS = 0.05
 

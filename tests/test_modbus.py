@@ -14,7 +14,7 @@ from pymodbus.client import ModbusTcpClient
 from services.arm import tm_map as tm
 from services.arm.backend import make_backend
 from services.arm.controller import ArmController
-from services.arm.kinematics import matrix_to_pose
+from services.core.poses import matrix_to_pose
 from services.core.config import load_config
 from services.core.errors import Fault, TransportError
 from services.core.zservice import wait_until

@@ -5,8 +5,8 @@ import numpy as np
 import pybullet
 import pytest
 
-from services.arm.kinematics import (JOINT_LIMITS, forward, forward_pose, inverse, inverse_all,
-                                     matrix_to_pose, pose_to_matrix)
+from services.arm.kinematics import JOINT_LIMITS, forward, forward_pose, inverse, inverse_all
+from services.core.poses import matrix_to_pose, pose_to_matrix
 from services.core.cards import parse_cards
 from services.core.cell import Geometry
 from services.core.config import CellConfig

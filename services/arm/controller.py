@@ -18,7 +18,8 @@ from services.core.config import CellConfig
 from services.core.errors import BadRequest, Fault, NotReady, SkillFailed, UnreachablePose
 from . import skills
 from .backend import ArmBackend, ArmReading
-from .kinematics import JOINT_LIMITS, Tool, forward, inverse, matrix_to_pose, pose_to_matrix
+from services.core.poses import matrix_to_pose, pose_to_matrix
+from .kinematics import JOINT_LIMITS, Tool, forward, inverse
 from .trajectory import interpolate
 
 PATH_SAMPLES = 12

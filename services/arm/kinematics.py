@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.core.poses import matrix_to_pose, pose_to_matrix, rot_x, rot_z
+
 # theta offset, alpha, a, d (deg, deg, mm, mm)
 DH = np.array([
     [0.0, -90.0, 0.0, 145.2],
@@ -22,43 +24,6 @@ DH = np.array([
 ])
 JOINT_LIMITS = np.array([270.0, 180.0, 155.0, 180.0, 180.0, 270.0])  # +/- deg
 JOINT_SPEEDS = np.array([180.0, 180.0, 180.0, 225.0, 225.0, 225.0])  # deg/s
-
-
-def rot_x(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-
-
-def rot_y(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-
-
-def rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-
-def pose_to_matrix(pose) -> np.ndarray:
-    """TM pose (mm, deg) to a 4x4 homogeneous transform (mm)."""
-    x, y, z, rx, ry, rz = pose
-    T = np.eye(4)
-    T[:3, :3] = rot_z(math.radians(rz)) @ rot_y(math.radians(ry)) @ rot_x(math.radians(rx))
-    T[:3, 3] = (x, y, z)
-    return T
-
-
-def matrix_to_pose(T: np.ndarray) -> np.ndarray:
-    """4x4 transform to a TM pose; at ry = +/-90 deg rx is set to 0."""
-    R = T[:3, :3]
-    ry = math.atan2(-R[2, 0], math.hypot(R[0, 0], R[1, 0]))
-    if abs(math.cos(ry)) > 1e-9:
-        rx = math.atan2(R[2, 1], R[2, 2])
-        rz = math.atan2(R[1, 0], R[0, 0])
-    else:
-        rx = 0.0
-        rz = math.atan2(-R[0, 1], R[1, 1])
-    return np.array([*T[:3, 3], math.degrees(rx), math.degrees(ry), math.degrees(rz)])
 
 
 def dh_transform(theta: float, offset: float, alpha: float, a: float, d: float) -> np.ndarray:

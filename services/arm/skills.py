@@ -10,7 +10,7 @@ import numpy as np
 
 from services.core.cell import Geometry
 from services.core.config import Pose
-from .kinematics import pose_to_matrix
+from services.core.poses import pose_to_matrix
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,8 @@ import numpy as np
 from services.core.config import CellConfig
 from services.core.errors import Fault
 from .backend import ArmReading
-from .kinematics import forward_pose, matrix_to_pose
+from services.core.poses import matrix_to_pose
+from .kinematics import forward_pose
 from .trajectory import joint_move_time
 
 
