@@ -43,9 +43,13 @@ STYLES: dict[str, Style] = {
               (30, 110, 30), (90, 110, 20)),
         Style("bold", (255, 255, 255), (0, 20, 230), (30, 30, 30), cv2.FONT_HERSHEY_SIMPLEX, 6, 16.0,
               (0, 160, 200), (20, 20, 20)),
+        # never used for training: a deck the detector has not seen, for measuring generalisation
+        Style("complex", (215, 235, 240), (70, 20, 150), (60, 40, 20), cv2.FONT_HERSHEY_COMPLEX, 2, 12.0,
+              (140, 90, 40), (60, 120, 120)),
     )
 }
-STYLE_NAMES = tuple(STYLES)
+HELD_OUT_STYLES = ("complex",)
+STYLE_NAMES = tuple(name for name in STYLES if name not in HELD_OUT_STYLES)  # the training styles
 
 
 def suit_colour(style: Style, suit: int) -> tuple[int, int, int]:

@@ -19,12 +19,12 @@ from .inference import SHIPPED_MODEL as DEFAULT_MODEL
 
 def _synth(args) -> int:
     from .synthetic import write_yolo_dataset
-    from sim.cardface import STYLE_NAMES
+    from sim.cardface import STYLE_NAMES, STYLES
 
     styles = tuple(args.styles.split(",")) if args.styles else STYLE_NAMES
-    unknown = set(styles) - set(STYLE_NAMES)
+    unknown = set(styles) - set(STYLES)
     if unknown:
-        raise PokerError(f"unknown card style {sorted(unknown)[0]!r} (known: {', '.join(STYLE_NAMES)})")
+        raise PokerError(f"unknown card style {sorted(unknown)[0]!r} (known: {', '.join(STYLES)})")
     if args.twin:
         from sim.photos import write_twin_dataset
 
