@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from services.conductor.robot import SERVICES, play_round, start_cell
+from services.conductor.robot import SERVICES, play_round, start_cell, start_services
 from services.conductor.round import expected_places
 from services.core.config import CellConfig, ZenohConfig, ZenohMode, load_config
 from services.core.zservice import Client, open_session, wait_until
@@ -166,8 +166,9 @@ def test_a_killed_conductor_continues_its_round(tmp_path):
             conductor.kill()
 
 
-def test_an_arm_service_that_dies_pauses_the_round_until_it_is_back(tmp_path):
-    """Over Modbus, so the twin (with the controller emulator) outlives the arm service."""
+def modbus_cell(tmp_path: Path, stack: ExitStack, model: Path, arm_in_process: bool):
+    """The twin with its TM controller emulator and the services, the arm on the Modbus backend
+    (in this process, or left for the caller to start as its own process)."""
     from services.core.config import ArmBackend
     from sim.emulator import ControllerEmulator
     from sim.service import SimService
@@ -176,18 +177,34 @@ def test_an_arm_service_that_dies_pauses_the_round_until_it_is_back(tmp_path):
     endpoint, port = f"tcp/127.0.0.1:{free_port()}", free_port()
     extra = (f'[arm]\nbackend = "modbus"\n[arm.modbus]\nport = {port}\nheartbeat_s = 0.2\n'
              f'[sim]\nemulator_listen = ["127.0.0.1", {port}]\n')
-    config_path = write_config(tmp_path, blind_model(tmp_path / "blind.onnx"), endpoint, extra)
+    config_path = write_config(tmp_path, model, endpoint, extra)
     config = load_config(config_path)
     assert config.arm.backend is ArmBackend.MODBUS
+    twin = Twin(config)
+    services = ("camera", "detector", "strategy", "conductor") + (("arm",) if arm_in_process else ())
+    client = start_cell(config, endpoint, stack, services=())
+    stack.callback(twin.close)
+    sim = SimService(stack.enter_context(open_session(ZenohConfig(mode=ZenohMode.CLIENT, connect=(endpoint,)))),
+                     config, twin)
+    stack.callback(sim.close)
+    stack.callback(ControllerEmulator(config, twin, on_change=sim.refresh).close)
+    start_services(config, endpoint, stack, services)  # after the emulator: the arm finds its controller
+    return client, config_path
+
+
+@needs_model
+def test_a_full_round_through_the_modbus_backend(tmp_path):
     with ExitStack() as stack:
-        client = start_cell(config, endpoint, stack, services=("camera", "detector", "strategy", "conductor"))
-        twin = Twin(config)
-        stack.callback(twin.close)
-        sim = SimService(stack.enter_context(open_session(ZenohConfig(mode=ZenohMode.CLIENT, connect=(endpoint,)))),
-                         config, twin)
-        stack.callback(sim.close)
-        emulator = ControllerEmulator(config, twin, on_change=sim.refresh)
-        stack.callback(emulator.close)
+        client, _ = modbus_cell(tmp_path, stack, MODEL, arm_in_process=True)
+        state = play_round(client, seed=12, timeout_s=600)
+        assert state["phase"] == "done", state.get("last_error")
+        check_report(json.loads(Path(state["report"]).read_text()), client.state("sim"))
+
+
+def test_an_arm_service_that_dies_pauses_the_round_until_it_is_back(tmp_path):
+    """Over Modbus, so the twin (with the controller emulator) outlives the arm service."""
+    with ExitStack() as stack:
+        client, config_path = modbus_cell(tmp_path, stack, blind_model(tmp_path / "blind.onnx"), arm_in_process=False)
         arm = spawn("arm", config_path)
         try:
             assert wait_until(lambda: client.alive("arm"), 20)

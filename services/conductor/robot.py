@@ -93,6 +93,14 @@ def play(args) -> int:
 def start_cell(config: CellConfig, endpoint: str, stack: ExitStack, services=SERVICES) -> Client:
     """A router on ``endpoint`` and the services, each on its own session, in this process;
     everything is closed by ``stack``. Returns a client on a session of its own."""
+    stack.enter_context(open_session(ZenohConfig(mode=ZenohMode.ROUTER, listen=(endpoint,))))
+    start_services(config, endpoint, stack, services)
+    return Client(stack.enter_context(open_session(ZenohConfig(mode=ZenohMode.CLIENT, connect=(endpoint,)))),
+                  config.prefix)
+
+
+def start_services(config: CellConfig, endpoint: str, stack: ExitStack, services=SERVICES) -> None:
+    """The named services, each on its own client session to the router at ``endpoint``."""
     from services.arm.service import ArmService
     from services.camera.service import CameraService
     from services.detector.service import DetectorService
@@ -102,11 +110,9 @@ def start_cell(config: CellConfig, endpoint: str, stack: ExitStack, services=SER
     factories = {"arm": ArmService, "camera": CameraService, "detector": DetectorService,
                  "strategy": StrategyService, "conductor": ConductorService}
     client_settings = ZenohConfig(mode=ZenohMode.CLIENT, connect=(endpoint,))
-    stack.enter_context(open_session(ZenohConfig(mode=ZenohMode.ROUTER, listen=(endpoint,))))
     for name in services:
         session = stack.enter_context(open_session(client_settings))
         stack.callback(factories[name](session, config).close)
-    return Client(stack.enter_context(open_session(client_settings)), config.prefix)
 
 
 def up(args) -> int:

@@ -5,8 +5,7 @@ The detector's 52 classes follow the Roboflow playing-cards dataset: names sorte
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Iterable
+from typing import Iterable, NamedTuple
 
 from .errors import CardError
 
@@ -15,9 +14,9 @@ SUITS = ("C", "D", "H", "S")
 SUIT_NAMES = {"C": "clubs", "D": "diamonds", "H": "hearts", "S": "spades"}
 
 
-@dataclass(frozen=True, order=True)
-class Card:
-    """A card. ``rank`` is 0 (two) .. 12 (ace); ``suit`` indexes ``SUITS``."""
+class Card(NamedTuple):
+    """A card. ``rank`` is 0 (two) .. 12 (ace); ``suit`` indexes ``SUITS``. A named tuple, so
+    comparing and sorting cards (rank, then suit) runs at C speed in the splitters."""
 
     rank: int
     suit: int
