@@ -1,0 +1,63 @@
+"""The camera's OpenCV and folder backends on real image files, and its service over Zenoh."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+
+from services.camera.service import CameraService
+from services.core.config import CameraBackend, CameraConfig, CellConfig
+from services.core.errors import ConfigError, NotReady
+from services.core.zservice import Binary, Client, wait_until
+
+
+def frames(n=3, size=(320, 240)):
+    return [np.full((size[1], size[0], 3), 40 * (i + 1), np.uint8) for i in range(n)]
+
+
+def test_folder_backend_replays_images_in_name_order(tmp_path):
+    from services.camera.files import FolderCamera
+
+    for i, image in enumerate(frames()):
+        cv2.imwrite(str(tmp_path / f"{i:02d}.png"), image)
+    camera = FolderCamera(CameraConfig(backend=CameraBackend.FILES, folder=str(tmp_path)))
+    seen = [int(camera.capture()[0, 0, 0]) for _ in range(4)]
+    assert seen == [40, 80, 120, 40]
+    with pytest.raises(ConfigError, match="no images"):
+        FolderCamera(CameraConfig(backend=CameraBackend.FILES, folder=str(tmp_path / "none")))
+
+
+def test_opencv_backend_reads_a_video_file(tmp_path):
+    from services.camera.opencv import OpenCVCamera
+
+    path = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 5, (320, 240))
+    for image in frames():
+        writer.write(image)
+    writer.release()
+    camera = OpenCVCamera(CameraConfig(backend=CameraBackend.OPENCV, device=str(path)))
+    assert camera.capture().shape == (240, 320, 3)
+    camera.close()
+    with pytest.raises(NotReady, match="cannot open"):
+        OpenCVCamera(CameraConfig(backend=CameraBackend.OPENCV, device=str(tmp_path / "missing.avi")))
+
+
+def test_camera_service_captures_and_streams(sessions, tmp_path):
+    for i, image in enumerate(frames()):
+        cv2.imwrite(str(tmp_path / f"{i:02d}.jpg"), image)
+    config = replace(CellConfig(), camera=CameraConfig(backend=CameraBackend.FILES, folder=str(tmp_path)))
+    service = CameraService(sessions(), config)
+    client = Client(sessions(), config.prefix)
+    assert wait_until(lambda: client.alive("camera"), 5)
+    photo = client.call("camera", "capture")
+    assert isinstance(photo, Binary) and photo.encoding == "image/jpeg" and photo.meta["width"] == 320
+    got = []
+    sub = client.session.declare_subscriber(f"{config.prefix}/camera/frame", lambda s: got.append(str(s.encoding)))
+    client.call("camera", "stream", {"hz": 20})
+    assert wait_until(lambda: len(got) >= 3, 5)
+    client.call("camera", "stream", {"hz": 0})
+    assert got[0] == "image/jpeg" and client.state("camera")["frames"] >= 4
+    sub.undeclare()
+    service.close()
