@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
 from services.core.config import ZenohConfig, ZenohMode
 from services.core.zservice import Client, open_session, wait_until

@@ -4,7 +4,6 @@ every visible upper corner index. For the detector's fine-tuning and for its rea
 from __future__ import annotations
 
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -14,7 +13,7 @@ from services.core.poses import pose_to_matrix
 from services.core.cards import DETECTOR_CLASSES, full_deck
 from services.core.cell import CARD_H, CARD_W, Geometry
 from services.core.config import CellConfig
-from .cardface import CARD_PX, PX_PER_MM, STYLE_NAMES, render_face
+from .cardface import PX_PER_MM, STYLE_NAMES, render_face
 from .twin import CardState, Twin
 
 MODEL_SIZE = (640, 480)

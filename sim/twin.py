@@ -23,7 +23,7 @@ from services.core.cards import Card, full_deck
 from services.core.cell import CARD_H, CARD_T, CARD_W, PLACE_SIZES, Geometry
 from services.core.config import CellConfig, Intrinsics
 from services.core.errors import BadRequest
-from .cardface import CARD_PX, render_back, render_face
+from .cardface import render_back, render_face
 from .urdf import write_urdf
 
 CONTACT_MM = 1.5  # the cup "touches" a card within this distance of its surface

@@ -2,10 +2,8 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
-import time
 from contextlib import ExitStack
 from dataclasses import replace
 from pathlib import Path

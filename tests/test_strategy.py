@@ -8,7 +8,7 @@ import eval7
 import numpy as np
 import pytest
 
-from services.core.cards import Card, parse_card, parse_cards
+from services.core.cards import Card, parse_cards
 from services.core.errors import CardError, RemoteError
 from services.strategy.evaluator import evaluate, evaluate3, evaluate5, describe
 from services.strategy.greedy import divide_hands

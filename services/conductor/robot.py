@@ -20,7 +20,7 @@ from contextlib import ExitStack
 from dataclasses import replace
 from pathlib import Path
 
-from services.core.config import CellConfig, ConductorConfig, ZenohConfig, ZenohMode, load_config
+from services.core.config import CellConfig, ZenohConfig, ZenohMode, load_config
 from services.core.errors import PokerError
 from services.core.zservice import Client, open_session, wait_until
 

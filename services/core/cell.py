@@ -139,6 +139,3 @@ class Geometry:
             bands.append((float(rows[:, 1].min() - margin), float(rows[:, 1].max() + margin)))
         return bands
 
-
-def pose_of(T: np.ndarray) -> list[float]:
-    return [round(float(v), 4) for v in matrix_to_pose(T)]
