@@ -50,6 +50,22 @@ def _via(pose: Pose, label: str) -> Move:
     return Move(pose_to_matrix(pose), label)
 
 
+def _suck(approach: np.ndarray, touch: np.ndarray, where: str) -> list[Step]:
+    """Squeeze the ball, touch the card, release the ball: the card is sucked to the cup."""
+    return [Grip(True, label="squeeze the suction ball"),
+            Move(approach, f"in front of {where}"),
+            Move(touch, f"touch the card in {where}"),
+            Grip(False, expect="picked", label="release the ball: suck the card")]
+
+
+def _let_go(at: np.ndarray, away: np.ndarray, where: str, to: str) -> list[Step]:
+    """Squeeze at the target so the card drops there, step away, open clear of the card."""
+    return [Move(at, f"onto {where}"),
+            Grip(True, expect="released", to=to, label=f"squeeze: the card drops onto {where}"),
+            Move(away, f"away from {where}"),
+            Grip(False, label="open, clear of the card")]
+
+
 def get_card(g: Geometry, slot: int, stack: int) -> list[Step]:
     """Squeeze, go to the box, touch the top card, release to suck, shake, carry it to the rack
     slot through the middle position, grip-release to drop it, step back."""
@@ -59,21 +75,15 @@ def get_card(g: Geometry, slot: int, stack: int) -> list[Step]:
     dx = touch[:3, 0] * 6.0
     place = g.slot_touch(slot)
     return [
-        Grip(True, label="squeeze the suction ball"),
         _via(g.config.middle_pose, "middle position"),
-        Move(above, "above the get-card box"),
-        Move(touch, "touch the top card"),
-        Grip(False, expect="picked", label="release the ball: suck the card"),
+        *_suck(above, touch, "the get-card box"),
         Move(shake_at, "lift a little"),
         Move(_shifted(shake_at, dx), "shake"),
         Move(_shifted(shake_at, -dx), "shake"),
         Move(above, "above the get-card box"),
         _via(g.config.middle_pose, "middle position"),
         Move(backed_off(place, g.config.approach_mm), f"in front of rack slot {slot}"),
-        Move(place, f"into rack slot {slot}"),
-        Grip(True, expect="released", to="rack", label="squeeze: the card drops into the slot"),
-        Move(backed_off(place, g.config.approach_mm), f"back from rack slot {slot}"),
-        Grip(False, label="open, clear of the card"),
+        *_let_go(place, backed_off(place, g.config.approach_mm), f"rack slot {slot}", "rack"),
     ]
 
 
@@ -81,19 +91,14 @@ def play_card(g: Geometry, slot: int, place: str, index: int) -> list[Step]:
     """Squeeze, touch the card in the rack perpendicular to it, suck, carry it to the play place
     through the middle position, release it there."""
     touch = g.slot_touch(slot)
+    out = backed_off(touch, g.config.approach_mm)
     put = g.place_touch(place, index)
     return [
-        Grip(True, label="squeeze the suction ball"),
-        Move(backed_off(touch, g.config.approach_mm), f"in front of rack slot {slot}"),
-        Move(touch, f"touch the card in slot {slot}"),
-        Grip(False, expect="picked", label="release the ball: suck the card"),
-        Move(backed_off(touch, g.config.approach_mm), f"out of rack slot {slot}"),
+        *_suck(out, touch, f"rack slot {slot}"),
+        Move(out, f"out of rack slot {slot}"),
         _via(g.config.middle_pose, "middle position"),
         Move(raised(put, g.config.approach_mm), f"above {place} {index}"),
-        Move(put, f"onto {place} {index}"),
-        Grip(True, expect="released", to="play", label="squeeze: the card is let go"),
-        Move(raised(put, g.config.approach_mm), f"above {place} {index}"),
-        Grip(False, label="open, clear of the card"),
+        *_let_go(put, raised(put, g.config.approach_mm), f"{place} {index}", "play"),
     ]
 
 
