@@ -55,15 +55,15 @@ def setup_logging(verbose: bool) -> None:
 
 
 def wait_for_stop(stop: threading.Event | None = None) -> None:
-    """Block until SIGINT or SIGTERM (or ``stop`` is set)."""
+    """Block until SIGINT or SIGTERM (or ``stop`` is set). A second signal while the caller shuts
+    down is ignored, so a clean stop is never cut into a traceback."""
     stop = stop or threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        while not stop.wait(0.2):
-            pass
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    while not stop.wait(0.2):
+        pass
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
 
 
 def run_service(prog: str, description: str, make: Factory, argv: Sequence[str] | None = None) -> int:
