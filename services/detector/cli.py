@@ -14,7 +14,7 @@ from pathlib import Path
 
 from services.core.errors import PokerError
 
-from .inference import SHIPPED_MODEL as DEFAULT_MODEL
+from .inference import SHIPPED_MODEL as DEFAULT_MODEL, SHIPPED_RACK_MODEL
 
 
 def _synth(args) -> int:
@@ -69,7 +69,7 @@ def _train(args) -> int:
 def _export(args) -> int:
     from .train import export_checkpoint
 
-    print(f"wrote {export_checkpoint(args.checkpoint, args.out)}")
+    print(f"wrote {export_checkpoint(args.checkpoint, args.out, tuple(args.hw))}")
     return 0
 
 
@@ -114,10 +114,13 @@ def main(argv=None) -> int:
     p = sub.add_parser("export", help="export a training checkpoint (its EMA weights) to ONNX")
     p.add_argument("checkpoint")
     p.add_argument("--out", default=DEFAULT_MODEL)
+    p.add_argument("--hw", type=int, nargs=2, default=[480, 640], metavar=("H", "W"),
+                   help="input size (multiples of 16); 256 640 for the rack model")
     p = sub.add_parser("eval", help="evaluate a model")
     p.add_argument("--data", help="YOLO-format dataset (default: a held-out synthetic set)")
     p.add_argument("--model", default=DEFAULT_MODEL)
     p.add_argument("--rack-photos", type=int, default=100, help="twin rack photos for the exact-13 rate")
+    p.add_argument("--rack-model", default=str(SHIPPED_RACK_MODEL), help="the model the service reads racks with")
     p.add_argument("--holdout", type=int, default=300, help="held-out synthetic scenes (without --data)")
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--json", action="store_true")

@@ -100,7 +100,7 @@ def evaluate_command(args) -> int:
             result["dataset"] = f"held-out synthetic scenes ({args.holdout}, seed {HOLDOUT_SEED})"
             result.update(evaluate_dataset(model, load_dataset(tmp), DetectorConfig().confidence, not args.json))
         if args.rack_photos:
-            result["rack"] = rack_read_rate(model, args.rack_photos, args.seed, progress=not args.json)
+            result["rack"] = rack_read_rate(Model(args.rack_model), args.rack_photos, args.seed, progress=not args.json)
     if args.json:
         print(json.dumps(result))
         return 0

@@ -30,29 +30,26 @@ def in_bands(dets: Detections, bands: list[tuple[float, float]]) -> Detections:
     return dets.take(np.flatnonzero(keep))
 
 
-def _keep_best(dets: Detections, clash) -> Detections:
-    """Greedy by confidence: drop every box that clashes with a more confident kept one."""
+def _keep_best(dets: Detections, clash: np.ndarray) -> Detections:
+    """Greedy by confidence: drop every box that clashes (``clash[i, j]``) with a more confident
+    kept one."""
     order = np.argsort(-dets.scores, kind="stable")
     kept: list[int] = []
     for i in order:
-        if not any(clash(i, j) for j in kept):
+        if not clash[i, kept].any():
             kept.append(i)
-    return dets.take(np.array(sorted(kept, key=lambda k: -dets.scores[k]), np.int64))
+    return dets.take(np.array(kept, np.int64))
 
 
 def one_per_corner(dets: Detections) -> Detections:
-    iou = box_iou(dets.boxes, dets.boxes)
     centres = (dets.boxes[:, :2] + dets.boxes[:, 2:]) / 2
     size = np.minimum(dets.boxes[:, 2] - dets.boxes[:, 0], dets.boxes[:, 3] - dets.boxes[:, 1])
-
-    def clash(i, j):
-        close = np.linalg.norm(centres[i] - centres[j]) < 0.5 * min(size[i], size[j])
-        return iou[i, j] >= SAME_CORNER_IOU or close
-    return _keep_best(dets, clash)
+    close = np.linalg.norm(centres[:, None] - centres[None], axis=-1) < 0.5 * np.minimum(size[:, None], size[None])
+    return _keep_best(dets, (box_iou(dets.boxes, dets.boxes) >= SAME_CORNER_IOU) | close)
 
 
 def one_per_class(dets: Detections) -> Detections:
-    return _keep_best(dets, lambda i, j: dets.classes[i] == dets.classes[j])
+    return _keep_best(dets, dets.classes[:, None] == dets.classes[None])
 
 
 @dataclass

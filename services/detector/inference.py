@@ -16,7 +16,9 @@ from services.core.errors import CardError, ConfigError
 from .decode import Detections, Letterbox, Layout, decode, detect_layout, nms, to_blob
 
 
-SHIPPED_MODEL = Path(__file__).with_name("weights") / "cards-detector.onnx"
+SHIPPED_MODEL = Path(__file__).with_name("weights") / "cards-detector.onnx"  # 480 x 640 input
+# the same weights for a 256 x 640 input: the rack's rows cropped from the photo, at half the cost
+SHIPPED_RACK_MODEL = SHIPPED_MODEL.with_name("cards-detector-rack.onnx")
 
 
 def read_metadata(path: Path) -> tuple[dict, tuple[int, int] | None]:

@@ -19,16 +19,19 @@ from services.core.errors import BadRequest
 from services.core.zservice import Binary, Client, Service
 from .annotate import annotate
 from .filters import read_rack
-from .inference import Model
+from .inference import SHIPPED_RACK_MODEL, Model
+
+ROI_MARGIN = 0.06  # of the photo's height, above and below the rows' bands
 
 
 class RackReader:
-    """Model + the paper's filters + the cell geometry: a rack photo in, the 13 cards out."""
+    """Model + the paper's filters + the cell geometry: a rack photo in, the 13 cards out.
+    Only the band of the photo that holds the rack's rows goes to the model."""
 
     def __init__(self, config: CellConfig, model: Model | None = None):
         self.config = config
         settings = config.detector
-        self.model = model or Model(settings.model)
+        self.model = model or Model(settings.model or SHIPPED_RACK_MODEL)
         geometry = Geometry(config.cell)
         intrinsics = config.camera.intrinsics
         self.slot_pixels = geometry.slot_index_pixels(intrinsics)
@@ -36,13 +39,17 @@ class RackReader:
         rows = config.calibration.camera_to_base
         self.camera_to_base = np.array(rows) if rows else None
         self.intrinsics = intrinsics
+        margin = ROI_MARGIN * intrinsics.height
+        self.roi = (max(0.0, min(lo for lo, _ in self.bands) - margin),
+                    min(float(intrinsics.height), max(hi for _, hi in self.bands) + margin))
 
     def read(self, image: np.ndarray) -> tuple[dict, np.ndarray]:
         started = time.perf_counter()
         sx = self.intrinsics.width / image.shape[1]
         sy = self.intrinsics.height / image.shape[0]
-        dets = self.model.detect(image, self.config.detector.confidence, self.config.detector.nms_iou)
-        dets.boxes = dets.boxes * np.array([sx, sy, sx, sy], np.float32)  # into the calibrated frame size
+        top, bottom = int(self.roi[0] / sy), int(np.ceil(self.roi[1] / sy))
+        dets = self.model.detect(image[top:bottom], self.config.detector.confidence, self.config.detector.nms_iou)
+        dets.boxes = (dets.boxes + np.array([0, top, 0, top], np.float32)) * np.array([sx, sy, sx, sy], np.float32)
         result = read_rack(dets, self.bands, self.slot_pixels, self.config.detector.accept_confidence)
         cards = []
         for box, score, cls, slot in zip(result.dets.boxes, result.dets.scores, result.dets.classes, result.slots):

@@ -205,9 +205,7 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, hw=EXPORT_HW) -> 
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     net = CornerNet(len(DETECTOR_CLASSES), state.get("width", state.get("settings", {}).get("width", 64)))
     net.load_state_dict(state["ema"])
-    path = export_onnx(net, Path(out), hw, extra={"checkpoint": str(checkpoint), "epoch": state.get("epoch", "")})
-    torch.save({"ema": net.state_dict(), "width": net.heads[0].cls[0][0][0].in_channels}, Path(out).with_suffix(".pt"))
-    return path
+    return export_onnx(net, Path(out), hw, extra={"checkpoint": Path(checkpoint).name, "epoch": state.get("epoch", "")})
 
 
 # --- the loop --------------------------------------------------------------------------------
