@@ -41,8 +41,6 @@ class ConductorService:
         self.cell = ZenohCell(Client(session, config.prefix), self.service, self.out_dir)
         self.round: Round | None = None
         self._thread: threading.Thread | None = None
-        self.finished = threading.Event()
-        self.report: dict | None = None
         self._last_phase = None
         self.service.update_state(phase="idle", round=None)
         for verb, handler, request in (("start", self.start, StartRequest), ("pause", self.pause, None),
@@ -63,7 +61,6 @@ class ConductorService:
 
     def _launch(self, round_id: int) -> None:
         self.round = Round(self.cell, self.journal, self.config.conductor, self._notify)
-        self.finished.clear()
         self._thread = threading.Thread(target=self._run, args=(round_id,), name="round", daemon=True)
         self._thread.start()
 
@@ -71,14 +68,12 @@ class ConductorService:
         try:
             state = self.round.run(round_id)
             if state["phase"] == "done":
-                self.report = self._write_report(round_id)
+                self._write_report(round_id)
         except Exception as exc:  # the round must never die silently
             self.service.log.exception("round %s stopped", round_id)
             self._notify({**self.round.state, "phase": "failed", "last_error": f"{type(exc).__name__}: {exc}"})
-        finally:
-            self.finished.set()
 
-    def _write_report(self, round_id: int) -> dict:
+    def _write_report(self, round_id: int) -> None:
         record = self.journal.round(round_id)
         facts = record["facts"]
         world = self.cell.world()
@@ -91,7 +86,6 @@ class ConductorService:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         (self.out_dir / "round.json").write_text(json.dumps(report, indent=2))
         self.service.update_state(report=str(self.out_dir / "round.json"), every_card_placed=report["every_card_placed"])
-        return report
 
     # --- commands --------------------------------------------------------------------------------
     def start(self, request: StartRequest) -> dict:

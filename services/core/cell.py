@@ -11,7 +11,7 @@ from functools import cached_property
 
 import numpy as np
 
-from .poses import matrix_to_pose, pose_to_matrix
+from .poses import pose_to_matrix
 from .config import GeometryConfig, Intrinsics
 
 CARD_W, CARD_H, CARD_T = 63.0, 88.0, 0.3  # mm
