@@ -14,7 +14,7 @@ from services.core.cards import DETECTOR_CLASSES, full_deck
 from services.core.cell import CARD_H, CARD_W, Geometry
 from services.core.config import CellConfig
 from .cardface import PX_PER_MM, STYLE_NAMES, render_face
-from .twin import CardState, Twin
+from .twin import Twin
 
 MODEL_SIZE = (640, 480)
 
@@ -47,8 +47,7 @@ def rack_photo(twin: Twin, rng: np.random.Generator, styles=STYLE_NAMES):
     deck = full_deck()
     cards = [deck[int(i)] for i in rng.permutation(52)[:13]]
     twin.deal(cards, style=style)
-    for slot, card in enumerate(cards):
-        twin._set_card(card, CardState("rack", twin.geometry.slot_card(slot), slot=slot))
+    twin.fill_rack(cards)
     offset = [*rng.uniform(-8, 8, 3), *rng.uniform(-1.5, 1.5, 3)]
     camera = nudged_camera(twin.geometry, offset)
     return twin.render(camera), cards, index_boxes(twin, cards, camera, style, 1.0), style

@@ -168,6 +168,12 @@ class Twin:
             self._set_card(card, CardState("box", self.geometry.box_card(k), index=k))
         return list(cards)
 
+    @_locked
+    def fill_rack(self, cards: list[Card]) -> None:
+        """Put dealt cards straight into rack slots 0.. (for photos, without moving the arm)."""
+        for slot, card in enumerate(cards):
+            self._set_card(card, CardState("rack", self.geometry.slot_card(slot), slot=slot))
+
     def _set_card(self, card: Card, state: CardState) -> None:
         self.cards[card] = state
         T = state.pose

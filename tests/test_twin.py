@@ -94,13 +94,11 @@ def test_sucker_takes_only_the_top_card_and_squirts_it_off(twin):
 
 def test_a_dealt_photo_shows_every_upper_index(twin):
     from services.core.config import CellConfig as C
-    from sim.twin import CardState
 
     config = C()
     g = Geometry(config.cell)
     cards = twin.deal(seed=11)
-    for slot, card in enumerate(cards):
-        twin._set_card(card, CardState("rack", g.slot_card(slot), slot=slot))
+    twin.fill_rack(cards)
     camera = g.camera_at_photo
     image = twin.render(camera)
     assert image.shape == (config.camera.intrinsics.height, config.camera.intrinsics.width, 3)

@@ -41,7 +41,7 @@ def _parse_names(yaml_path: Path) -> list[str]:
     if inline.startswith("["):
         return [n.strip().strip("'\"") for n in inline.strip("[]").split(",") if n.strip()]
     names: dict[int, str] = {}
-    for i, line in enumerate(text[match.end():].splitlines()):
+    for line in text[match.end():].splitlines():
         if line and not line[0].isspace() and not line.startswith("-"):
             break
         item = line.strip()

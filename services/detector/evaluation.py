@@ -41,7 +41,7 @@ def rack_read_rate(model: Model, photos: int, seed: int, attempts: int = 3, conf
     the conductor does), and how often a wrong read was accepted."""
     from services.conductor.round import NUDGES
     from sim.photos import nudged_camera
-    from sim.twin import CardState, Twin
+    from sim.twin import Twin
     from .service import RackReader
 
     config = config or CellConfig()
@@ -50,12 +50,10 @@ def rack_read_rate(model: Model, photos: int, seed: int, attempts: int = 3, conf
     rng = np.random.default_rng(seed)
     first = within = wrong = 0
     times, failures = [], []
-    styles = ("classic",)  # the twin's deck
     try:
         for k in range(photos):
-            cards = [c for c in twin.deal(seed=int(rng.integers(1 << 31)), style=styles[k % len(styles)])]
-            for slot, card in enumerate(cards):
-                twin._set_card(card, CardState("rack", twin.geometry.slot_card(slot), slot=slot))
+            cards = twin.deal(seed=int(rng.integers(1 << 31)))  # the twin's own deck style
+            twin.fill_rack(cards)
             truth = {slot: str(card) for slot, card in enumerate(cards)}
             for attempt in range(attempts):
                 photo = twin.render(nudged_camera(twin.geometry, NUDGES[attempt % len(NUDGES)]))
