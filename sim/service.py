@@ -35,10 +35,9 @@ class SimService:
     def __init__(self, session: zenoh.Session, config: CellConfig, twin: Twin):
         self.twin = twin
         self.config = config
-        self.service = Service(session, config.prefix, "sim")
+        self.service = Service(session, config.prefix, "sim", twin.state())
         self.service.command("deal", self.deal, DealRequest)
         self.service.command("render", self.render, RenderRequest)
-        self.refresh()
 
     def refresh(self) -> None:
         """Publish the twin's state (called after anything that may have moved a card)."""

@@ -196,3 +196,18 @@ def test_zenoh_cli_reads_state_and_never_runs_commands(router_process, tmp_path)
         assert {"phase": "idle", "cards": 13} in [json.loads(line) for line in out.stdout.splitlines() if line.strip()]
         assert not invoked.is_set()
         service.close()
+
+
+def test_a_service_is_never_seen_without_its_state(sessions):
+    """The initial state is in place before the liveliness token: whoever sees the service alive
+    reads that state, never an empty one."""
+    client = Client(sessions(), PREFIX)
+    seen = []
+    token_watch = client.session.liveliness().declare_subscriber(
+        f"{PREFIX}/@alive/ready", lambda sample: seen.append(str(sample.kind)))
+    time.sleep(0.2)
+    service = Service(sessions(), PREFIX, "ready", {"phase": "idle"})
+    assert wait_until(lambda: seen, 3)
+    assert client.state("ready") == {"phase": "idle"}
+    token_watch.undeclare()
+    service.close()

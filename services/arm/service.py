@@ -62,13 +62,13 @@ class ArmService:
         else:
             self._own_twin = None
         self.backend = make_backend(config, twin)
-        self.service = Service(session, config.prefix, "arm")
+        self.controller = ArmController(config, self.backend, self._changed)
+        c = self.controller
+        self.service = Service(session, config.prefix, "arm", c.state())
         if config.arm.backend is Kind.SIM and self._own_twin is not None:
             from sim.service import SimService
 
             self.sim = SimService(session, config, twin)
-        self.controller = ArmController(config, self.backend, self._changed)
-        c = self.controller
         self.service.command("move", lambda r: c.move_pose(r.pose, r.op) if r.pose else c.move_joints(r.joints, r.op),
                              MoveRequest)
         self.service.command("grip", lambda r: c.grip(r.closed), GripRequest)
@@ -76,7 +76,6 @@ class ArmService:
         self.service.command("play_card", lambda r: c.play_card(r.slot, r.place, r.index, r.op), PlayCardRequest)
         self.service.command("photo_pose", lambda r: c.photo_pose(r.offset, r.op), PhotoRequest)
         self.service.command("clear_fault", c.clear_fault)
-        self._changed(c.state())
 
     def _changed(self, state: dict) -> None:
         self.service.update_state(**state)

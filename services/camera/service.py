@@ -29,19 +29,21 @@ class CameraService:
     def __init__(self, session: zenoh.Session, config: CellConfig):
         self.config = config
         self.camera = make_camera(config, session)
-        self.service = Service(session, config.prefix, "camera")
         self.frames = 0
         self._hz = config.camera.stream_hz
+        self.service = Service(session, config.prefix, "camera", self._state())
         self._stop = threading.Event()
         self.service.command("capture", self.capture)
         self.service.command("stream", self.stream, StreamRequest)
-        self._publish_state()
         self._streamer = threading.Thread(target=self._stream_loop, name="camera-stream", daemon=True)
         self._streamer.start()
 
+    def _state(self) -> dict:
+        return {"backend": self.config.camera.backend.value, "frames": self.frames, "stream_hz": self._hz,
+                "width": self.config.camera.intrinsics.width, "height": self.config.camera.intrinsics.height}
+
     def _publish_state(self) -> None:
-        self.service.update_state(backend=self.config.camera.backend.value, frames=self.frames, stream_hz=self._hz,
-                                  width=self.config.camera.intrinsics.width, height=self.config.camera.intrinsics.height)
+        self.service.update_state(**self._state())
 
     def _frame(self) -> Binary:
         image = self.camera.capture()

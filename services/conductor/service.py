@@ -37,12 +37,11 @@ class ConductorService:
         self.config = config
         self.out_dir = Path(out_dir or config.conductor.out_dir)
         self.journal = Journal(config.conductor.journal)
-        self.service = Service(session, config.prefix, "conductor")
+        self.service = Service(session, config.prefix, "conductor", {"phase": "idle", "round": None})
         self.cell = ZenohCell(Client(session, config.prefix), self.service, self.out_dir)
         self.round: Round | None = None
         self._thread: threading.Thread | None = None
         self._last_phase = None
-        self.service.update_state(phase="idle", round=None)
         for verb, handler, request in (("start", self.start, StartRequest), ("pause", self.pause, None),
                                        ("resume", self.resume, None), ("abort", self.abort, None),
                                        ("confirm", self.confirm, ConfirmRequest)):

@@ -67,13 +67,15 @@ class Service:
     blocks state queries or other verbs.
     """
 
-    def __init__(self, session: zenoh.Session, prefix: str, name: str):
+    def __init__(self, session: zenoh.Session, prefix: str, name: str, state: dict | None = None):
+        """``state`` is the state the service shows from its first moment: it is in place before
+        the state queryable and the liveliness token exist, so no caller ever reads ``{}``."""
         self.session = session
         self.prefix = prefix
         self.name = name
         self.log = logging.getLogger(f"poker.{name}")
         self._lock = threading.Lock()
-        self._state: dict = {}
+        self._state: dict = dict(state or {})
         self._closed = False
         self._entities: list = []
         self._workers: list[threading.Thread] = []

@@ -73,12 +73,11 @@ class DetectorService:
         self.config = config
         self.reader = reader or RackReader(config)
         self.client = Client(session, config.prefix)
-        self.service = Service(session, config.prefix, "detector")
+        self.service = Service(session, config.prefix, "detector", {
+            "model": str(self.reader.model.path), "input": list(self.reader.model.input_hw),
+            "confidence": config.detector.confidence, "bands": self.reader.bands, "detections": 0, "last": None})
         self.out = Path(config.detector.annotated_dir)
         self.count = 0
-        self.service.update_state(model=str(self.reader.model.path), input=list(self.reader.model.input_hw),
-                                  confidence=config.detector.confidence, bands=self.reader.bands, detections=0,
-                                  last=None)
         self.service.command("detect", self.detect, binary=True)
 
     def detect(self, payload: Binary) -> dict:

@@ -31,10 +31,9 @@ class StrategyService:
         self.strategies = {name: make_strategy(name, settings.tables, settings.monte_carlo_s, settings.seed)
                            for name in STRATEGIES}
         self.judge = make_judge(settings.tables)
-        self.service = Service(session, config.prefix, "strategy")
-        self.service.update_state(strategy=self.default, strategies=list(STRATEGIES),
-                                  tables=settings.tables or str(DEFAULT_TABLES), tables_meta=self.judge.tables.meta,
-                                  monte_carlo_s=settings.monte_carlo_s, arranged=0)
+        self.service = Service(session, config.prefix, "strategy", {
+            "strategy": self.default, "strategies": list(STRATEGIES), "tables": settings.tables or str(DEFAULT_TABLES),
+            "tables_meta": self.judge.tables.meta, "monte_carlo_s": settings.monte_carlo_s, "arranged": 0})
         self.service.command("arrange", self.arrange, ArrangeRequest)
 
     def arrange(self, request: ArrangeRequest) -> dict:
