@@ -10,7 +10,7 @@ import torch
 from services.core.cards import DETECTOR_CLASSES
 from services.detector.decode import Detections, Layout, detect_layout
 from services.detector.filters import in_bands, one_per_class, one_per_corner, read_rack
-from services.detector.inference import Model
+from services.detector.inference import SHIPPED_MODEL, Model
 
 NC = 52
 # two known boxes (x1, y1, x2, y2 in model input pixels) with their classes and scores
@@ -178,3 +178,37 @@ def test_short_training_run_exports_a_loadable_model(tmp_path):
     model.detect(np.zeros((480, 640, 3), np.uint8))
     assert model.layout is Layout.YOLOV8
     assert (tmp_path / "run" / "training.png").exists() and (tmp_path / "run" / "log.csv").read_text().startswith("epoch")
+
+
+def test_a_stopped_training_run_resumes_as_if_it_had_not_stopped(tmp_path):
+    from services.detector.synthetic import write_yolo_dataset
+    from services.detector.train import TrainSettings, resume_settings, train
+
+    data = write_yolo_dataset(tmp_path / "data", 4, seed=5, progress=False).parent
+
+    def settings(out):
+        return TrainSettings(train=[str(data)], val=None, out=str(tmp_path / out), epochs=2, steps_per_epoch=2,
+                             batch=2, crop=160, threads=1)
+
+    train(settings("straight"), log=lambda *_: None)
+
+    def crash_after_first_epoch(line):
+        if '"epoch": 1' in line:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(settings("stopped"), log=crash_after_first_epoch)
+    resumed = train(resume_settings(tmp_path / "stopped" / "last.pt"), log=lambda *_: None)
+    assert [r["epoch"] for r in resumed["history"]] == [1, 2]
+    straight = torch.load(tmp_path / "straight" / "cards-detector.pt", weights_only=False)["ema"]
+    again = torch.load(tmp_path / "stopped" / "cards-detector.pt", weights_only=False)["ema"]
+    for name, value in straight.items():
+        assert torch.allclose(value.float(), again[name].float(), atol=1e-6), name
+
+
+def test_resume_refuses_a_checkpoint_without_optimizer_state():
+    from services.core.errors import ConfigError
+    from services.detector.train import resume_settings
+
+    with pytest.raises(ConfigError, match="not a resumable checkpoint"):
+        resume_settings(SHIPPED_MODEL.with_suffix(".pt"))

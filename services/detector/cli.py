@@ -3,6 +3,7 @@
     poker-detector [serve] [--config FILE]            run the service
     poker-detector synth --out DIR --count N --seed S  write a synthetic YOLO-format dataset
     poker-detector train [--data DIR]... [--out DIR]   train (and export) the project's detector
+    poker-detector train --resume RUN/last.pt         go on with a stopped training run
     poker-detector eval [--data DIR] [--model M]       mAP on a YOLO-format dataset
 """
 from __future__ import annotations
@@ -36,8 +37,10 @@ def _synth(args) -> int:
 
 
 def _train(args) -> int:
-    from .train import TrainSettings, train
+    from .train import TrainSettings, resume_settings, train
 
+    if args.resume:
+        return _report(train(resume_settings(args.resume)))
     data = args.data or []
     synthetic = args.synthetic
     if not data:  # the synthetic recipe of the shipped model
@@ -60,7 +63,10 @@ def _train(args) -> int:
                              seed=args.seed, threads=args.threads, steps_per_epoch=args.steps,
                              init=args.init, synthetic=synthetic, synthetic_ratio=args.synthetic_ratio,
                              extra={"command": " ".join(sys.argv)})
-    result = train(settings)
+    return _report(train(settings))
+
+
+def _report(result: dict) -> int:
     print(json.dumps({"onnx": result["onnx"], "train_wall_s": result["train_wall_s"],
                       "final": result["history"][-1]}))
     return 0
@@ -111,6 +117,7 @@ def main(argv=None) -> int:
     p.add_argument("--from", dest="init", help="fine-tune from this model (.onnx with its .pt, or .pt)")
     p.add_argument("--synthetic", help="synthetic dataset to mix in")
     p.add_argument("--synthetic-ratio", type=float, default=0.0, help="share of synthetic images per batch")
+    p.add_argument("--resume", metavar="LAST_PT", help="go on with a stopped run from its last.pt (its own settings)")
     p = sub.add_parser("export", help="export a training checkpoint (its EMA weights) to ONNX")
     p.add_argument("checkpoint")
     p.add_argument("--out", default=DEFAULT_MODEL)

@@ -1,8 +1,9 @@
 """Training the project's own detector on the CPU, and its export to ONNX (YOLOv8 layout).
 
 Deterministic given the seed: data order, crops and initial weights come from seeded RNGs.
-Writes to ``out``: ``last.pt`` after every epoch (nothing lost on a crash), ``log.jsonl`` and
-``log.csv`` (losses and mAP per epoch), ``training.png`` (the curves), and the exported model.
+Writes to ``out``: ``last.pt`` after every epoch (weights, optimizer, history: ``resume`` goes on
+from it exactly as if the run had not stopped), ``log.jsonl`` and ``log.csv`` (losses and mAP per
+epoch), ``training.png`` (the curves), and the exported model.
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ import torch
 from torch.nn import functional as F
 
 from services.core.cards import DETECTOR_CLASSES
+from services.core.errors import ConfigError
 from .dataset import Item, load_dataset
 from .decode import Layout, decode, nms
 from .metrics import Evaluator
@@ -43,6 +45,7 @@ class TrainSettings:
     steps_per_epoch: int = 0  # 0: one crop per training image per epoch
     val_images: int = 200
     init: str | None = None  # fine-tune from this checkpoint (.pt, or an .onnx with a .pt beside it)
+    resume: str | None = None  # a run's last.pt: go on from the epoch it ended
     synthetic: str | None = None  # mixed in with ``synthetic_ratio`` (share of each batch)
     synthetic_ratio: float = 0.0
     export_hw: tuple[int, int] = EXPORT_HW
@@ -219,6 +222,17 @@ def _load_init(net: CornerNet, init: str) -> None:
     net.load_state_dict(state["ema"] if "ema" in state else state)
 
 
+def resume_settings(checkpoint: str | Path) -> TrainSettings:
+    """The settings of the run that wrote ``checkpoint`` (its ``last.pt``), set to resume from it."""
+    if not Path(checkpoint).exists():
+        raise FileNotFoundError(f"{checkpoint}: no such checkpoint")
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    if not isinstance(state, dict) or "optimizer" not in state or "settings" not in state:
+        raise ConfigError(f"{checkpoint}: not a resumable checkpoint (no optimizer state; "
+                         "it was written by an older version or is an exported model)")
+    return TrainSettings(**{**state["settings"], "resume": str(checkpoint)})
+
+
 def _ema_decay(updates: int) -> float:
     return 0.9995 * (1 - math.exp(-updates / 1000))
 
@@ -240,17 +254,25 @@ def train(settings: TrainSettings, log=print) -> dict:
     synthetic = load_dataset(s.synthetic) if s.synthetic and s.synthetic_ratio > 0 else None
     val = load_dataset(s.val)[: s.val_images] if s.val else []
     net = CornerNet(len(DETECTOR_CLASSES), s.width)
-    if s.init:
+    if s.init and not s.resume:
         _load_init(net, s.init)
     ema = copy.deepcopy(net).eval()
     opt = torch.optim.AdamW(net.parameters(), lr=s.lr, weight_decay=5e-4)
     batches = Batches(items, synthetic, s)
     steps_per_epoch = s.steps_per_epoch or max(1, len(items) // s.batch)
     total = steps_per_epoch * s.epochs
+    history, first_epoch, elapsed = [], 0, 0.0
+    if s.resume:
+        state = torch.load(s.resume, map_location="cpu", weights_only=False)
+        net.load_state_dict(state["model"])
+        ema.load_state_dict(state["ema"])
+        opt.load_state_dict(state["optimizer"])
+        history, first_epoch, elapsed = state["history"], state["epoch"], state["elapsed_s"]
     log(f"training on {len(items)} images ({sum(len(i.classes) for i in items)} boxes), "
-        f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters, {s.epochs} epochs x {steps_per_epoch} steps")
-    history, step, started = [], 0, time.time()
-    for epoch in range(s.epochs):
+        f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters, {s.epochs} epochs x {steps_per_epoch} steps"
+        + (f", resuming after epoch {first_epoch}" if s.resume else ""))
+    step, started = first_epoch * steps_per_epoch, time.time() - elapsed
+    for epoch in range(first_epoch, s.epochs):
         net.train()
         sums = np.zeros(3)
         for i, (x, targets) in enumerate(batches.epoch(epoch)):
@@ -267,7 +289,8 @@ def train(settings: TrainSettings, log=print) -> dict:
                 for e, p in zip(ema.state_dict().values(), net.state_dict().values()):
                     e.copy_(e * d + p.detach() * (1 - d)) if e.dtype.is_floating_point else e.copy_(p)
             sums += [loss.item(), cls_loss.item(), box_loss.item()]
-            _progress(epoch, s.epochs, i + 1, steps_per_epoch, sums / (i + 1), step, total, started)
+            _progress(epoch, s.epochs, i + 1, steps_per_epoch, sums / (i + 1), step - first_epoch * steps_per_epoch,
+                      total - step, time.time() - started - elapsed)
         print(file=sys.stderr)
         record = {"epoch": epoch + 1, "loss": sums[0] / steps_per_epoch, "cls_loss": sums[1] / steps_per_epoch,
                   "box_loss": sums[2] / steps_per_epoch, "lr": opt.param_groups[0]["lr"],
@@ -276,10 +299,11 @@ def train(settings: TrainSettings, log=print) -> dict:
             metrics = evaluate(ema, val, s.export_hw)
             record.update(map50=metrics["map50"], map50_95=metrics["map50_95"])
         history.append(record)
-        log(json.dumps(record))
-        torch.save({"ema": ema.state_dict(), "model": net.state_dict(), "epoch": epoch + 1,
-                    "settings": asdict(s)}, out / "last.pt")
+        torch.save({"ema": ema.state_dict(), "model": net.state_dict(), "optimizer": opt.state_dict(),
+                    "epoch": epoch + 1, "history": history, "elapsed_s": time.time() - started,
+                    "settings": {**asdict(s), "resume": None}}, out / "last.pt")
         _write_logs(out, history)
+        log(json.dumps(record))
     onnx_path = export_onnx(ema, out / f"{s.model_name}.onnx", s.export_hw,
                             extra={"seed": s.seed, "epochs": s.epochs, "train_wall_s": round(time.time() - started),
                                    **s.extra})
@@ -287,9 +311,9 @@ def train(settings: TrainSettings, log=print) -> dict:
     return {"onnx": str(onnx_path), "history": history, "train_wall_s": round(time.time() - started, 1)}
 
 
-def _progress(epoch, epochs, i, steps, means, step, total, started) -> None:
-    elapsed = time.time() - started
-    eta = elapsed / step * (total - step)
+def _progress(epoch, epochs, i, steps, means, done, left, elapsed) -> None:
+    """One progress line; ``done`` steps took ``elapsed`` s in this process, ``left`` remain."""
+    eta = elapsed / max(1, done) * left
     width = 24
     filled = int(width * i / steps)
     print(f"\repoch {epoch + 1}/{epochs} [{'#' * filled}{'.' * (width - filled)}] {i}/{steps} "
