@@ -14,10 +14,10 @@ from services.conductor.robot import SERVICES, play_round, start_cell, start_ser
 from services.conductor.round import expected_places
 from services.core.config import CellConfig, ZenohConfig, ZenohMode, load_config
 from services.core.zservice import Client, open_session, wait_until
-from services.detector.inference import SHIPPED_MODEL
+from services.detector.inference import SHIPPED_RACK_MODEL
 from conftest import ROOT, free_port
 
-MODEL = SHIPPED_MODEL
+MODEL = SHIPPED_RACK_MODEL
 needs_model = pytest.mark.skipif(not MODEL.exists(), reason="the shipped detector model is not built yet")
 
 

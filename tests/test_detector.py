@@ -154,6 +154,14 @@ def test_the_13_card_acceptance_rule():
     assert not weak.ok and weak.problem == "10S in slot 4 read with confidence 0.30 < 0.50"
 
 
+def test_row_strips_widen_each_band_and_merge_those_that_overlap():
+    from services.detector.service import row_strips
+
+    assert row_strips([(400, 480), (100, 180)], 1000, margin=0.05) == [(50, 230), (350, 530)]
+    assert row_strips([(100, 180), (200, 260)], 1000, margin=0.05) == [(50, 310)]
+    assert row_strips([(10, 60), (950, 990)], 1000, margin=0.05) == [(0, 110), (900, 1000)]
+
+
 def test_metrics_perfect_and_wrong_predictions():
     from services.detector.metrics import Evaluator
 
@@ -212,3 +220,41 @@ def test_resume_refuses_a_checkpoint_without_optimizer_state():
 
     with pytest.raises(ConfigError, match="not a resumable checkpoint"):
         resume_settings(SHIPPED_MODEL.with_suffix(".pt"))
+
+
+def test_the_shipped_rack_model_reads_a_twin_photo_through_the_service(sessions, tmp_path):
+    """A JPEG of a dealt rack in, through Zenoh: the 13 cards, each in its slot, and the
+    annotated picture written and published."""
+    import cv2
+    from dataclasses import replace
+
+    from services.core.config import CellConfig
+    from services.core.zservice import Binary, Client, wait_until
+    from services.detector.service import DetectorService
+    from sim.photos import nudged_camera
+    from sim.twin import Twin
+
+    config = CellConfig()
+    config = replace(config, detector=replace(config.detector, annotated_dir=str(tmp_path)))
+    twin = Twin(config)
+    try:
+        cards = twin.deal(seed=11)
+        twin.fill_rack(cards)
+        photo = twin.render(nudged_camera(twin.geometry, [3, -3, 0, 0, 0, 0]))
+    finally:
+        twin.close()
+    service = DetectorService(sessions(), config)
+    watcher = sessions()
+    published = []
+    watcher.declare_subscriber(f"{config.prefix}/detector/annotated", published.append)
+    try:
+        jpeg = cv2.imencode(".jpg", photo, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+        reply = Client(sessions(), config.prefix).call("detector", "detect", Binary(jpeg), timeout=30)
+    finally:
+        service.close()
+    assert reply["ok"], reply["problem"]
+    assert [(c["slot"], c["card"]) for c in reply["cards"]] == [(i, str(card)) for i, card in enumerate(cards)]
+    assert service.reader.model.input_hw == (192, 640)  # the rack model, not the full-frame one
+    assert cv2.imread(reply["annotated"]) is not None
+    assert wait_until(lambda: published, timeout=5)
+    assert bytes(published[-1].payload.to_bytes())[:2] == b"\xff\xd8"

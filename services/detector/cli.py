@@ -122,7 +122,7 @@ def main(argv=None) -> int:
     p.add_argument("checkpoint")
     p.add_argument("--out", default=DEFAULT_MODEL)
     p.add_argument("--hw", type=int, nargs=2, default=[480, 640], metavar=("H", "W"),
-                   help="input size (multiples of 16); 256 640 for the rack model")
+                   help="input size (multiples of 16); 192 640 for the rack model")
     p = sub.add_parser("eval", help="evaluate a model")
     p.add_argument("--data", help="YOLO-format dataset (default: a held-out synthetic set)")
     p.add_argument("--model", default=DEFAULT_MODEL)

@@ -17,7 +17,7 @@ from .decode import Detections, Letterbox, Layout, decode, detect_layout, nms, t
 
 
 SHIPPED_MODEL = Path(__file__).with_name("weights") / "cards-detector.onnx"  # 480 x 640 input
-# the same weights for a 256 x 640 input: the rack's rows cropped from the photo, at half the cost
+# the same weights for a 192 x 640 input: the two rows' strips of a photo stacked, at under half the cost
 SHIPPED_RACK_MODEL = SHIPPED_MODEL.with_name("cards-detector-rack.onnx")
 
 

@@ -18,15 +18,30 @@ from services.core.config import CellConfig
 from services.core.errors import BadRequest
 from services.core.zservice import Binary, Client, Service
 from .annotate import annotate
+from .decode import Detections
 from .filters import read_rack
 from .inference import SHIPPED_RACK_MODEL, Model
 
-ROI_MARGIN = 0.06  # of the photo's height, above and below the rows' bands
+STRIP_MARGIN = 0.06  # of the photo's height, above and below each row's band: half an index and more
+
+
+def row_strips(bands, height: float, margin: float = STRIP_MARGIN) -> list[tuple[float, float]]:
+    """The horizontal strips of the photo (top, bottom; camera pixels) that hold the rows'
+    indices: each band widened by ``margin``, overlapping strips merged, top to bottom."""
+    strips: list[tuple[float, float]] = []
+    for lo, hi in sorted(bands):
+        top, bottom = max(0.0, lo - margin * height), min(float(height), hi + margin * height)
+        if strips and top <= strips[-1][1]:
+            strips[-1] = (strips[-1][0], max(strips[-1][1], bottom))
+        else:
+            strips.append((top, bottom))
+    return strips
 
 
 class RackReader:
     """Model + the paper's filters + the cell geometry: a rack photo in, the 13 cards out.
-    Only the band of the photo that holds the rack's rows goes to the model."""
+    Only the rows' strips of the photo go to the model, stacked into one image: the rest of
+    the photo holds no index the filters would keep."""
 
     def __init__(self, config: CellConfig, model: Model | None = None):
         self.config = config
@@ -39,17 +54,27 @@ class RackReader:
         rows = config.calibration.camera_to_base
         self.camera_to_base = np.array(rows) if rows else None
         self.intrinsics = intrinsics
-        margin = ROI_MARGIN * intrinsics.height
-        self.roi = (max(0.0, min(lo for lo, _ in self.bands) - margin),
-                    min(float(intrinsics.height), max(hi for _, hi in self.bands) + margin))
+        self.strips = row_strips(self.bands, intrinsics.height)
+
+    def _detect_strips(self, image: np.ndarray) -> Detections:
+        """Detections in the photo's pixels from the stacked strips of ``image``."""
+        sy = image.shape[0] / self.intrinsics.height
+        spans = [(int(top * sy), int(np.ceil(bottom * sy))) for top, bottom in self.strips]
+        dets = self.model.detect(np.vstack([image[a:b] for a, b in spans]), self.config.detector.confidence,
+                                 self.config.detector.nms_iou)
+        starts = np.cumsum([0] + [b - a for a, b in spans])  # where each strip begins in the stack
+        centre = (dets.boxes[:, 1] + dets.boxes[:, 3]) / 2
+        strip = np.clip(np.searchsorted(starts, centre, side="right") - 1, 0, len(spans) - 1)
+        shift = np.array([a for a, _ in spans], np.float32)[strip] - starts[strip]
+        dets.boxes = dets.boxes + np.stack([np.zeros_like(shift), shift] * 2, 1).astype(np.float32)
+        return dets
 
     def read(self, image: np.ndarray) -> tuple[dict, np.ndarray]:
         started = time.perf_counter()
         sx = self.intrinsics.width / image.shape[1]
         sy = self.intrinsics.height / image.shape[0]
-        top, bottom = int(self.roi[0] / sy), int(np.ceil(self.roi[1] / sy))
-        dets = self.model.detect(image[top:bottom], self.config.detector.confidence, self.config.detector.nms_iou)
-        dets.boxes = (dets.boxes + np.array([0, top, 0, top], np.float32)) * np.array([sx, sy, sx, sy], np.float32)
+        dets = self._detect_strips(image)
+        dets.boxes = dets.boxes * np.array([sx, sy, sx, sy], np.float32)
         result = read_rack(dets, self.bands, self.slot_pixels, self.config.detector.accept_confidence)
         cards = []
         for box, score, cls, slot in zip(result.dets.boxes, result.dets.scores, result.dets.classes, result.slots):
