@@ -68,7 +68,9 @@ def main() -> None:
           f"within 3 photos {r['within_3_rate']:.1%}, wrong reads accepted {r['wrong_accepted']}")
     meta = model.meta
     if "train_wall_s" in meta:
-        print(f"training wall time of this model: {float(meta['train_wall_s']) / 60:.1f} min ({meta.get('command', '')})")
+        total = float(meta.get("train_wall_s_total", meta["train_wall_s"]))
+        print(f"training wall time of this model: {total / 60:.1f} min in all, its last run "
+              f"{float(meta['train_wall_s']) / 60:.1f} min ({meta.get('command', '')})")
 
 
 if __name__ == "__main__":

@@ -95,3 +95,6 @@ def test_fine_tuning_from_the_shipped_model(canonical, tmp_path):
                                  synthetic_ratio=0.5), log=lambda *_: None)
     model = Model(result["onnx"])
     assert len(model.detect(np.zeros((480, 640, 3), np.uint8)).scores) >= 0 and model.layout is not None
+    # the fine-tuned model's card counts the shipped model's training time and this run's
+    shipped_s = float(Model(MODEL).meta["train_wall_s_total"])
+    assert float(model.meta["train_wall_s_total"]) == pytest.approx(shipped_s + result["train_wall_s"], abs=1.0)

@@ -208,11 +208,15 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, hw=EXPORT_HW) -> 
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     net = CornerNet(len(DETECTOR_CLASSES), state.get("width", state.get("settings", {}).get("width", 64)))
     net.load_state_dict(state["ema"])
-    return export_onnx(net, Path(out), hw, extra={"checkpoint": Path(checkpoint).name, "epoch": state.get("epoch", "")})
+    extra = {"checkpoint": Path(checkpoint).name, "epoch": state.get("epoch", "")}
+    if "train_wall_s_total" in state:
+        extra["train_wall_s_total"] = round(state["train_wall_s_total"])
+    return export_onnx(net, Path(out), hw, extra=extra)
 
 
 # --- the loop --------------------------------------------------------------------------------
-def _load_init(net: CornerNet, init: str) -> None:
+def _load_init(net: CornerNet, init: str) -> float:
+    """Load the weights to fine-tune from; returns the training time (s) already in them."""
     path = Path(init)
     if path.suffix == ".onnx":
         path = path.with_suffix(".pt")
@@ -220,6 +224,7 @@ def _load_init(net: CornerNet, init: str) -> None:
         raise FileNotFoundError(f"{init}: no checkpoint to start from (expected {path})")
     state = torch.load(path, map_location="cpu", weights_only=False)
     net.load_state_dict(state["ema"] if "ema" in state else state)
+    return float(state.get("train_wall_s_total", 0.0))
 
 
 def resume_settings(checkpoint: str | Path) -> TrainSettings:
@@ -254,8 +259,7 @@ def train(settings: TrainSettings, log=print) -> dict:
     synthetic = load_dataset(s.synthetic) if s.synthetic and s.synthetic_ratio > 0 else None
     val = load_dataset(s.val)[: s.val_images] if s.val else []
     net = CornerNet(len(DETECTOR_CLASSES), s.width)
-    if s.init and not s.resume:
-        _load_init(net, s.init)
+    prior_wall_s = _load_init(net, s.init) if s.init and not s.resume else 0.0
     ema = copy.deepcopy(net).eval()
     opt = torch.optim.AdamW(net.parameters(), lr=s.lr, weight_decay=5e-4)
     batches = Batches(items, synthetic, s)
@@ -268,6 +272,7 @@ def train(settings: TrainSettings, log=print) -> dict:
         ema.load_state_dict(state["ema"])
         opt.load_state_dict(state["optimizer"])
         history, first_epoch, elapsed = state["history"], state["epoch"], state["elapsed_s"]
+        prior_wall_s = state["prior_wall_s"]
     log(f"training on {len(items)} images ({sum(len(i.classes) for i in items)} boxes), "
         f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters, {s.epochs} epochs x {steps_per_epoch} steps"
         + (f", resuming after epoch {first_epoch}" if s.resume else ""))
@@ -301,14 +306,17 @@ def train(settings: TrainSettings, log=print) -> dict:
         history.append(record)
         torch.save({"ema": ema.state_dict(), "model": net.state_dict(), "optimizer": opt.state_dict(),
                     "epoch": epoch + 1, "history": history, "elapsed_s": time.time() - started,
+                    "prior_wall_s": prior_wall_s,
                     "settings": {**asdict(s), "resume": None}}, out / "last.pt")
         _write_logs(out, history)
         log(json.dumps(record))
+    wall_s = time.time() - started
     onnx_path = export_onnx(ema, out / f"{s.model_name}.onnx", s.export_hw,
-                            extra={"seed": s.seed, "epochs": s.epochs, "train_wall_s": round(time.time() - started),
-                                   **s.extra})
-    torch.save({"ema": ema.state_dict(), "width": s.width}, out / f"{s.model_name}.pt")
-    return {"onnx": str(onnx_path), "history": history, "train_wall_s": round(time.time() - started, 1)}
+                            extra={"seed": s.seed, "epochs": s.epochs, "train_wall_s": round(wall_s),
+                                   "train_wall_s_total": round(prior_wall_s + wall_s), **s.extra})
+    torch.save({"ema": ema.state_dict(), "width": s.width, "train_wall_s_total": prior_wall_s + wall_s},
+               out / f"{s.model_name}.pt")
+    return {"onnx": str(onnx_path), "history": history, "train_wall_s": round(wall_s, 1)}
 
 
 def _progress(epoch, epochs, i, steps, means, done, left, elapsed) -> None:
