@@ -258,3 +258,12 @@ def test_the_shipped_rack_model_reads_a_twin_photo_through_the_service(sessions,
     assert cv2.imread(reply["annotated"]) is not None
     assert wait_until(lambda: published, timeout=5)
     assert bytes(published[-1].payload.to_bytes())[:2] == b"\xff\xd8"
+
+
+def test_train_resume_names_a_missing_or_unresumable_checkpoint(tmp_path, capsys):
+    from services.detector.cli import main
+
+    assert main(["train", "--resume", str(tmp_path / "gone.pt")]) == 2
+    assert "gone.pt: no such checkpoint" in capsys.readouterr().err
+    assert main(["train", "--resume", str(SHIPPED_MODEL.with_suffix(".pt"))]) == 2
+    assert "not a resumable checkpoint" in capsys.readouterr().err

@@ -59,7 +59,7 @@ def _train(args) -> int:
         synthetic = str(Path(args.workdir) / "synth-mix")
         if not (Path(synthetic) / "data.yaml").exists():
             write_yolo_dataset(Path(synthetic), max(200, args.count // 10), args.seed + 2)
-    settings = TrainSettings(train=data, val=val, out=args.out, epochs=args.epochs, batch=args.batch,
+    settings = TrainSettings(train=data, val=val, out=args.out, epochs=args.epochs, batch=args.batch, lr=args.lr,
                              seed=args.seed, threads=args.threads, steps_per_epoch=args.steps,
                              init=args.init, synthetic=synthetic, synthetic_ratio=args.synthetic_ratio,
                              extra={"command": " ".join(sys.argv)})
@@ -113,6 +113,7 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--steps", type=int, default=0, help="steps per epoch (0: one pass)")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (AdamW, warm-up then cosine)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--from", dest="init", help="fine-tune from this model (.onnx with its .pt, or .pt)")
     p.add_argument("--synthetic", help="synthetic dataset to mix in")
