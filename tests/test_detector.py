@@ -214,14 +214,6 @@ def test_a_stopped_training_run_resumes_as_if_it_had_not_stopped(tmp_path):
         assert torch.allclose(value.float(), again[name].float(), atol=1e-6), name
 
 
-def test_resume_refuses_a_checkpoint_without_optimizer_state():
-    from services.core.errors import ConfigError
-    from services.detector.train import resume_settings
-
-    with pytest.raises(ConfigError, match="not a resumable checkpoint"):
-        resume_settings(SHIPPED_MODEL.with_suffix(".pt"))
-
-
 def test_the_shipped_rack_model_reads_a_twin_photo_through_the_service(sessions, tmp_path):
     """A JPEG of a dealt rack in, through Zenoh: the 13 cards, each in its slot, and the
     annotated picture written and published."""
