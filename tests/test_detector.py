@@ -259,3 +259,33 @@ def test_train_resume_names_a_missing_or_unresumable_checkpoint(tmp_path, capsys
     assert "gone.pt: no such checkpoint" in capsys.readouterr().err
     assert main(["train", "--resume", str(SHIPPED_MODEL.with_suffix(".pt"))]) == 2
     assert "not a resumable checkpoint" in capsys.readouterr().err
+
+
+def test_a_widened_detector_computes_what_the_narrow_one_did():
+    from services.detector.model import CornerNet, flatten, widen
+
+    torch.manual_seed(0)
+    narrow = CornerNet(52, 16)
+    for _ in range(2):  # running statistics that are not the defaults
+        narrow(torch.rand(2, 3, 64, 96))
+    wide = widen(narrow, 24)
+    assert wide.width == 24 and sum(p.numel() for p in wide.parameters()) > sum(p.numel() for p in narrow.parameters())
+    x = torch.rand(2, 3, 64, 96)
+    for mode in ("eval", "train"):
+        getattr(narrow, mode)(), getattr(wide, mode)()
+        for a, b in zip(flatten(narrow(x)), flatten(wide(x))):
+            assert torch.allclose(a, b, atol=1e-5), mode
+    with pytest.raises(ValueError, match="cannot narrow"):
+        widen(wide, 16)
+
+
+def test_train_from_a_wider_model_names_the_width_it_needs(tmp_path, capsys):
+    from services.detector.cli import main
+    from services.detector.synthetic import write_yolo_dataset
+
+    data = tmp_path / "data"
+    write_yolo_dataset(data, 2, seed=1, progress=False)
+    assert main(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--epochs", "1", "--steps", "1",
+                 "--from", str(SHIPPED_MODEL), "--width", "32"]) == 2
+    assert "cannot be fine-tuned at width 32 (--width must be at least 64)" in capsys.readouterr().err
+    assert not (tmp_path / "run" / "last.pt").exists()

@@ -60,7 +60,7 @@ def _train(args) -> int:
         if not (Path(synthetic) / "data.yaml").exists():
             write_yolo_dataset(Path(synthetic), max(200, args.count // 10), args.seed + 2)
     settings = TrainSettings(train=data, val=val, out=args.out, epochs=args.epochs, batch=args.batch, lr=args.lr,
-                             seed=args.seed, threads=args.threads, steps_per_epoch=args.steps,
+                             seed=args.seed, width=args.width, threads=args.threads, steps_per_epoch=args.steps,
                              init=args.init, synthetic=synthetic, synthetic_ratio=args.synthetic_ratio,
                              extra={"command": " ".join(sys.argv)})
     return _report(train(settings))
@@ -115,6 +115,8 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (AdamW, warm-up then cosine)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--width", type=int, default=64,
+                   help="channels of the detector's first level; a narrower --from model is widened to it")
     p.add_argument("--from", dest="init", help="fine-tune from this model (.onnx with its .pt, or .pt)")
     p.add_argument("--synthetic", help="synthetic dataset to mix in")
     p.add_argument("--synthetic-ratio", type=float, default=0.0, help="share of synthetic images per batch")

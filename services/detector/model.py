@@ -58,7 +58,7 @@ class CornerNet(nn.Module):
     def __init__(self, nc: int = 52, width: int = 64):
         super().__init__()
         w = width
-        self.nc = nc
+        self.nc, self.width = nc, width
         # space-to-depth first: no full-resolution activations, which dominate CPU training time
         self.stem = nn.Sequential(nn.PixelUnshuffle(4), conv(48, 32, 3), Residual(32))
         self.p3 = nn.Sequential(conv(32, w, 3, 2), Residual(w), Residual(w), Residual(w))
@@ -72,6 +72,42 @@ class CornerNet(nn.Module):
         f4 = self.lat4(self.p4(c3))
         f3 = self.fuse3(torch.cat([c3, F.interpolate(f4, scale_factor=2.0, mode="nearest")], 1))
         return [head(f) for head, f in zip(self.heads, (f3, f4))]
+
+
+def width_of(weights: dict) -> int:
+    """The ``width`` a CornerNet state dict was built with."""
+    return int(weights["p3.0.0.weight"].shape[0])
+
+
+@torch.no_grad()
+def widen(net: CornerNet, width: int) -> CornerNet:
+    """A wider CornerNet that computes exactly what ``net`` computes, to train on from there.
+
+    Each layer keeps its old channels; the new ones start from fresh weights, and the weights by
+    which an old channel would read a new one start at zero, so the outputs are unchanged until
+    training puts the new channels to use."""
+    if width < net.width:
+        raise ValueError(f"cannot narrow a width-{net.width} detector to {width}")
+    wide = CornerNet(net.nc, width)
+    new_state = wide.state_dict()
+    for name, old in net.state_dict().items():
+        new = new_state[name]
+        if old.shape == new.shape:
+            new.copy_(old)
+            continue
+        rows = slice(0, old.shape[0])
+        if old.dim() == 1:
+            new[rows] = old
+            continue
+        inputs = torch.arange(old.shape[1])
+        if name.startswith("fuse3."):  # its input is cat([p3, upsampled p4]): the second half moves
+            half = net.width
+            inputs = torch.cat([inputs[:half], inputs[half:] - half + width])
+        if old.shape[1] > 1:  # not depthwise: old outputs read no new input channel
+            new[rows] = 0
+        new[rows, inputs] = old
+    wide.load_state_dict(new_state)
+    return wide
 
 
 def grid_points(h: int, w: int, device=None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -25,7 +25,8 @@ from services.core.errors import ConfigError
 from .dataset import Item, load_dataset
 from .decode import Layout, decode, nms
 from .metrics import Evaluator
-from .model import _CLASS_TO_INDEX, RANKS, STRIDES, CornerNet, Exported, flatten, grid_points, ltrb_to_boxes
+from .model import (_CLASS_TO_INDEX, RANKS, STRIDES, CornerNet, Exported, flatten, grid_points, ltrb_to_boxes,
+                    widen, width_of)
 
 EXPORT_HW = (480, 640)
 
@@ -206,7 +207,7 @@ def export_onnx(net: CornerNet, path: Path, hw=EXPORT_HW, names=DETECTOR_CLASSES
 def export_checkpoint(checkpoint: str | Path, out: str | Path, hw=EXPORT_HW) -> Path:
     """Export the EMA weights of a checkpoint (``last.pt`` of a run, even an unfinished one)."""
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    net = CornerNet(len(DETECTOR_CLASSES), state.get("width", state.get("settings", {}).get("width", 64)))
+    net = CornerNet(len(DETECTOR_CLASSES), width_of(state["ema"]))
     net.load_state_dict(state["ema"])
     extra = {"checkpoint": Path(checkpoint).name, "epoch": state.get("epoch", "")}
     if "train_wall_s_total" in state:
@@ -216,14 +217,22 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, hw=EXPORT_HW) -> 
 
 # --- the loop --------------------------------------------------------------------------------
 def _load_init(net: CornerNet, init: str) -> float:
-    """Load the weights to fine-tune from; returns the training time (s) already in them."""
+    """Load the weights to fine-tune from, widened to ``net``'s width where they are narrower;
+    returns the training time (s) already in them."""
     path = Path(init)
     if path.suffix == ".onnx":
         path = path.with_suffix(".pt")
     if not path.exists():
         raise FileNotFoundError(f"{init}: no checkpoint to start from (expected {path})")
     state = torch.load(path, map_location="cpu", weights_only=False)
-    net.load_state_dict(state["ema"] if "ema" in state else state)
+    weights = state["ema"] if "ema" in state else state
+    width = width_of(weights)
+    if width > net.width:
+        raise ConfigError(f"{init}: a width-{width} detector cannot be fine-tuned at width {net.width} "
+                          f"(--width must be at least {width})")
+    source = CornerNet(net.nc, width)
+    source.load_state_dict(weights)
+    net.load_state_dict(widen(source, net.width).state_dict())
     return float(state.get("train_wall_s_total", 0.0))
 
 
