@@ -279,13 +279,18 @@ def test_a_widened_detector_computes_what_the_narrow_one_did():
         widen(wide, 16)
 
 
-def test_train_from_a_wider_model_names_the_width_it_needs(tmp_path, capsys):
+def test_fine_tuning_keeps_the_models_width_and_refuses_to_narrow_it(tmp_path, capsys):
     from services.detector.cli import main
+    from services.detector.model import width_of
     from services.detector.synthetic import write_yolo_dataset
 
     data = tmp_path / "data"
     write_yolo_dataset(data, 2, seed=1, progress=False)
-    assert main(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--epochs", "1", "--steps", "1",
-                 "--from", str(SHIPPED_MODEL), "--width", "32"]) == 2
-    assert "cannot be fine-tuned at width 32 (--width must be at least 64)" in capsys.readouterr().err
-    assert not (tmp_path / "run" / "last.pt").exists()
+    shipped_width = width_of(torch.load(SHIPPED_MODEL.with_suffix(".pt"), weights_only=False)["ema"])
+    args = ["train", "--data", str(data), "--epochs", "1", "--steps", "1", "--batch", "2", "--threads", "1",
+            "--from", str(SHIPPED_MODEL)]
+    assert main([*args, "--out", str(tmp_path / "narrow"), "--width", "32"]) == 2
+    assert f"cannot be fine-tuned at width 32 (--width must be at least {shipped_width})" in capsys.readouterr().err
+    assert not (tmp_path / "narrow" / "last.pt").exists()
+    assert main([*args, "--out", str(tmp_path / "run")]) == 0
+    assert torch.load(tmp_path / "run" / "cards-detector.pt", weights_only=False)["width"] == shipped_width

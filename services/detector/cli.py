@@ -115,8 +115,9 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (AdamW, warm-up then cosine)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--width", type=int, default=64,
-                   help="channels of the detector's first level; a narrower --from model is widened to it")
+    p.add_argument("--width", type=int, default=0,
+                   help="channels of the detector's first level (default: the --from model's, or 64); "
+                        "a narrower --from model is widened to it")
     p.add_argument("--from", dest="init", help="fine-tune from this model (.onnx with its .pt, or .pt)")
     p.add_argument("--synthetic", help="synthetic dataset to mix in")
     p.add_argument("--synthetic-ratio", type=float, default=0.0, help="share of synthetic images per batch")

@@ -12,7 +12,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -29,6 +29,7 @@ from .model import (_CLASS_TO_INDEX, RANKS, STRIDES, CornerNet, Exported, flatte
                     widen, width_of)
 
 EXPORT_HW = (480, 640)
+DEFAULT_WIDTH = 64
 
 
 @dataclass
@@ -41,7 +42,7 @@ class TrainSettings:
     crop: int = 320
     lr: float = 3e-3
     seed: int = 0
-    width: int = 64
+    width: int = 0  # 0: the width of the --from model, or DEFAULT_WIDTH
     threads: int = 2
     steps_per_epoch: int = 0  # 0: one crop per training image per epoch
     val_images: int = 200
@@ -216,16 +217,19 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, hw=EXPORT_HW) -> 
 
 
 # --- the loop --------------------------------------------------------------------------------
-def _load_init(net: CornerNet, init: str) -> float:
-    """Load the weights to fine-tune from, widened to ``net``'s width where they are narrower;
-    returns the training time (s) already in them."""
+def _read_init(init: str) -> tuple[dict, float]:
+    """The weights to fine-tune from, and the training time (s) already in them."""
     path = Path(init)
     if path.suffix == ".onnx":
         path = path.with_suffix(".pt")
     if not path.exists():
         raise FileNotFoundError(f"{init}: no checkpoint to start from (expected {path})")
     state = torch.load(path, map_location="cpu", weights_only=False)
-    weights = state["ema"] if "ema" in state else state
+    return state["ema"] if "ema" in state else state, float(state.get("train_wall_s_total", 0.0))
+
+
+def _load_init(net: CornerNet, weights: dict, init: str) -> None:
+    """Load ``weights`` into ``net``, widened to its width where they are narrower."""
     width = width_of(weights)
     if width > net.width:
         raise ConfigError(f"{init}: a width-{width} detector cannot be fine-tuned at width {net.width} "
@@ -233,7 +237,6 @@ def _load_init(net: CornerNet, init: str) -> float:
     source = CornerNet(net.nc, width)
     source.load_state_dict(weights)
     net.load_state_dict(widen(source, net.width).state_dict())
-    return float(state.get("train_wall_s_total", 0.0))
 
 
 def resume_settings(checkpoint: str | Path) -> TrainSettings:
@@ -259,6 +262,9 @@ def _lr_at(step: int, total: int, base: float, warmup: int = 300) -> float:
 
 
 def train(settings: TrainSettings, log=print) -> dict:
+    init, prior_wall_s = _read_init(settings.init) if settings.init and not settings.resume else (None, 0.0)
+    if not settings.width:
+        settings = replace(settings, width=width_of(init) if init else DEFAULT_WIDTH)
     s = settings
     torch.manual_seed(s.seed)
     torch.set_num_threads(s.threads)
@@ -268,7 +274,8 @@ def train(settings: TrainSettings, log=print) -> dict:
     synthetic = load_dataset(s.synthetic) if s.synthetic and s.synthetic_ratio > 0 else None
     val = load_dataset(s.val)[: s.val_images] if s.val else []
     net = CornerNet(len(DETECTOR_CLASSES), s.width)
-    prior_wall_s = _load_init(net, s.init) if s.init and not s.resume else 0.0
+    if init:
+        _load_init(net, init, s.init)
     ema = copy.deepcopy(net).eval()
     opt = torch.optim.AdamW(net.parameters(), lr=s.lr, weight_decay=5e-4)
     batches = Batches(items, synthetic, s)
