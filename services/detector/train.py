@@ -365,6 +365,7 @@ def plot_history(history: list[dict], size=(900, 420)) -> np.ndarray:
               ("map50", (0, 160, 0), False), ("map50_95", (0, 0, 200), False)]
     losses = [r[k] for r in history for k, _, is_loss in series if is_loss and k in r]
     lo, hi = math.log10(max(1e-4, min(losses))), math.log10(max(losses) + 1e-9)
+    labels = []
     for k, colour, is_loss in series:
         pts = [(x_of(r["epoch"]), r[k]) for r in history if k in r]
         if not pts:
@@ -377,8 +378,11 @@ def plot_history(history: list[dict], size=(900, 420)) -> np.ndarray:
         cv2.polylines(img, [poly], False, colour, 2, cv2.LINE_AA)
         for p in poly:
             cv2.circle(img, tuple(int(v) for v in p), 3, colour, -1)
-        cv2.putText(img, f"{k} {pts[-1][1]:.3f}", (int(poly[-1][0]) - 160, int(poly[-1][1]) - 6),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
+        labels.append((int(poly[-1][1]) - 6, f"{k} {pts[-1][1]:.3f}", colour))
+    label_y = -1e9
+    for y, text, colour in sorted(labels):  # lines that end close together get their labels apart
+        label_y = max(y, label_y + 15)
+        cv2.putText(img, text, (w - m - 160, int(label_y)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
     cv2.putText(img, "epoch", (w // 2 - 20, h - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
     cv2.putText(img, "losses (log)  /  mAP (0..1)", (m, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
     return img
