@@ -291,6 +291,6 @@ def test_fine_tuning_keeps_the_models_width_and_refuses_to_narrow_it(tmp_path, c
             "--from", str(SHIPPED_MODEL)]
     assert main([*args, "--out", str(tmp_path / "narrow"), "--width", "32"]) == 2
     assert f"cannot be fine-tuned at width 32 (--width must be at least {shipped_width})" in capsys.readouterr().err
-    assert not (tmp_path / "narrow" / "last.pt").exists()
+    assert not (tmp_path / "narrow").exists()
     assert main([*args, "--out", str(tmp_path / "run")]) == 0
     assert torch.load(tmp_path / "run" / "cards-detector.pt", weights_only=False)["width"] == shipped_width

@@ -228,13 +228,9 @@ def _read_init(init: str) -> tuple[dict, float]:
     return state["ema"] if "ema" in state else state, float(state.get("train_wall_s_total", 0.0))
 
 
-def _load_init(net: CornerNet, weights: dict, init: str) -> None:
+def _load_init(net: CornerNet, weights: dict) -> None:
     """Load ``weights`` into ``net``, widened to its width where they are narrower."""
-    width = width_of(weights)
-    if width > net.width:
-        raise ConfigError(f"{init}: a width-{width} detector cannot be fine-tuned at width {net.width} "
-                          f"(--width must be at least {width})")
-    source = CornerNet(net.nc, width)
+    source = CornerNet(net.nc, width_of(weights))
     source.load_state_dict(weights)
     net.load_state_dict(widen(source, net.width).state_dict())
 
@@ -265,6 +261,9 @@ def train(settings: TrainSettings, log=print) -> dict:
     init, prior_wall_s = _read_init(settings.init) if settings.init and not settings.resume else (None, 0.0)
     if not settings.width:
         settings = replace(settings, width=width_of(init) if init else DEFAULT_WIDTH)
+    if init and width_of(init) > settings.width:  # refused before anything is written
+        raise ConfigError(f"{settings.init}: a width-{width_of(init)} detector cannot be fine-tuned at width "
+                          f"{settings.width} (--width must be at least {width_of(init)})")
     s = settings
     torch.manual_seed(s.seed)
     torch.set_num_threads(s.threads)
@@ -275,7 +274,7 @@ def train(settings: TrainSettings, log=print) -> dict:
     val = load_dataset(s.val)[: s.val_images] if s.val else []
     net = CornerNet(len(DETECTOR_CLASSES), s.width)
     if init:
-        _load_init(net, init, s.init)
+        _load_init(net, init)
     ema = copy.deepcopy(net).eval()
     opt = torch.optim.AdamW(net.parameters(), lr=s.lr, weight_decay=5e-4)
     batches = Batches(items, synthetic, s)
