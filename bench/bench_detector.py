@@ -1,71 +1,166 @@
-"""The detector's figures: mAP on held-out synthetic scenes, the 13-card read rate on seeded twin
-rack photos (first photo, within three), inference time per frame on this CPU (preprocessing,
-NMS and filters included) beside the raw network, and the shipped model's training wall time.
+"""The detector's figures, printed together:
 
-    python bench/bench_detector.py [--model M] [--holdout 300] [--photos 500] [--seed 2026]
+- mAP@0.5 per deck on fresh scenes of the decks held out of every training stage, of the decks
+  trained on, and of the drawn styles (and the drawn style never trained on);
+- the 13-card read rate on twin rack photos of the held-out decks under random light (first
+  photo, within three, wrong reads accepted);
+- the time of one rack read on this CPU in OpenCV DNN and in ONNX Runtime on the same ONNX file
+  (bare forward, and strips, letterbox, forward, NMS, filters and slots), and what the service
+  pays per photo (JPEG decode, read, annotate, encode, write, publish);
+- the shipped model's training wall time.
+
+    python bench/bench_detector.py [--decks-dir ../shared/decks] [--scenes 100] [--photos 1000]
 """
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from services.core.config import CellConfig
+from services.core.decks import resolve_deck
 from services.detector.dataset import load_dataset
-from services.detector.evaluation import HOLDOUT_SEED, evaluate_dataset, rack_read_rate
-from services.detector.inference import SHIPPED_MODEL, SHIPPED_RACK_MODEL, Model
+from services.detector.evaluation import evaluate_dataset, rack_read_rate
+from services.detector.inference import RUNTIMES, SHIPPED_MODEL, SHIPPED_RACK_MODEL, Model
 from services.detector.service import RackReader
 from services.detector.synthetic import write_yolo_dataset
 
+ROOT = Path(__file__).resolve().parent.parent
+HELD_OUT_DECKS = ("bellot", "nicu", "penguins", "spider", "warwick")  # never in any training stage
+TRAINED_DECKS = ("aisleriot", "flying-high", "gdkcard-bonded", "gdkcard-bonded-fourcolor", "gpl", "knoll",
+                 "konqi-modern", "oxymoron", "paris", "spaced", "standard", "sylly", "tksol", "xpat2-nox-large",
+                 "xskat-french-large")
+TRAINED_STYLES = ("classic", "modern", "serif", "bold")
+HELD_OUT_STYLES = ("complex",)
+SCENE_SEED = 880_000  # + the deck's position: seeds no training set used
 
-def inference_ms(model: Model, runs: int = 60) -> tuple[float, float]:
-    """Median ms of reading a 1280x960 rack photo (crop, letterbox, forward, decode, NMS, filters,
-    slots; the annotated picture excluded), and of the bare network forward."""
+
+def deck_spec(name: str, decks_dir: Path) -> str:
+    return name if name in TRAINED_STYLES + HELD_OUT_STYLES + ("knoll", "sylly") else str(decks_dir / name)
+
+
+def map_per_deck(model: Model, names, decks_dir: Path, scenes: int) -> dict[str, float]:
+    out = {}
+    for k, name in enumerate(names):
+        with tempfile.TemporaryDirectory() as tmp:
+            write_yolo_dataset(Path(tmp), scenes, SCENE_SEED + k, (resolve_deck(deck_spec(name, decks_dir)),),
+                               progress=False)
+            out[name] = evaluate_dataset(model, load_dataset(tmp), progress=False)["map50"]
+        print(f"\r  mAP@0.5 {name}: {out[name]:.4f}" + " " * 20, file=sys.stderr, flush=True)
+    return out
+
+
+def print_table(title: str, maps: dict[str, float]) -> None:
+    values = list(maps.values())
+    print(f"{title}: mean {np.mean(values):.4f}, worst {min(values):.4f} ({min(maps, key=maps.get)})")
+    print("    " + ", ".join(f"{name} {value:.3f}" for name, value in maps.items()))
+
+
+def sample_photo(deck: str) -> np.ndarray:
     from sim.photos import rack_photo
     from sim.twin import Twin
 
+    twin = Twin(CellConfig())
+    try:
+        return rack_photo(twin, np.random.default_rng(0), (resolve_deck(deck),))[0]
+    finally:
+        twin.close()
+
+
+def read_times(path: Path, photo: np.ndarray, runs: int = 60) -> dict[str, tuple[float, float]]:
+    """Per runtime: median ms of a whole rack read and of the bare forward, on the same file."""
     config = CellConfig()
-    twin = Twin(config)
-    photo = rack_photo(twin, np.random.default_rng(0), ("classic",))[0]
-    twin.close()
-    reader = RackReader(config, model)
-    blob = cv2.dnn.blobFromImage(np.zeros((*model.input_hw, 3), np.uint8), 1 / 255.0, swapRB=True)
-    full, bare = [], []
-    for _ in range(runs):
-        full.append(reader.read(photo)[0]["ms"] / 1e3)  # detection and filters, not the annotation
-        t = time.perf_counter()
-        model.net.setInput(blob)
-        model.net.forward()
-        bare.append(time.perf_counter() - t)
-    return float(np.median(full)) * 1e3, float(np.median(bare)) * 1e3
+    out = {}
+    for runtime in RUNTIMES:
+        model = Model(path, runtime=runtime)
+        reader = RackReader(config, model)
+        blob = cv2.dnn.blobFromImage(np.zeros((*model.input_hw, 3), np.uint8), 1 / 255.0, swapRB=True)
+        full, bare = [], []
+        for _ in range(runs):
+            full.append(reader.read(photo)[0]["ms"])
+            t = time.perf_counter()
+            model.net.run(blob)
+            bare.append((time.perf_counter() - t) * 1e3)
+        out[runtime] = (float(np.median(full)), float(np.median(bare)))
+    return out
+
+
+def service_ms(photo: np.ndarray, runs: int = 30) -> float:
+    """Median ms of the detector service's detect verb as a caller pays it, through Zenoh on
+    loopback: JPEG decode, read, annotate, encode, write, publish, reply."""
+    from services.core.config import ZenohConfig, ZenohMode
+    from services.core.zservice import Binary, Client, open_session
+    from services.detector.service import DetectorService
+
+    jpeg = cv2.imencode(".jpg", photo, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+    with tempfile.TemporaryDirectory() as tmp:
+        config = CellConfig()
+        config = replace(config, detector=replace(config.detector, annotated_dir=tmp))
+        endpoint = "tcp/127.0.0.1:7461"
+        router = open_session(ZenohConfig(mode=ZenohMode.ROUTER, listen=(endpoint,)))
+        sessions = [open_session(ZenohConfig(mode=ZenohMode.CLIENT, connect=(endpoint,))) for _ in range(2)]
+        service = DetectorService(sessions[0], config)
+        client = Client(sessions[1], config.prefix)
+        try:
+            client.call("detector", "detect", Binary(jpeg), timeout=30)
+            times = []
+            for _ in range(runs):
+                t = time.perf_counter()
+                client.call("detector", "detect", Binary(jpeg), timeout=30)
+                times.append((time.perf_counter() - t) * 1e3)
+        finally:
+            service.close()
+            for s in sessions + [router]:
+                s.close()
+    return float(np.median(times))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--model", default=str(SHIPPED_MODEL), help="for the mAP on held-out scenes")
+    parser.add_argument("--model", default=str(SHIPPED_MODEL), help="for the mAP on scenes")
     parser.add_argument("--rack-model", default=str(SHIPPED_RACK_MODEL), help="for reading the rack")
-    parser.add_argument("--holdout", type=int, default=300)
-    parser.add_argument("--photos", type=int, default=500)
+    parser.add_argument("--decks-dir", default=str(ROOT.parent / "shared" / "decks"))
+    parser.add_argument("--scenes", type=int, default=100, help="fresh scenes per deck")
+    parser.add_argument("--photos", type=int, default=1000, help="twin rack photos, shared among the held-out decks")
     parser.add_argument("--seed", type=int, default=2026)
+    parser.add_argument("--skip-map", action="store_true", help="only the rack reads and the times")
     args = parser.parse_args()
-    cv2.setNumThreads(2)
+    decks_dir = Path(args.decks_dir)
     model, rack_model = Model(args.model), Model(args.rack_model)
-    for name, m in (("rack model", rack_model), ("full-frame model", model)):
-        full, bare = inference_ms(m)
-        print(f"{name}, input {m.input_hw[1]}x{m.input_hw[0]}, on this CPU: {full:.1f} ms per rack photo "
-              f"(crop, letterbox, forward, NMS, filters, slots), bare forward {bare:.1f} ms (cv2.dnn)")
-    with tempfile.TemporaryDirectory() as tmp:
-        write_yolo_dataset(Path(tmp), args.holdout, HOLDOUT_SEED, progress=False)
-        m = evaluate_dataset(model, load_dataset(tmp), progress=False)
-    print(f"held-out synthetic scenes ({args.holdout}): mAP@0.5 {m['map50']:.4f}, mAP@0.5:0.95 {m['map50_95']:.4f}, "
-          f"precision {m['precision']:.3f}, recall {m['recall']:.3f} at confidence 0.1")
-    r = rack_read_rate(rack_model, args.photos, args.seed, progress=True)
-    print(f"twin rack photos ({r['photos']} seeded deals): 13 cards right from the first photo {r['first_photo_rate']:.1%}, "
-          f"within 3 photos {r['within_3_rate']:.1%}, wrong reads accepted {r['wrong_accepted']}")
+
+    photo = sample_photo(deck_spec(HELD_OUT_DECKS[0], decks_dir))
+    times = read_times(Path(args.rack_model), photo)
+    for runtime, (full, bare) in times.items():
+        print(f"rack read, {runtime}, input {rack_model.input_hw[1]}x{rack_model.input_hw[0]}: {full:.1f} ms p50 "
+              f"(strips, letterbox, forward, NMS, filters, slots), bare forward {bare:.1f} ms")
+    print(f"the service's detect verb through Zenoh (decode, read, annotate, encode, write, publish): "
+          f"{service_ms(photo):.1f} ms p50 with {CellConfig().detector.runtime}")
+
+    if not args.skip_map:
+        print_table(f"held-out decks ({args.scenes} scenes each)", map_per_deck(model, HELD_OUT_DECKS, decks_dir, args.scenes))
+        print_table("trained decks", map_per_deck(model, TRAINED_DECKS, decks_dir, args.scenes))
+        print_table("drawn styles (trained)", map_per_deck(model, TRAINED_STYLES, decks_dir, args.scenes))
+        print_table("drawn style never trained on", map_per_deck(model, HELD_OUT_STYLES, decks_dir, args.scenes))
+
+    per_deck = max(1, args.photos // len(HELD_OUT_DECKS))
+    first = within = wrong = 0
+    for k, name in enumerate(HELD_OUT_DECKS):
+        r = rack_read_rate(rack_model, per_deck, args.seed + k, deck=deck_spec(name, decks_dir), progress=False)
+        print(f"  twin rack photos of {name} ({per_deck}, random light): first photo {r['first_photo_rate']:.1%}, "
+              f"within 3 {r['within_3_rate']:.1%}, wrong accepted {r['wrong_accepted']}"
+              + (f"; e.g. {r['failures'][0]}" if r["failures"] else ""))
+        first += r["first_photo_rate"] * per_deck
+        within += r["within_3_rate"] * per_deck
+        wrong += r["wrong_accepted"]
+    n = per_deck * len(HELD_OUT_DECKS)
+    print(f"twin rack photos of the held-out decks ({n}): 13 cards right from the first photo {first / n:.1%}, "
+          f"within 3 photos {within / n:.1%}, wrong reads accepted {wrong}")
     meta = model.meta
     if "train_wall_s" in meta:
         total = float(meta.get("train_wall_s_total", meta["train_wall_s"]))

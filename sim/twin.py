@@ -23,7 +23,7 @@ from services.core.cards import Card, full_deck
 from services.core.cell import CARD_H, CARD_T, CARD_W, PLACE_SIZES, Geometry
 from services.core.config import CellConfig, Intrinsics
 from services.core.errors import BadRequest
-from .cardface import render_back, render_face
+from services.core.decks import Deck, resolve_deck
 from .urdf import write_urdf
 
 CONTACT_MM = 1.5  # the cup "touches" a card within this distance of its surface
@@ -132,22 +132,24 @@ class Twin:
         urdf = write_urdf(self.workdir / "tm5_900.urdf", cell.tool[2])
         self.robot = self.client.loadURDF(str(urdf), useFixedBase=True)
 
-    def _texture(self, card: Card, style: str) -> int:
-        key = (card, style)
+    def _texture(self, card: Card, deck: Deck) -> int:
+        key = (card, deck.source)
         if key not in self._textures:
-            face, _ = render_face(card, style)
-            atlas = np.concatenate([face, render_back(style)], 1)
-            atlas[np.all(atlas == 0, axis=2)] = (40, 90, 50)  # the rounded corners show the felt
-            path = self.workdir / f"{card}-{style}.png"
-            cv2.imwrite(str(path), atlas)
+            face, back = deck.face(card), deck.back
+            atlas = np.concatenate([face.image, back.image], 1).astype(np.float32)
+            alpha = np.concatenate([face.alpha, back.alpha], 1).astype(np.float32)[..., None] / 255
+            felt = np.array((40, 90, 50), np.float32)  # the rounded corners show the felt
+            path = self.workdir / f"{card}-{len(self._textures)}.png"
+            cv2.imwrite(str(path), (atlas * alpha + felt * (1 - alpha)).astype(np.uint8))
             self._textures[key] = self.client.loadTexture(str(path))
         return self._textures[key]
 
     # --- dealing -----------------------------------------------------------------------------
     @_locked
-    def deal(self, cards: list[Card] | None = None, seed: int | None = None, style: str | None = None) -> list[Card]:
+    def deal(self, cards: list[Card] | None = None, seed: int | None = None, deck: Deck | None = None) -> list[Card]:
         """Reset the cell (arm home, every card off the table) and stack 13 cards face down in the
-        box; the last card of the list is the top one."""
+        box; the last card of the list is the top one. The faces are ``deck``'s (default: the
+        config's ``sim.deck``)."""
         if cards is None:
             rng = np.random.default_rng(seed) if seed is not None else self.rng
             cards = [full_deck()[int(i)] for i in rng.permutation(52)[:13]]
@@ -159,20 +161,28 @@ class Twin:
         self.cards.clear()
         self.attached = None
         self.gripper_closed = False
-        style = style or self.config.sim.card_style
+        deck = deck or resolve_deck(self.config.sim.deck)
         vis = self.client.createVisualShape(pybullet.GEOM_MESH, fileName=str(self._card_mesh))
         for k, card in enumerate(cards):
             body = self.client.createMultiBody(0, -1, vis, [0, 0, -1])
-            self.client.changeVisualShape(body, -1, textureUniqueId=self._texture(card, style), rgbaColor=[1, 1, 1, 1])
+            self.client.changeVisualShape(body, -1, textureUniqueId=self._texture(card, deck), rgbaColor=[1, 1, 1, 1])
             self._bodies[card] = body
             self._set_card(card, CardState("box", self.geometry.box_card(k), index=k))
         return list(cards)
 
     @_locked
-    def fill_rack(self, cards: list[Card]) -> None:
-        """Put dealt cards straight into rack slots 0.. (for photos, without moving the arm)."""
+    def fill_rack(self, cards: list[Card], rng: np.random.Generator | None = None) -> None:
+        """Put dealt cards straight into rack slots 0.. (for photos, without moving the arm); with
+        ``rng``, each card sits as a real one does: shifted up to 2 mm and turned up to 2 degrees."""
         for slot, card in enumerate(cards):
-            self._set_card(card, CardState("rack", self.geometry.slot_card(slot), slot=slot))
+            pose = self.geometry.slot_card(slot)
+            if rng is not None:
+                a = math.radians(rng.uniform(-2, 2))
+                local = np.eye(4)
+                local[:2, :2] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
+                local[:2, 3] = rng.uniform(-2, 2, 2)
+                pose = pose @ local
+            self._set_card(card, CardState("rack", pose, slot=slot))
 
     def _set_card(self, card: Card, state: CardState) -> None:
         self.cards[card] = state

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 
 from services.core.cards import parse_card
-from sim.cardface import render_face
+from services.core.cardface import render_face
 
 CARD_W, CARD_H = 126, 176
 

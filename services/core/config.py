@@ -98,6 +98,7 @@ class CameraConfig:
 @dataclass(frozen=True)
 class DetectorConfig:
     model: str = ""  # an ONNX file; empty: the model shipped with the project
+    runtime: str = "onnxruntime"  # or "opencv" (OpenCV DNN); bench/bench_detector.py compares them
     confidence: float = 0.1
     nms_iou: float = 0.45
     # a read is accepted only when every one of its 13 cards is at least this confident: an
@@ -106,6 +107,10 @@ class DetectorConfig:
     # The rows of the rack's visible corner indices in the photo, as [y_min, y_max] pixel bands.
     y_bands: tuple[tuple[float, float], ...] = ()
     annotated_dir: str = "runs/detector"
+
+    def check(self) -> None:
+        if self.runtime not in ("onnxruntime", "opencv"):
+            raise Invalid("runtime", f"expected onnxruntime or opencv, got {self.runtime!r}")
 
 
 class StrategyName(enum.Enum):
@@ -185,10 +190,17 @@ class CalibrationConfig:
 class SimConfig:
     seed: int = 0
     render_scale: float = 1.0  # render this much larger, then downscale: sharp corner indices
-    card_style: str = "classic"
+    deck: str = "classic"  # a shipped deck, a drawn style, or a deck folder (services/core/decks.py)
     time_scale: float = 0.0  # 0: as fast as possible; 1: real time (wall time follows robot time)
     emulator_time_scale: float = 0.01  # the TM emulator's wall seconds per robot second of motion
     emulator_listen: tuple[str, int] = ("127.0.0.1", 5020)  # where poker-sim serves the TM emulator
+
+    def check(self) -> None:
+        from .decks import deck_spec_error
+
+        error = deck_spec_error(self.deck)
+        if error:
+            raise Invalid("deck", error)
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """``poker-detector``: the detector service, and its data, training and evaluation commands.
 
     poker-detector [serve] [--config FILE]            run the service
-    poker-detector synth --out DIR --count N --seed S  write a synthetic YOLO-format dataset
+    poker-detector synth [--decks DIR ...] --out DIR --count N --seed S  write a synthetic YOLO-format dataset
     poker-detector train [--data DIR]... [--out DIR]   train (and export) the project's detector
     poker-detector train --resume RUN/last.pt         go on with a stopped training run
     poker-detector eval [--data DIR] [--model M]       mAP on a YOLO-format dataset
@@ -18,21 +18,32 @@ from services.core.errors import PokerError
 from .inference import SHIPPED_MODEL as DEFAULT_MODEL, SHIPPED_RACK_MODEL
 
 
+def deck_list(decks: list[str] | None, styles: str | None) -> tuple:
+    """Decks from ``--decks`` folders or names and ``--styles`` drawn styles (default: the drawn
+    training styles)."""
+    from services.core.cardface import STYLE_NAMES, STYLES
+    from services.core.decks import resolve_deck
+
+    names = list(decks or []) + (styles.split(",") if styles else [])
+    if styles:
+        unknown = set(styles.split(",")) - set(STYLES)
+        if unknown:
+            raise PokerError(f"unknown card style {sorted(unknown)[0]!r} (known: {', '.join(STYLES)})")
+    return tuple(resolve_deck(name) for name in (names or STYLE_NAMES))
+
+
 def _synth(args) -> int:
     from .synthetic import write_yolo_dataset
-    from sim.cardface import STYLE_NAMES, STYLES
 
-    styles = tuple(args.styles.split(",")) if args.styles else STYLE_NAMES
-    unknown = set(styles) - set(STYLES)
-    if unknown:
-        raise PokerError(f"unknown card style {sorted(unknown)[0]!r} (known: {', '.join(STYLES)})")
+    decks = deck_list(args.decks, args.styles)
     if args.twin:
         from sim.photos import write_twin_dataset
 
-        yaml = write_twin_dataset(Path(args.out), args.count, args.seed, styles=styles)
+        yaml = write_twin_dataset(Path(args.out), args.count, args.seed, decks)
     else:
-        yaml = write_yolo_dataset(Path(args.out), args.count, args.seed, styles=styles)
-    print(f"wrote {args.count} scenes: {yaml}")
+        yaml = write_yolo_dataset(Path(args.out), args.count, args.seed, decks)
+    print(f"wrote {args.count} scenes of {', '.join(d.name for d in decks)}: {yaml} "
+          f"(samples: {Path(args.out) / 'samples.jpg'})")
     return 0
 
 
@@ -101,7 +112,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--count", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--styles", help="comma-separated card styles (default: all)")
+    p.add_argument("--decks", nargs="+", metavar="DECK", help="deck folders or shipped deck names")
+    p.add_argument("--styles", help="comma-separated drawn card styles (default without --decks: the training styles)")
     p.add_argument("--twin", action="store_true", help="labelled rack photos from the twin instead of scenes")
     p = sub.add_parser("train", help="train the project's detector and export it to ONNX")
     p.add_argument("--data", action="append", help="YOLO-format dataset (repeatable); default: synthetic")
@@ -132,13 +144,14 @@ def main(argv=None) -> int:
     p.add_argument("--model", default=DEFAULT_MODEL)
     p.add_argument("--rack-photos", type=int, default=100, help="twin rack photos for the exact-13 rate")
     p.add_argument("--rack-model", default=str(SHIPPED_RACK_MODEL), help="the model the service reads racks with")
+    p.add_argument("--rack-deck", help="the deck of the twin rack photos (default: the twin's, sim.deck)")
     p.add_argument("--holdout", type=int, default=300, help="held-out synthetic scenes (without --data)")
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     try:
         return {"synth": _synth, "train": _train, "eval": _eval, "export": _export}[args.cmd](args)
-    except (PokerError, FileNotFoundError) as exc:
+    except (PokerError, FileNotFoundError) as exc:  # a DeckError is a PokerError
         print(f"poker-detector {args.cmd}: {exc}", file=sys.stderr)
         return 2
 

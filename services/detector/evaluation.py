@@ -34,17 +34,34 @@ def evaluate_dataset(model: Model, items, confidence: float = 0.1, progress: boo
     return ev.summary()
 
 
+def items_by_deck(folder: str | Path, items) -> dict[str, list]:
+    """A dataset's items grouped by the deck named for each image in its ``decks.txt`` (written by
+    ``poker-detector synth``); empty when the folder has none."""
+    path = Path(folder) / "decks.txt"
+    if not path.exists():
+        return {}
+    deck_of = dict(line.split(" ", 1) for line in path.read_text().splitlines() if " " in line)
+    groups: dict[str, list] = {}
+    for item in items:
+        groups.setdefault(deck_of.get(item.image.name, "?"), []).append(item)
+    return groups
+
+
 def rack_read_rate(model: Model, photos: int, seed: int, attempts: int = 3, config: CellConfig | None = None,
-                   progress: bool = True) -> dict:
-    """On ``photos`` seeded random deals in the twin's rack: how often the 13 cards are read
-    exactly right from the first photo, and within ``attempts`` photos (nudging the camera as
-    the conductor does), and how often a wrong read was accepted."""
+                   deck: str | None = None, light: bool = True, progress: bool = True) -> dict:
+    """On ``photos`` seeded random deals in the twin's rack (faces of ``deck``, default the
+    config's; cards sitting as real ones do; random light and optics with ``light``): how often
+    the 13 cards are read exactly right from the first photo, and within ``attempts`` photos
+    (nudging the camera as the conductor does), and how often a wrong read was accepted."""
     from services.conductor.round import NUDGES
     from sim.photos import nudged_camera
+    from services.core import optics
+    from services.core.decks import resolve_deck
     from sim.twin import Twin
     from .service import RackReader
 
     config = config or CellConfig()
+    faces = resolve_deck(deck or config.sim.deck)
     reader = RackReader(config, model)
     twin = Twin(config)
     rng = np.random.default_rng(seed)
@@ -52,11 +69,12 @@ def rack_read_rate(model: Model, photos: int, seed: int, attempts: int = 3, conf
     times, failures = [], []
     try:
         for k in range(photos):
-            cards = twin.deal(seed=int(rng.integers(1 << 31)))  # the twin's own deck style
-            twin.fill_rack(cards)
+            cards = twin.deal(seed=int(rng.integers(1 << 31)), deck=faces)
+            twin.fill_rack(cards, rng)
             truth = {slot: str(card) for slot, card in enumerate(cards)}
             for attempt in range(attempts):
                 photo = twin.render(nudged_camera(twin.geometry, NUDGES[attempt % len(NUDGES)]))
+                photo = optics.realistic(rng, photo) if light else photo
                 t = time.perf_counter()
                 reply, _ = reader.read(photo)
                 times.append(time.perf_counter() - t)
@@ -79,7 +97,7 @@ def rack_read_rate(model: Model, photos: int, seed: int, attempts: int = 3, conf
         twin.close()
     if progress:
         print(file=sys.stderr)
-    return {"photos": photos, "first_photo_rate": first / photos, f"within_{attempts}_rate": within / photos,
+    return {"photos": photos, "deck": faces.name, "first_photo_rate": first / photos, f"within_{attempts}_rate": within / photos,
             "wrong_accepted": wrong, "read_ms_median": round(float(np.median(times)) * 1e3, 1),
             "failures": failures[:10]}
 
@@ -89,7 +107,10 @@ def evaluate_command(args) -> int:
     result: dict = {"model": str(args.model)}
     if args.data:
         result["dataset"] = str(args.data)
-        result.update(evaluate_dataset(model, load_dataset(args.data), DetectorConfig().confidence, not args.json))
+        items = load_dataset(args.data)
+        result.update(evaluate_dataset(model, items, DetectorConfig().confidence, not args.json))
+        result["decks"] = {name: evaluate_dataset(model, group, DetectorConfig().confidence, False)["map50"]
+                           for name, group in sorted(items_by_deck(args.data, items).items())}
     else:
         from .synthetic import write_yolo_dataset
 
@@ -98,7 +119,8 @@ def evaluate_command(args) -> int:
             result["dataset"] = f"held-out synthetic scenes ({args.holdout}, seed {HOLDOUT_SEED})"
             result.update(evaluate_dataset(model, load_dataset(tmp), DetectorConfig().confidence, not args.json))
         if args.rack_photos:
-            result["rack"] = rack_read_rate(Model(args.rack_model), args.rack_photos, args.seed, progress=not args.json)
+            result["rack"] = rack_read_rate(Model(args.rack_model), args.rack_photos, args.seed, deck=args.rack_deck,
+                                            progress=not args.json)
     if args.json:
         print(json.dumps(result))
         return 0
@@ -108,9 +130,11 @@ def evaluate_command(args) -> int:
     print("  worst classes: " + ", ".join(f"{w['class']} {w['ap50']:.3f}" for w in result["worst_classes"]))
     if result["confused_pairs"]:
         print("  most confused: " + ", ".join(f"{p['truth']}->{p['predicted']} x{p['count']}" for p in result["confused_pairs"]))
+    for name, map50 in result.get("decks", {}).items():
+        print(f"  deck {name}: mAP@0.5 {map50:.4f}")
     if "rack" in result:
         r = result["rack"]
-        print(f"twin rack photos ({r['photos']}): 13 cards read right from the first photo {r['first_photo_rate']:.1%}, "
+        print(f"twin rack photos ({r['photos']}, deck {r['deck']}): 13 cards read right from the first photo {r['first_photo_rate']:.1%}, "
               f"within 3 photos {r['within_3_rate']:.1%}, wrong reads accepted {r['wrong_accepted']}, "
               f"median read {r['read_ms_median']} ms")
     return 0

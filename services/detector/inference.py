@@ -1,6 +1,6 @@
-"""YOLO ONNX models through OpenCV's DNN module: YOLOv5, YOLOv8/YOLO11 and end-to-end exports,
-told apart by output shape; class names from the model's metadata, a names file, or the
-Roboflow playing-cards order, mapped to the project's cards."""
+"""YOLO ONNX models through ONNX Runtime or OpenCV's DNN module (``detector.runtime``): YOLOv5,
+YOLOv8/YOLO11 and end-to-end exports, told apart by output shape; class names from the model's
+metadata, a names file, or the Roboflow playing-cards order, mapped to the project's cards."""
 from __future__ import annotations
 
 import ast
@@ -25,7 +25,10 @@ def read_metadata(path: Path) -> tuple[dict, tuple[int, int] | None]:
     """(metadata_props, input (h, w) when fixed) of an ONNX file."""
     import onnx
 
-    model = onnx.load(str(path), load_external_data=False)
+    try:
+        model = onnx.load(str(path), load_external_data=False)
+    except Exception as exc:  # onnx raises DecodeError, OSError, ... for a file that is not a model
+        raise ConfigError(f"{path}: not an ONNX model ({str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__})") from None
     meta = {p.key: p.value for p in model.metadata_props}
     dims = [d.dim_value for d in model.graph.input[0].type.tensor_type.shape.dim]
     hw = (dims[2], dims[3]) if len(dims) == 4 and dims[2] > 0 and dims[3] > 0 else None
@@ -41,12 +44,47 @@ def parse_names(text: str) -> list[str]:
     return [line.strip() for line in text.splitlines() if line.strip()]
 
 
+RUNTIMES = ("onnxruntime", "opencv")
+
+
+class _OpenCVNet:
+    def __init__(self, path: Path):
+        self.net = cv2.dnn.readNetFromONNX(str(path))
+
+    def run(self, blob: np.ndarray) -> np.ndarray:
+        self.net.setInput(blob)
+        return self.net.forward()
+
+
+class _OrtNet:
+    def __init__(self, path: Path):
+        import onnxruntime
+
+        options = onnxruntime.SessionOptions()
+        options.log_severity_level = 3
+        self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        self.input = self.session.get_inputs()[0].name
+
+    def run(self, blob: np.ndarray) -> np.ndarray:
+        return self.session.run(None, {self.input: blob})[0]
+
+
+def open_net(path: Path, runtime: str):
+    """The model's network in ``runtime``; a file the runtime cannot load is a ConfigError naming it."""
+    if runtime not in RUNTIMES:
+        raise ConfigError(f"unknown detector runtime {runtime!r} (expected one of {', '.join(RUNTIMES)})")
+    try:
+        return (_OrtNet if runtime == "onnxruntime" else _OpenCVNet)(path)
+    except Exception as exc:  # each runtime raises its own types for a broken file
+        raise ConfigError(f"{path}: not a model {runtime} can load ({str(exc).splitlines()[0][:200]})") from None
+
+
 class Model:
     """One loaded model. ``detect`` returns raw detections (NMS applied, no rack filters) in the
     image's pixels with the project's class indices (DETECTOR_CLASSES order)."""
 
     def __init__(self, path: str | Path = "", names_file: str | Path | None = None,
-                 input_hw: tuple[int, int] | None = None):
+                 input_hw: tuple[int, int] | None = None, runtime: str = "onnxruntime"):
         path = Path(path) if path else SHIPPED_MODEL
         if not path.exists():
             raise ConfigError(f"detector model {path} not found")
@@ -66,7 +104,8 @@ class Model:
                                                  if imgsz else (640, 640))
         self.path = path
         self.meta = meta
-        self.net = cv2.dnn.readNetFromONNX(str(path))
+        self.runtime = runtime
+        self.net = open_net(path, runtime)
         self._lock = threading.Lock()  # one forward at a time per net
         self.layout: Layout | None = None
 
@@ -74,8 +113,7 @@ class Model:
         lb = Letterbox.fit(image.shape[:2], self.input_hw)
         blob = to_blob(lb.apply(image, self.input_hw))
         with self._lock:
-            self.net.setInput(blob)
-            out = self.net.forward()
+            out = self.net.run(blob)
         return out, lb
 
     def detect(self, image: np.ndarray, confidence: float = 0.1, iou: float = 0.45) -> Detections:

@@ -46,7 +46,7 @@ class RackReader:
     def __init__(self, config: CellConfig, model: Model | None = None):
         self.config = config
         settings = config.detector
-        self.model = model or Model(settings.model or SHIPPED_RACK_MODEL)
+        self.model = model or Model(settings.model or SHIPPED_RACK_MODEL, runtime=settings.runtime)
         geometry = Geometry(config.cell)
         intrinsics = config.camera.intrinsics
         self.slot_pixels = geometry.slot_index_pixels(intrinsics)

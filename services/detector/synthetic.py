@@ -1,11 +1,14 @@
-"""Seeded synthetic scenes for the detector: cards from the project's renderer in every style,
-laid out like the rack (rows, lower index hidden behind a board) or scattered, on generated
-backgrounds, with perspective, rotation, scale, occlusion, blur, noise, lighting and colour
-changes. Boxes surround the corner indices, as in the Roboflow playing-cards dataset; a box is
-kept only where at least 90 % of it is visible.
+"""Seeded synthetic scenes for the detector: the faces of decks (deck folders or the project's
+drawn styles, :mod:`services.core.decks`) laid out like the rack (rows, lower index hidden behind
+a board) or scattered, on generated backgrounds, with perspective, rotation, scale and occlusion,
+then the light and optics of a real camera (:mod:`services.core.optics`). Boxes surround every
+printed corner index, as in the Roboflow playing-cards dataset; a box is kept only where at least
+90 % of it is visible.
 
 ``write_yolo_dataset`` writes such scenes as a YOLO-format folder (``data.yaml``, ``images/``,
-``labels/``) that this project and Ultralytics both train on.
+``labels/``) that this project and Ultralytics both train on, with ``decks.txt`` (the deck of each
+scene, for per-deck figures) and ``samples.jpg`` (a contact sheet of the first scenes with their
+boxes, for a person to check).
 """
 from __future__ import annotations
 
@@ -17,8 +20,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from services.core.cards import DETECTOR_CLASSES, Card, class_index
-from sim.cardface import CARD_PX, STYLE_NAMES, render_back, render_face
+from services.core import optics
+from services.core.cards import Card, class_index
+from services.core.cardface import STYLE_NAMES
+from services.core.datasets import contact_sheet, write_data_yaml, write_labels
+from services.core.decks import Deck, Face, drawn_deck
 
 VISIBLE_FRACTION = 0.9
 
@@ -67,9 +73,10 @@ def _add_noise(rng, img: np.ndarray, sigma: float, channels: int = 3) -> np.ndar
     return np.clip(img.astype(np.float32) + noise, 0, 255).astype(np.uint8)
 
 
-def _card_homography(rng, cx, cy, scale, angle_deg, jitter) -> np.ndarray:
-    """Homography from card pixels to scene pixels: centre, scale, rotation, corner jitter."""
-    w, h = CARD_PX
+def _card_homography(rng, face: Face, cx, cy, width_px, angle_deg, jitter) -> np.ndarray:
+    """Homography from face pixels to scene pixels: centre, card width, rotation, corner jitter."""
+    w, h = face.size
+    scale = width_px / w
     src = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
     a = math.radians(angle_deg)
     rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
@@ -87,10 +94,10 @@ class _Canvas:
         self.owner = np.full(background.shape[:2], -1, np.int32)
         self.labels: list[tuple[int, np.ndarray, int]] = []  # (owner id, quad, class)
 
-    def paste_card(self, face: np.ndarray, boxes, card: Card | None, H: np.ndarray) -> None:
+    def paste_card(self, face: Face, card: Card | None, H: np.ndarray) -> None:
         h, w = self.image.shape[:2]
         ident = len(self.labels) + 1000 * (card is None)
-        fh, fw = face.shape[:2]
+        fw, fh = face.size
         corners = cv2.perspectiveTransform(np.float32([[[0, 0], [fw, 0], [fw, fh], [0, fh]]]), H)[0]
         x0, y0 = np.maximum(np.floor(corners.min(0)).astype(int), 0)
         x1, y1 = np.minimum(np.ceil(corners.max(0)).astype(int) + 1, [w, h])
@@ -98,15 +105,15 @@ class _Canvas:
             Hroi = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64) @ H
             size = (int(x1 - x0), int(y1 - y0))
             shrink = abs(np.linalg.det(H[:2, :2])) < 1
-            warped = cv2.warpPerspective(face, Hroi, size, flags=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-            mask = cv2.warpPerspective(((face.sum(2) > 0) * 255).astype(np.uint8), Hroi, size)
+            warped = cv2.warpPerspective(face.image, Hroi, size, flags=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+            mask = cv2.warpPerspective(face.alpha, Hroi, size)
             alpha = mask.astype(np.float32)[..., None] / 255
             roi = self.image[y0:y1, x0:x1]
             self.image[y0:y1, x0:x1] = (roi * (1 - alpha) + warped * alpha).astype(np.uint8)
             self.owner[y0:y1, x0:x1][mask > 127] = ident
         if card is None:
             return
-        for bx1, by1, bx2, by2 in boxes:
+        for bx1, by1, bx2, by2 in face.boxes:
             quad = cv2.perspectiveTransform(np.float32([[[bx1, by1], [bx2, by1], [bx2, by2], [bx1, by2]]]), H)[0]
             self.labels.append((ident, quad, class_index(card)))
 
@@ -135,9 +142,9 @@ class _Canvas:
         return np.array(boxes, np.float32).reshape(-1, 4), np.array(classes, np.int64)
 
 
-def _rack_layout(rng, canvas: _Canvas, deck: list[Card], style: str, w: int, h: int) -> None:
-    scale = rng.uniform(0.24, 0.6)  # card px per face px (face: 4 px/mm)
-    cw, ch = CARD_PX[0] * scale, CARD_PX[1] * scale
+def _rack_layout(rng, canvas: _Canvas, cards: list[Card], deck: Deck, w: int, h: int) -> None:
+    cw = rng.uniform(60, 150)  # card width in scene pixels
+    ch = cw / deck.back.size[0] * deck.back.size[1]
     rows = rng.integers(1, 3)
     pitch = cw * rng.uniform(0.95, 1.25)
     row_gap = ch * rng.uniform(0.55, 0.8)
@@ -148,82 +155,67 @@ def _rack_layout(rng, canvas: _Canvas, deck: list[Card], style: str, w: int, h: 
         left = rng.uniform(-0.3 * cw, max(0.0, w - n * pitch))
         cy = top + row * row_gap + ch / 2
         for i in range(n):
-            if not deck:
+            if not cards:
                 return
-            card = deck.pop()
-            face, boxes = render_face(card, style)
-            H = _card_homography(rng, left + i * pitch + cw / 2, cy + rng.normal(0, 2), scale,
+            card = cards.pop()
+            face = deck.face(card)
+            H = _card_homography(rng, face, left + i * pitch + cw / 2, cy + rng.normal(0, 2), cw,
                                  rng.normal(0, 3), 0.015)
-            canvas.paste_card(face, boxes, card, H)
+            canvas.paste_card(face, card, H)
         board_top = cy + ch * rng.uniform(0.05, 0.3)
         canvas.occlude(np.array([[0, board_top], [w, board_top + rng.normal(0, 5)], [w, cy + ch * 0.55],
                                  [0, cy + ch * 0.55]]), board)
 
 
-def _scatter_layout(rng, canvas: _Canvas, deck: list[Card], style: str, w: int, h: int) -> None:
+def _scatter_layout(rng, canvas: _Canvas, cards: list[Card], deck: Deck, w: int, h: int) -> None:
     for _ in range(int(rng.integers(2, 8))):
-        scale = rng.uniform(0.24, 0.65)
-        card = deck.pop()
+        card = cards.pop()
         face_down = rng.random() < 0.1
-        face, boxes = (render_back(style), ()) if face_down else render_face(card, style)
-        H = _card_homography(rng, rng.uniform(0, w), rng.uniform(0, h), scale, rng.uniform(-180, 180), 0.03)
-        canvas.paste_card(face, boxes, None if face_down else card, H)
+        face = deck.back if face_down else deck.face(card)
+        H = _card_homography(rng, face, rng.uniform(0, w), rng.uniform(0, h), rng.uniform(60, 165),
+                             rng.uniform(-180, 180), 0.03)
+        canvas.paste_card(face, None if face_down else card, H)
 
 
-def _photometric(rng, img: np.ndarray) -> np.ndarray:
-    h, w = img.shape[:2]
-    out = img.astype(np.float32)
-    out = out * np.float32(rng.uniform(0.6, 1.3)) + np.float32(rng.uniform(-30, 30))
-    out *= rng.uniform(0.85, 1.15, 3).astype(np.float32)[None, None]
-    if rng.random() < 0.5:  # uneven lighting
-        small = rng.uniform(0.6, 1.3, (3, 3)).astype(np.float32)
-        out *= cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)[..., None]
-    out = np.clip(out, 0, 255).astype(np.uint8)
-    if rng.random() < 0.35:
-        k = int(rng.choice([3, 5]))
-        out = cv2.GaussianBlur(out, (k, k), 0)
-    if rng.random() < 0.5:
-        out = _add_noise(rng, out, rng.uniform(2, 10))
-    if rng.random() < 0.6:
-        ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(40, 96))])
-        out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
-    return out
-
-
-def make_scene(rng: np.random.Generator, size: tuple[int, int] = (640, 480),
-               styles: tuple[str, ...] = STYLE_NAMES) -> Scene:
-    """One synthetic scene of ``size`` (w, h)."""
+def make_scene(rng: np.random.Generator, deck: Deck, size: tuple[int, int] = (640, 480)) -> Scene:
+    """One synthetic scene of ``size`` (w, h) with the cards of ``deck``."""
     w, h = size
     canvas = _Canvas(_background(rng, w, h))
-    deck = [Card.from_index(int(i)) for i in rng.permutation(52)]
-    style = str(rng.choice(styles))
+    cards = [Card.from_index(int(i)) for i in rng.permutation(52)]
     if rng.random() < 0.6:
-        _rack_layout(rng, canvas, deck, style, w, h)
+        _rack_layout(rng, canvas, cards, deck, w, h)
     else:
-        _scatter_layout(rng, canvas, deck, style, w, h)
+        _scatter_layout(rng, canvas, cards, deck, w, h)
     boxes, classes = canvas.visible_labels()
-    return Scene(_photometric(rng, canvas.image), boxes, classes)
+    return Scene(optics.realistic(rng, canvas.image), boxes, classes)
 
 
-def write_yolo_dataset(out: Path, count: int, seed: int, size=(640, 480),
-                       styles: tuple[str, ...] = STYLE_NAMES, progress: bool = True) -> Path:
-    """Write ``count`` seeded scenes as a YOLO-format dataset folder; returns its data.yaml."""
+SHEET_SCENES = 16
+
+
+def write_yolo_dataset(out: Path, count: int, seed: int, decks: tuple[Deck, ...] | None = None, size=(640, 480),
+                       progress: bool = True) -> Path:
+    """Write ``count`` seeded scenes as a YOLO-format dataset folder, the decks (default: the drawn
+    training styles) taking turns; returns its data.yaml."""
+    decks = decks or tuple(drawn_deck(style) for style in STYLE_NAMES)
     out = Path(out)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "labels").mkdir(parents=True, exist_ok=True)
-    w, h = size
+    sheet: list[tuple] = []
+    deck_of = []
     for i in range(count):
-        scene = make_scene(np.random.default_rng([seed, i]), size, styles)
+        deck = decks[i % len(decks)]
+        scene = make_scene(np.random.default_rng([seed, i]), deck, size)
         name = f"scene_{i:06d}"
-        cv2.imwrite(str(out / "images" / f"{name}.jpg"), scene.image, [cv2.IMWRITE_JPEG_QUALITY, 95])
-        lines = [f"{c} {(b[0] + b[2]) / 2 / w:.6f} {(b[1] + b[3]) / 2 / h:.6f} {(b[2] - b[0]) / w:.6f} {(b[3] - b[1]) / h:.6f}"
-                 for b, c in zip(scene.boxes, scene.classes)]
-        (out / "labels" / f"{name}.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
+        write_labels(out, name, scene.image, scene.boxes, scene.classes)
+        deck_of.append(f"{name}.jpg {deck.name}")
+        if len(sheet) < SHEET_SCENES:
+            sheet.append((scene.image, scene.boxes, deck.name))
         if progress and (i + 1) % max(1, count // 50) == 0:
             print(f"\rsynthetic scenes {i + 1}/{count}", end="", file=sys.stderr, flush=True)
     if progress:
         print(file=sys.stderr)
-    yaml = out / "data.yaml"
-    names = "\n".join(f"  {i}: {n}" for i, n in enumerate(DETECTOR_CLASSES))
-    yaml.write_text(f"train: images\nval: images\nnc: {len(DETECTOR_CLASSES)}\nnames:\n{names}\n")
-    return yaml
+    (out / "decks.txt").write_text("\n".join(deck_of) + "\n")
+    if sheet:
+        cv2.imwrite(str(out / "samples.jpg"), contact_sheet(*map(list, zip(*sheet))), [cv2.IMWRITE_JPEG_QUALITY, 90])
+    return write_data_yaml(out)

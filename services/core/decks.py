@@ -1,0 +1,279 @@
+"""Card decks: the faces the twin shows, the synthetic scenes are made of, and the detector learns.
+
+A deck is a folder in the layout of the project's deck collection: 52 face images named by the
+card (``AS.png``, ``10H.png``, ... ``KC.png``), an optional ``back.png``, and ``index.json`` with
+the licence and each card's top-left corner-index box as fractions of the card. Where
+``index.json`` gives no box for a card, the box is found from the face image
+(:func:`find_index_box`). The drawn styles of :mod:`services.core.cardface` are decks too
+(:func:`drawn_deck`), so everything that takes a deck takes either.
+
+``resolve_deck(spec)`` turns what a user writes (``sim.deck``, ``--decks``) into a deck: the name
+of a deck shipped in the package (``knoll``, ``sylly``), a drawn style (``classic``, ...), or a
+folder path.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .cardface import STYLES, card_mask, render_back, render_face
+from .cards import Card, full_deck
+from .errors import ConfigError
+
+SHIPPED_DECKS = Path(__file__).with_name("shipped_decks")
+ASPECT_RANGE = (0.58, 0.80)  # width / height: bridge cards are 0.64, poker cards 0.72
+CORNERS = ("top-left", "top-right", "bottom-right", "bottom-left")
+Box = tuple[float, float, float, float]
+
+
+class DeckError(ConfigError):
+    """A deck folder that cannot be used; the message names the file and the problem."""
+
+
+@dataclass(frozen=True)
+class Face:
+    image: np.ndarray  # BGR uint8, h x w
+    alpha: np.ndarray  # uint8 h x w, 255 on the card
+    boxes: tuple[Box, ...]  # every printed corner index (x1, y1, x2, y2) in face pixels; the first is top-left
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.image.shape[1], self.image.shape[0]
+
+
+@dataclass(frozen=True)
+class Deck:
+    name: str
+    faces: dict  # Card -> Face
+    back: Face
+    licence: str
+    source: str  # the folder, or "drawn style NAME"
+
+    def face(self, card: Card) -> Face:
+        return self.faces[card]
+
+    def index_box_fraction(self, card: Card) -> Box:
+        """The top-left index box as fractions of the card's width and height."""
+        face = self.faces[card]
+        w, h = face.size
+        x1, y1, x2, y2 = face.boxes[0]
+        return x1 / w, y1 / h, x2 / w, y2 / h
+
+
+def corner_boxes(box: Box, w: int, h: int, corners) -> tuple[Box, ...]:
+    """The top-left index box and where the same index sits in the other printed corners."""
+    x1, y1, x2, y2 = box
+    at = {"top-left": (x1, y1, x2, y2), "top-right": (w - x2, y1, w - x1, y2),
+          "bottom-right": (w - x2, h - y2, w - x1, h - y1), "bottom-left": (x1, h - y2, x2, h - y1)}
+    return tuple(at[c] for c in CORNERS if c in corners)
+
+
+# --- finding the index on a face -----------------------------------------------------------
+def _paper_colour(image: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    h, w = alpha.shape
+    band = (slice(int(0.02 * h), int(0.45 * h)), slice(int(0.02 * w), int(0.35 * w)))
+    pixels = image[band][alpha[band] > 127].reshape(-1, 3).astype(np.int32)
+    if not len(pixels):
+        return np.array([255, 255, 255])
+    # the paper is the commonest colour of the corner: quantise and take the mode
+    keys = (pixels // 16) @ np.array([256, 16, 1])
+    mode = np.bincount(keys).argmax()
+    return pixels[keys == mode].mean(0)
+
+
+def _ink(image: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Pixels of the top-left zone far from the paper colour, without the card's outline and
+    frame lines (blobs lying mostly along the card's edge or spanning the zone)."""
+    h, w = alpha.shape
+    zh, zw = int(0.45 * h), int(0.34 * w)
+    paper = _paper_colour(image, alpha)
+    diff = np.abs(image[:zh, :zw].astype(np.int32) - paper).max(2)
+    ink = ((diff > 70) & (alpha[:zh, :zw] > 127)).astype(np.uint8)
+    inside = cv2.copyMakeBorder((alpha > 127).astype(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    edge = cv2.distanceTransform(inside, cv2.DIST_L2, 3)[1:zh + 1, 1:zw + 1] < max(2.5, 0.03 * w)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(ink, connectivity=8)
+    on_edge = np.bincount(labels[edge], minlength=n) / np.maximum(stats[:, 4], 1)
+    spans = (stats[:, 2] > 0.8 * zw) | (stats[:, 3] > 0.8 * zh)
+    drop = (on_edge > 0.4) | spans
+    drop[0] = True
+    return ~drop[labels] & (ink > 0)
+
+
+def find_index_box(image: np.ndarray, alpha: np.ndarray) -> Box | None:
+    """The top-left corner index (rank glyph, a 10's two digits, the small suit sign under it) of
+    a face, in face pixels with a margin of 1 px (2 px for faces 150 px wide or more); None when no
+    glyph is found."""
+    h, w = alpha.shape
+    ink = _ink(image, alpha).astype(np.uint8)
+    n, _, stats, _ = cv2.connectedComponentsWithStats(ink, connectivity=8)
+    min_area = max(3, int(2e-4 * w * h))
+    blobs = [tuple(int(v) for v in stats[i, :4]) for i in range(1, n) if stats[i, 4] >= min_area]
+    blobs = [(x, y, x + bw, y + bh) for x, y, bw, bh in blobs if bw < 0.3 * w and bh < 0.3 * h]
+    if not blobs:
+        return None
+    rank = min(blobs, key=lambda b: b[0] + b[1])
+    rest = [b for b in blobs if b != rank]
+    rank = _merge_row(rank, rest)
+    suit = _below(rank, rest)
+    x1, y1, x2, y2 = rank if suit is None else (min(rank[0], suit[0]), rank[1], max(rank[2], suit[2]), suit[3])
+    m = 2 if w >= 150 else 1
+    return float(max(0, x1 - m)), float(max(0, y1 - m)), float(min(w, x2 + m)), float(min(h, y2 + m))
+
+
+def _merge_row(rank: tuple, blobs: list) -> tuple:
+    """The rank glyph with the pieces beside it on its line (the 0 of a 10, a broken glyph):
+    top-aligned with it, about as tall, close by."""
+    merged = True
+    while merged:
+        merged = False
+        rh = rank[3] - rank[1]
+        for b in list(blobs):
+            bh = b[3] - b[1]
+            if abs(b[1] - rank[1]) <= 0.2 * rh and 0.7 * rh <= bh <= 1.3 * rh and -2 <= b[0] - rank[2] < 0.4 * rh:
+                rank = (min(rank[0], b[0]), min(rank[1], b[1]), max(rank[2], b[2]), max(rank[3], b[3]))
+                blobs.remove(b)
+                merged = True
+    return rank
+
+
+def _below(rank: tuple, blobs: list) -> tuple | None:
+    """The suit sign under the rank: the nearest blob below it, centred under the rank."""
+    rh, rw = rank[3] - rank[1], rank[2] - rank[0]
+    centre = (rank[0] + rank[2]) / 2
+
+    def centred(b):
+        return abs((b[0] + b[2]) / 2 - centre) <= 0.5 * max(rw, b[2] - b[0]) + 1
+
+    under = [b for b in blobs if b[1] >= rank[3] - 2 and b[1] - rank[3] < 1.2 * rh and centred(b)]
+    if not under:
+        return None
+    suit = min(under, key=lambda b: b[1])
+    # a suit sign drawn in pieces: the pieces on its line join it
+    for b in under:
+        if b is not suit and b[1] < suit[3] and b[3] > suit[1]:
+            suit = (min(suit[0], b[0]), min(suit[1], b[1]), max(suit[2], b[2]), max(suit[3], b[3]))
+    return suit
+
+
+# --- loading --------------------------------------------------------------------------------
+def _read_image(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise DeckError(f"{path}: not a readable image")
+    if image.ndim == 2:
+        image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    if image.dtype != np.uint8:
+        image = (image / 257).astype(np.uint8)
+    if image.shape[2] == 4:
+        return np.ascontiguousarray(image[..., :3]), np.ascontiguousarray(image[..., 3])
+    return image, np.full(image.shape[:2], 255, np.uint8)
+
+
+def _index_json(folder: Path) -> dict:
+    path = folder / "index.json"
+    if not path.exists():
+        return {}
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DeckError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise DeckError(f"{path}: expected a JSON object")
+    boxes = meta.get("index_boxes", {})
+    if not isinstance(boxes, dict):
+        raise DeckError(f"{path}: index_boxes must be an object of card: [x0, y0, x1, y1]")
+    for name, box in boxes.items():
+        ok = isinstance(box, list) and len(box) == 4 and all(isinstance(v, (int, float)) for v in box)
+        if not ok or not (0 <= box[0] < box[2] <= 1 and 0 <= box[1] < box[3] <= 1):
+            raise DeckError(f"{path}: index_boxes[{name!r}] must be [x0, y0, x1, y1], fractions with x0 < x1, y0 < y1")
+    corners = meta.get("index_corners", ["top-left", "bottom-right"])
+    if not isinstance(corners, list) or not set(corners) <= set(CORNERS) or "top-left" not in corners:
+        raise DeckError(f"{path}: index_corners must list corners among {', '.join(CORNERS)}, top-left included")
+    return meta
+
+
+def _face_file(folder: Path, card: Card) -> Path:
+    for ext in (".png", ".jpg", ".jpeg"):
+        path = folder / f"{card}{ext}"
+        if path.exists():
+            return path
+    raise DeckError(f"{folder}: card {card} is missing (expected {card}.png)")
+
+
+def load_deck_folder(folder: Path | str) -> Deck:
+    """Load and check a deck folder; a missing card, an unreadable image, a face of another size or
+    a wrong aspect, or a bad ``index.json`` raises :class:`DeckError` naming the file."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise DeckError(f"{folder}: no such deck folder")
+    meta = _index_json(folder)
+    boxes = {k.upper(): v for k, v in meta.get("index_boxes", {}).items()}
+    corners = meta.get("index_corners", ["top-left", "bottom-right"])
+    faces, size = {}, None
+    for card in full_deck():
+        path = _face_file(folder, card)
+        image, alpha = _read_image(path)
+        h, w = alpha.shape
+        if not ASPECT_RANGE[0] <= w / h <= ASPECT_RANGE[1]:
+            raise DeckError(f"{path}: a face {w} x {h} px is not card-shaped "
+                            f"(width / height {w / h:.2f}, expected {ASPECT_RANGE[0]}-{ASPECT_RANGE[1]})")
+        size = size or (w, h)
+        if (w, h) != size:
+            raise DeckError(f"{path}: {w} x {h} px, the deck's other faces are {size[0]} x {size[1]}")
+        if str(card) in boxes:
+            x0, y0, x1, y1 = boxes[str(card)]
+            box = (x0 * w, y0 * h, x1 * w, y1 * h)
+        else:
+            box = find_index_box(image, alpha)
+            if box is None:
+                raise DeckError(f"{path}: no corner index found, and index.json gives no box for {card}")
+        faces[card] = Face(image, alpha, corner_boxes(box, w, h, corners))
+    back_path = folder / "back.png"
+    back = _read_image(back_path) if back_path.exists() else None
+    if back is not None and back[0].shape[:2] != (size[1], size[0]):
+        back = tuple(cv2.resize(a, size, interpolation=cv2.INTER_AREA) for a in back)
+    if back is None:  # a plain back of the face's size
+        image = cv2.resize(render_back("classic"), size, interpolation=cv2.INTER_AREA)
+        back = (image, cv2.resize(card_mask(), size, interpolation=cv2.INTER_AREA))
+    return Deck(folder.name, faces, Face(back[0], back[1], ()), str(meta.get("license", "unknown")), str(folder))
+
+
+def drawn_deck(style: str) -> Deck:
+    """A drawn style as a deck."""
+    mask = card_mask()
+    faces = {}
+    for card in full_deck():
+        image, boxes = render_face(card, style)
+        faces[card] = Face(image, mask, tuple(boxes))
+    return Deck(style, faces, Face(render_back(style), mask, ()), "the project's own drawing (MIT)",
+                f"drawn style {style}")
+
+
+def shipped_deck_names() -> tuple[str, ...]:
+    return tuple(sorted(p.name for p in SHIPPED_DECKS.iterdir() if (p / "index.json").exists()))
+
+
+def deck_spec_error(spec: str) -> str | None:
+    """Why ``spec`` names no deck (None when it names one), without loading it."""
+    if spec in STYLES or spec in shipped_deck_names() or Path(spec).is_dir():
+        return None
+    return (f"{spec!r} is neither a deck folder, a shipped deck ({', '.join(shipped_deck_names())}) "
+            f"nor a drawn style ({', '.join(STYLES)})")
+
+
+@lru_cache(maxsize=32)
+def resolve_deck(spec: str) -> Deck:
+    """A deck from a drawn style name, a shipped deck name, or a folder path."""
+    if spec in STYLES:
+        return drawn_deck(spec)
+    if spec in shipped_deck_names():
+        return load_deck_folder(SHIPPED_DECKS / spec)
+    error = deck_spec_error(spec)
+    if error:
+        raise DeckError(error)
+    return load_deck_folder(Path(spec))

@@ -1,0 +1,188 @@
+"""Decks as card faces: loading deck folders and their errors, the index finder against the
+measured boxes, synthetic scenes labelled from a deck's faces, the twin dealing a deck, and the
+light and optics of real photos."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from services.core import optics
+from services.core.cards import DETECTOR_CLASSES, full_deck, parse_card
+from services.core.config import ConfigError, load_config
+from services.core.decks import (SHIPPED_DECKS, DeckError, drawn_deck, find_index_box, load_deck_folder,
+                                 resolve_deck, shipped_deck_names)
+from services.detector.dataset import load_dataset
+from services.detector.synthetic import _Canvas, write_yolo_dataset
+from tests.conftest import ROOT
+
+SHARED_DECKS = ROOT.parent / "shared" / "decks"
+# every deck this checkout can see: the shipped ones always, the collection beside the repository where it is
+DECK_FOLDERS = sorted({p.parent for p in SHIPPED_DECKS.glob("*/index.json")}
+                      | {p.parent for p in SHARED_DECKS.glob("*/index.json")})
+
+
+def iou(a, b) -> float:
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
+
+
+def test_shipped_decks_are_public_domain_and_load():
+    assert set(shipped_deck_names()) == {"knoll", "sylly"}
+    for name in shipped_deck_names():
+        deck = resolve_deck(name)
+        assert len(deck.faces) == 52
+        licence = deck.licence.lower()
+        assert "public domain" in licence or "cc0" in licence, (name, deck.licence)
+        for card, face in deck.faces.items():
+            x1, y1, x2, y2 = face.boxes[0]
+            assert 0 <= x1 < x2 <= face.size[0] * 0.4 and 0 <= y1 < y2 <= face.size[1] * 0.4, (name, card)
+
+
+def test_index_finder_agrees_with_the_measured_boxes():
+    """The finder, run on every face, against the boxes measured by hand and by template."""
+    agree, total, deck_means = 0, 0, {}
+    for folder in DECK_FOLDERS:
+        meta = json.loads((folder / "index.json").read_text())
+        w, h = meta["size"]
+        deck = load_deck_folder(folder)
+        scores = []
+        for card in full_deck():
+            face = deck.face(card)
+            x0, y0, x1, y1 = meta["index_boxes"][str(card)]
+            found = find_index_box(face.image, face.alpha)
+            scores.append(0.0 if found is None else iou(found, (x0 * w, y0 * h, x1 * w, y1 * h)))
+        deck_means[folder.name] = float(np.mean(scores))
+        agree += sum(s >= 0.7 for s in scores)
+        total += len(scores)
+    assert agree / total >= 0.85, deck_means
+    good = [name for name, mean in deck_means.items() if mean >= 0.8]
+    assert len(good) >= 0.85 * len(deck_means), deck_means
+
+
+def test_boxes_come_from_the_finder_when_index_json_has_none(tmp_path):
+    deck = tmp_path / "mine"
+    shutil.copytree(SHIPPED_DECKS / "knoll", deck)
+    meta = json.loads((deck / "index.json").read_text())
+    measured = meta.pop("index_boxes")
+    (deck / "index.json").write_text(json.dumps(meta))
+    loaded = load_deck_folder(deck)
+    w, h = meta["size"]
+    for card in ("AS", "10H", "QC", "7D"):
+        x0, y0, x1, y1 = measured[card]
+        assert iou(loaded.face(parse_card(card)).boxes[0], (x0 * w, y0 * h, x1 * w, y1 * h)) > 0.7
+
+
+def _broken(tmp_path, change) -> str:
+    deck = tmp_path / "broken"
+    shutil.copytree(SHIPPED_DECKS / "sylly", deck)
+    change(deck)
+    with pytest.raises(DeckError) as info:
+        load_deck_folder(deck)
+    return str(info.value)
+
+
+def test_bad_deck_folders_are_refused_naming_file_and_problem(tmp_path):
+    assert "card 7H is missing" in _broken(tmp_path / "a", lambda d: (d / "7H.png").unlink())
+    message = _broken(tmp_path / "b", lambda d: (d / "QS.png").write_bytes(b"not a png"))
+    assert "QS.png" in message and "not a readable image" in message
+    message = _broken(tmp_path / "c", lambda d: cv2.imwrite(str(d / "AS.png"), np.zeros((100, 300, 3), np.uint8)))
+    assert "AS.png" in message and "not card-shaped" in message
+    message = _broken(tmp_path / "d", lambda d: cv2.imwrite(str(d / "KD.png"), np.zeros((100, 70, 3), np.uint8)))
+    assert "KD.png" in message and "the deck's other faces are 103 x 138" in message
+    message = _broken(tmp_path / "e", lambda d: (d / "index.json").write_text("{oops"))
+    assert "index.json" in message and "not valid JSON" in message
+
+    def bad_box(d):
+        meta = json.loads((d / "index.json").read_text())
+        meta["index_boxes"]["2C"] = [0.5, 0.1, 0.2, 0.3]
+        (d / "index.json").write_text(json.dumps(meta))
+
+    assert "index_boxes['2C']" in _broken(tmp_path / "f", bad_box)
+    with pytest.raises(DeckError, match="no such deck folder"):
+        load_deck_folder(tmp_path / "nowhere")
+
+
+def test_sim_deck_in_the_config_is_checked_at_load(tmp_path):
+    config = tmp_path / "cell.toml"
+    config.write_text('[sim]\ndeck = "no-such-deck"\n')
+    with pytest.raises(ConfigError, match=r"sim\.deck: 'no-such-deck' is neither a deck folder"):
+        load_config(config)
+    config.write_text(f'[sim]\ndeck = "{SHIPPED_DECKS / "sylly"}"\n')
+    assert load_config(config).sim.deck.endswith("sylly")
+
+
+def test_a_pasted_face_is_labelled_at_its_index():
+    """A card warped into a scene: its label is the warped index box, with the card's class, and
+    the ink inside the box is the face's index."""
+    deck = resolve_deck("knoll")
+    card = parse_card("9D")
+    face = deck.face(card)
+    canvas = _Canvas(np.full((480, 640, 3), (40, 120, 40), np.uint8))
+    H = cv2.getRotationMatrix2D((0, 0), 10, 0.5)  # turned 10 degrees, half size
+    H = np.vstack([H + [[0, 0, 250], [0, 0, 100]], [0, 0, 1]])
+    canvas.paste_card(face, card, H)
+    boxes, classes = canvas.visible_labels()
+    assert [DETECTOR_CLASSES[c] for c in classes] == ["9D", "9D"]  # top-left and bottom-right
+    quad = cv2.perspectiveTransform(np.float32([[[x, y] for x in face.boxes[0][::2] for y in face.boxes[0][1::2]]]), H)[0]
+    assert np.allclose(boxes[0], [*quad.min(0), *quad.max(0)], atol=0.5)
+    x1, y1, x2, y2 = boxes[0].astype(int)
+    red = canvas.image[y1:y2, x1:x2, 2].astype(int) - canvas.image[y1:y2, x1:x2, 1]
+    assert (red > 100).mean() > 0.1  # the red 9 and diamond, not felt or paper
+
+
+def test_synth_with_decks_writes_labels_decks_and_samples(tmp_path):
+    decks = (resolve_deck("sylly"), drawn_deck("classic"))
+    write_yolo_dataset(tmp_path, 6, seed=3, decks=decks, progress=False)
+    items = load_dataset(tmp_path)
+    assert len(items) == 6 and sum(len(it.boxes) for it in items) > 6
+    lines = (tmp_path / "decks.txt").read_text().split()
+    assert lines[1::2] == ["sylly", "classic"] * 3
+    sheet = cv2.imread(str(tmp_path / "samples.jpg"))
+    assert sheet is not None and sheet.shape[1] >= 4 * 320
+
+
+def test_synth_command_takes_deck_folders(tmp_path):
+    from services.detector.cli import main
+
+    assert main(["synth", "--decks", str(SHIPPED_DECKS / "knoll"), "--out", str(tmp_path / "s"), "--count", "2"]) == 0
+    assert (tmp_path / "s" / "decks.txt").read_text().split()[1::2] == ["knoll", "knoll"]
+    assert main(["synth", "--decks", str(tmp_path / "missing"), "--out", str(tmp_path / "t"), "--count", "1"]) == 2
+    assert not (tmp_path / "t").exists()
+
+
+def test_the_twin_deals_the_configured_deck():
+    from services.core.config import CellConfig, SimConfig
+    from sim.photos import nudged_camera
+    from sim.twin import Twin
+
+    twin = Twin(CellConfig(sim=SimConfig(deck="sylly")))
+    camera = nudged_camera(twin.geometry, [0] * 6)
+    try:
+        cards = twin.deal(seed=3)
+        twin.fill_rack(cards)
+        sylly = twin.render(camera)
+        twin.deal(cards, deck=drawn_deck("classic"))
+        twin.fill_rack(cards)
+        classic = twin.render(camera)
+    finally:
+        twin.close()
+    # the same cards in the same slots look different in another deck: sylly's thick black frames
+    assert np.abs(sylly.astype(int) - classic).mean() > 3
+
+
+def test_optics_are_seeded_and_change_the_photo():
+    image = np.full((120, 160, 3), 180, np.uint8)
+    cv2.putText(image, "AS", (20, 80), cv2.FONT_HERSHEY_SIMPLEX, 2, (20, 20, 20), 4)
+    for kind in optics.KINDS:
+        step = getattr(optics, kind)
+        a = step(np.random.default_rng(1), image.copy())
+        b = step(np.random.default_rng(1), image.copy())
+        assert a.shape == image.shape and a.dtype == np.uint8
+        assert np.array_equal(a, b), kind
+        assert np.abs(a.astype(int) - image).mean() > 0.2, kind
