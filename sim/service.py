@@ -10,7 +10,7 @@ import zenoh
 
 from services.core.poses import pose_to_matrix
 from services.core.cards import parse_cards
-from services.core.config import CellConfig
+from services.core.config import CellConfig, Seed
 from services.core.errors import BadRequest
 from services.core.zservice import Binary, Service
 from .twin import Twin
@@ -19,7 +19,7 @@ from .twin import Twin
 @dataclass(frozen=True)
 class DealRequest:
     cards: tuple[str, ...] | None = None
-    seed: int | None = None
+    seed: Seed | None = None
 
     def check(self) -> None:
         if (self.cards is None) == (self.seed is None):

@@ -13,6 +13,14 @@ from .backend import make_backend
 from .controller import ArmController
 
 Six = tuple[float, float, float, float, float, float]
+ROTATION_LIMIT_DEG = 360.0  # a pose's rx, ry, rz beyond this are a typing error, not a turn
+OFFSET_LIMITS = (100.0, 20.0)  # another look from the photo pose: at most this far (mm) and turned (deg)
+
+
+def _check_rotations(pose: Six, key: str) -> None:
+    for axis, value in zip(("rx", "ry", "rz"), pose[3:]):
+        if abs(value) > ROTATION_LIMIT_DEG:
+            raise ValueError(f"{key}: {axis} {value:g} is outside -{ROTATION_LIMIT_DEG:g}..{ROTATION_LIMIT_DEG:g} degrees")
 
 
 @dataclass(frozen=True)
@@ -24,6 +32,8 @@ class MoveRequest:
     def check(self) -> None:
         if (self.pose is None) == (self.joints is None):
             raise ValueError("give exactly one of 'pose' [x, y, z, rx, ry, rz] or 'joints' [6]")
+        if self.pose is not None:
+            _check_rotations(self.pose, "pose")
 
 
 @dataclass(frozen=True)
@@ -42,6 +52,14 @@ class GetCardRequest:
 class PhotoRequest:
     offset: Six | None = None  # shift from the photo pose, for another look
     op: str | None = None
+
+    def check(self) -> None:
+        if self.offset is None:
+            return
+        mm, deg = OFFSET_LIMITS
+        if any(abs(v) > mm for v in self.offset[:3]) or any(abs(v) > deg for v in self.offset[3:]):
+            raise ValueError(f"offset {list(self.offset)}: another look moves at most {mm:g} mm and turns at most "
+                             f"{deg:g} degrees from the photo pose")
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from typing import Callable, Protocol, Sequence
 
 import zenoh
 
-from .config import CellConfig, ZenohMode, load_config
+from .config import CellConfig, ZenohMode, endpoint_error, load_config
 from .errors import PokerError
 from .zservice import open_session
 
@@ -24,12 +24,20 @@ class Closeable(Protocol):
 Factory = Callable[[zenoh.Session, CellConfig], Closeable]
 
 
+def endpoint(text: str) -> str:
+    """An argparse type: a Zenoh endpoint, or a usage error saying what is wrong with it."""
+    error = endpoint_error(text)
+    if error:
+        raise argparse.ArgumentTypeError(error)
+    return text
+
+
 def common_parser(prog: str, description: str) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=prog, description=description)
     parser.add_argument("--config", help="cell config file (TOML); default: the simulated cell")
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", type=endpoint,
                         help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable)")
-    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", type=endpoint,
                         help="Zenoh endpoint to listen on (repeatable)")
     parser.add_argument("--mode", choices=[m.value for m in ZenohMode], help="Zenoh mode")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")

@@ -9,12 +9,18 @@ import enum
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Annotated
 
 from .errors import ConfigError
-from .typed import Invalid, build
+from .typed import Invalid, Range, build
 
 Pose = tuple[float, float, float, float, float, float]
 Vec3 = tuple[float, float, float]
+Positive = Annotated[float, Range(0, above=True)]
+NonNegative = Annotated[float, Range(0)]
+Fraction = Annotated[float, Range(0, 1)]
+Port = Annotated[int, Range(1, 65535)]
+Seed = Annotated[int, Range(0)]
 
 
 class ZenohMode(enum.Enum):
@@ -34,15 +40,40 @@ class ZenohConfig:
     config_file: str | None = None
 
     def check(self) -> None:
-        for endpoint in self.listen + self.connect:
-            if "/" not in endpoint:
-                raise Invalid("listen" if endpoint in self.listen else "connect",
-                              f"endpoint {endpoint!r} is not of the form proto/host:port")
+        for key in ("listen", "connect"):
+            _check_endpoints(key, getattr(self, key))
+
+
+ADDRESSED = ("tcp", "udp", "tls", "quic", "ws")  # protocol/host:port
+LOCATORS = ADDRESSED + ("unixsock-stream", "unixpipe", "serial", "vsock")
+
+
+def endpoint_error(endpoint: str) -> str | None:
+    """Why ``endpoint`` is not a Zenoh endpoint (``tcp/10.0.0.5:7447``), or None when it is."""
+    proto, _, rest = endpoint.partition("/")
+    locator = rest.split("?")[0].split("#")[0]
+    if proto not in LOCATORS or not locator:
+        return f"endpoint {endpoint!r} is not of the form protocol/host:port (e.g. tcp/127.0.0.1:7447)"
+    if proto in ADDRESSED:
+        host, _, port = locator.rpartition(":")
+        if not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+            return f"endpoint {endpoint!r}: expected host:port after {proto}/, with a port 0..65535"
+    return None
+
+
+def _check_endpoints(key: str, endpoints: tuple[str, ...]) -> None:
+    for endpoint in endpoints:
+        error = endpoint_error(endpoint)
+        if error:
+            raise Invalid(key, error)
 
 
 @dataclass(frozen=True)
 class RouterConfig:
     listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+
+    def check(self) -> None:
+        _check_endpoints("listen", self.listen)
 
 
 class ArmBackend(enum.Enum):
@@ -53,12 +84,12 @@ class ArmBackend(enum.Enum):
 @dataclass(frozen=True)
 class ModbusConfig:
     host: str = "127.0.0.1"
-    port: int = 502
-    unit_id: int = 1
-    timeout_s: float = 2.0
-    heartbeat_s: float = 0.5
-    reconnect_max_s: float = 5.0
-    move_timeout_s: float = 60.0
+    port: Port = 502
+    unit_id: Annotated[int, Range(0, 255)] = 1
+    timeout_s: Positive = 2.0
+    heartbeat_s: Annotated[float, Range(0.05, 10)] = 0.5
+    reconnect_max_s: Positive = 5.0
+    move_timeout_s: Positive = 60.0
 
 
 @dataclass(frozen=True)
@@ -80,9 +111,9 @@ class CameraBackend(enum.Enum):
 
 @dataclass(frozen=True)
 class Intrinsics:
-    width: int = 1280
-    height: int = 960
-    fov_y_deg: float = 60.0
+    width: Annotated[int, Range(16, 20000)] = 1280
+    height: Annotated[int, Range(16, 20000)] = 960
+    fov_y_deg: Annotated[float, Range(1, 179)] = 60.0
 
 
 @dataclass(frozen=True)
@@ -91,22 +122,23 @@ class CameraConfig:
     intrinsics: Intrinsics = field(default_factory=Intrinsics)
     device: str = "0"
     folder: str = ""
-    jpeg_quality: int = 92
-    stream_hz: float = 0.0
+    jpeg_quality: Annotated[int, Range(1, 100)] = 92
+    stream_hz: Annotated[float, Range(0, 60)] = 0.0
 
 
 @dataclass(frozen=True)
 class DetectorConfig:
     model: str = ""  # an ONNX file; empty: the model shipped with the project
     runtime: str = "onnxruntime"  # or "opencv" (OpenCV DNN); bench/bench_detector.py compares them
-    confidence: float = 0.1
-    nms_iou: float = 0.45
+    confidence: Annotated[float, Range(0, 1, above=True)] = 0.1
+    nms_iou: Annotated[float, Range(0, 1, above=True)] = 0.45
     # a read is accepted only when every one of its 13 cards is at least this confident: an
     # unsure card costs another photo, never a wrong card played
-    accept_confidence: float = 0.5
+    accept_confidence: Fraction = 0.5
     # The rows of the rack's visible corner indices in the photo, as [y_min, y_max] pixel bands.
     y_bands: tuple[tuple[float, float], ...] = ()
     annotated_dir: str = "runs/detector"
+    max_image_pixels: Annotated[int, Range(1024, 400_000_000)] = 50_000_000  # a bigger photo is refused unread
 
     def check(self) -> None:
         if self.runtime not in ("onnxruntime", "opencv"):
@@ -122,15 +154,15 @@ class StrategyName(enum.Enum):
 class StrategyConfig:
     strategy: StrategyName = StrategyName.OPTIMAL
     tables: str = ""
-    monte_carlo_s: float = 0.0
-    seed: int = 0
+    monte_carlo_s: Annotated[float, Range(0, 60)] = 0.0
+    seed: Seed = 0
 
 
 @dataclass(frozen=True)
 class ConductorConfig:
     journal: str = "runs/journal.sqlite"
     confirm: bool = False
-    photo_attempts: int = 3
+    photo_attempts: Annotated[int, Range(1, 20)] = 3
     out_dir: str = "runs/latest"
 
 
@@ -152,15 +184,15 @@ class GeometryConfig:
     box_xy: tuple[float, float] = (250.0, -330.0)
     box_yaw_deg: float = 0.0
     rack_distance_mm: float = 330.0
-    rack_pitch_mm: float = 66.0
+    rack_pitch_mm: Positive = 66.0
     rack_rows: tuple[int, int] = (6, 7)
     rack_row_y_mm: tuple[float, float] = (35.0, -70.0)  # card centres, image-down, in the camera frame
     rack_row_z_mm: tuple[float, float] = (-20.0, 20.0)  # towards / away from the camera
-    rack_board_fraction: float = 0.38  # share of each card's height hidden behind the board
+    rack_board_fraction: Annotated[float, Range(0, 0.9)] = 0.38  # share of each card's height hidden behind the board
     play_xy: dict[str, tuple[float, float]] = field(default_factory=lambda: {
         "front": (600.0, 140.0), "middle": (505.0, 175.0), "back": (410.0, 175.0)})
-    play_pitch_mm: float = 70.0
-    approach_mm: float = 50.0
+    play_pitch_mm: Positive = 70.0
+    approach_mm: Annotated[float, Range(5, 300)] = 50.0
     workspace_min: Vec3 = (-300.0, -700.0, -2.0)
     workspace_max: Vec3 = (900.0, 900.0, 1000.0)
 
@@ -188,11 +220,11 @@ class CalibrationConfig:
 
 @dataclass(frozen=True)
 class SimConfig:
-    seed: int = 0
-    render_scale: float = 1.0  # render this much larger, then downscale: sharp corner indices
+    seed: Seed = 0
+    render_scale: Annotated[float, Range(0.25, 4)] = 1.0  # render this much larger, then downscale: sharp corner indices
     deck: str = "classic"  # a shipped deck, a drawn style, or a deck folder (services/core/decks.py)
-    time_scale: float = 0.0  # 0: as fast as possible; 1: real time (wall time follows robot time)
-    emulator_time_scale: float = 0.01  # the TM emulator's wall seconds per robot second of motion
+    time_scale: NonNegative = 0.0  # 0: as fast as possible; 1: real time (wall time follows robot time)
+    emulator_time_scale: NonNegative = 0.01  # the TM emulator's wall seconds per robot second of motion
     emulator_listen: tuple[str, int] = ("127.0.0.1", 5020)  # where poker-sim serves the TM emulator
 
     def check(self) -> None:

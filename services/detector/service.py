@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import zenoh
 
-from services.camera.twin import decode_jpeg
+from services.core.images import decode_image
 from services.core.cards import DETECTOR_CLASSES
 from services.core.cell import Geometry
 from services.core.cli import run_service
@@ -113,7 +113,7 @@ class DetectorService:
             payload = frame
         elif not payload.encoding.startswith("image/"):
             raise BadRequest(f"detect takes a JPEG (encoding image/jpeg), got {payload.encoding!r}")
-        image = decode_jpeg(payload.data)
+        image = decode_image(payload.data, self.config.detector.max_image_pixels)
         reply, annotated = self.reader.read(image)
         self.count += 1
         self.out.mkdir(parents=True, exist_ok=True)

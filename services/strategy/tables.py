@@ -7,14 +7,18 @@ value distributions as the new opponent, and blend with the running average.
 """
 from __future__ import annotations
 
+import ast
 import sys
 import time
+import zipfile
 from dataclasses import dataclass
 from functools import lru_cache
 from itertools import combinations
 from pathlib import Path
 
 import numpy as np
+
+from services.core.errors import ConfigError
 
 from .evaluator import evaluate3, evaluate5
 from .scoring import Scoring
@@ -55,13 +59,18 @@ class WinTables:
     def load(cls, path: str | Path = DEFAULT_TABLES) -> "WinTables":
         path = Path(path)
         if not path.exists():
-            raise FileNotFoundError(f"{path}: no win-probability tables (make them with 'poker-strategy learn')")
-        with np.load(path) as data:
-            import ast
-
-            return cls(data["values5"], data["values3"], data["front"].astype(np.float64),
-                       data["middle"].astype(np.float64), data["back"].astype(np.float64),
-                       ast.literal_eval(str(data["meta"])))
+            raise ConfigError(f"{path}: no win-probability tables (make them with 'poker-strategy learn')")
+        try:
+            with np.load(path) as data:
+                tables = cls(data["values5"], data["values3"], data["front"].astype(np.float64),
+                             data["middle"].astype(np.float64), data["back"].astype(np.float64),
+                             ast.literal_eval(str(data["meta"])))
+        except (OSError, ValueError, KeyError, SyntaxError, zipfile.BadZipFile, EOFError) as exc:
+            raise ConfigError(f"{path}: not win-probability tables as 'poker-strategy learn' writes them "
+                              f"({type(exc).__name__}: {str(exc)[:120]})") from None
+        if tables.front.shape != tables.values3.shape or not tables.middle.shape == tables.back.shape == tables.values5.shape:
+            raise ConfigError(f"{path}: the tables' rows do not match their hand values")
+        return tables
 
 
 def _win_given(samples: np.ndarray, keys: np.ndarray) -> np.ndarray:
