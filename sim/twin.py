@@ -15,8 +15,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pybullet
-from pybullet_utils.bullet_client import BulletClient
 
 from services.arm.kinematics import forward
 from services.core.cards import Card, full_deck
@@ -24,7 +22,12 @@ from services.core.cell import CARD_H, CARD_T, CARD_W, PLACE_SIZES, Geometry
 from services.core.config import CellConfig, Intrinsics
 from services.core.errors import BadRequest
 from services.core.decks import Deck, resolve_deck
+from .quiet import native_output_silenced
 from .urdf import write_urdf
+
+with native_output_silenced():  # pybullet prints its build time on import
+    import pybullet
+    from pybullet_utils.bullet_client import BulletClient
 
 CONTACT_MM = 1.5  # the cup "touches" a card within this distance of its surface
 LAND_MM = 40.0  # a released card lands in a slot or place whose pose is this close
@@ -93,7 +96,8 @@ class Twin:
         self.rng = np.random.default_rng(config.sim.seed)
         self._dir = tempfile.TemporaryDirectory(prefix="poker-twin-")
         self.workdir = Path(self._dir.name)
-        self.client = BulletClient(connection_mode=pybullet.DIRECT)
+        with native_output_silenced():
+            self.client = BulletClient(connection_mode=pybullet.DIRECT)
         self.joints = np.zeros(6)
         self.gripper_closed = False
         self.attached: Card | None = None

@@ -1,9 +1,15 @@
-"""``poker-arm``: the arm service, and ``poker-arm calibrate`` (the camera-to-base transform,
-measured on the twin with marks at known points, stored in a cell config file)."""
+"""``poker-arm``: the arm service, and its command.
+
+    poker-arm [serve] [--config FILE]              run the service
+    poker-arm calibrate [--config FILE] [--out F]  the camera-to-base transform, measured on the
+                                                   twin with marks at known points, stored in a config
+"""
 from __future__ import annotations
 
 import argparse
 import sys
+
+from services.core.cli import service_or_command
 
 from .service import main as serve
 
@@ -31,10 +37,7 @@ def calibrate(argv) -> int:
 
 
 def main(argv=None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] == "calibrate":
-        return calibrate(argv[1:])
-    return serve(argv)
+    return service_or_command(argv, ("calibrate",), serve, lambda argv: calibrate(argv[1:]), __doc__)
 
 
 if __name__ == "__main__":

@@ -74,6 +74,19 @@ def wait_for_stop(stop: threading.Event | None = None) -> None:
         signal.signal(sig, signal.SIG_IGN)
 
 
+def service_or_command(argv: Sequence[str] | None, commands: Sequence[str], serve: Callable[[list], int],
+                       command: Callable[[list], int], usage: str) -> int:
+    """The entry of a script that is a service with commands of its own: ``[serve] [options]``
+    runs the service, ``COMMAND ...`` the command; ``--help`` lists the commands, then the
+    service's options."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in commands:
+        return command(argv)
+    if argv[:1] in (["-h"], ["--help"]):
+        print(usage.strip() + "\n")
+    return serve(argv[1:] if argv[:1] == ["serve"] else argv)
+
+
 def run_service(prog: str, description: str, make: Factory, argv: Sequence[str] | None = None) -> int:
     """The body of every service script: parse, load config, open a session, build the service
     with ``make(session, config)``, wait for Ctrl-C or SIGTERM, close it, close the session."""

@@ -4,7 +4,8 @@
     poker-detector synth [--decks DIR ...] --out DIR --count N --seed S  write a synthetic YOLO-format dataset
     poker-detector train [--data DIR]... [--out DIR]   train (and export) the project's detector
     poker-detector train --resume RUN/last.pt         go on with a stopped training run
-    poker-detector eval [--data DIR] [--model M]       mAP on a YOLO-format dataset
+    poker-detector eval [--data DIR] [--model M]       mAP on a YOLO-format dataset (per deck where it has decks.txt)
+    poker-detector export CHECKPOINT [--out M] [--hw H W]  export a training checkpoint to ONNX
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import json
 import sys
 from pathlib import Path
 
+from services.core.cli import service_or_command
 from services.core.errors import PokerError
 
 from .inference import SHIPPED_MODEL as DEFAULT_MODEL, SHIPPED_RACK_MODEL
@@ -103,9 +105,10 @@ def _serve(argv) -> int:
 
 
 def main(argv=None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] not in ("synth", "train", "eval", "export"):
-        return _serve(argv[1:] if argv and argv[0] == "serve" else argv)
+    return service_or_command(argv, ("synth", "train", "eval", "export"), _serve, _command, __doc__)
+
+
+def _command(argv: list) -> int:
     parser = argparse.ArgumentParser(prog="poker-detector")
     sub = parser.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("synth", help="write a synthetic YOLO-format dataset")

@@ -11,6 +11,7 @@ import argparse
 import json
 import sys
 
+from services.core.cli import service_or_command
 from services.core.errors import PokerError
 
 
@@ -54,11 +55,12 @@ def _learn(args) -> int:
 
 
 def main(argv=None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] not in ("arrange", "duel", "learn"):
-        from .service import main as serve
+    from .service import main as serve
 
-        return serve(argv[1:] if argv and argv[0] == "serve" else argv)
+    return service_or_command(argv, ("arrange", "duel", "learn"), serve, _command, __doc__)
+
+
+def _command(argv: list) -> int:
     parser = argparse.ArgumentParser(prog="poker-strategy")
     sub = parser.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("arrange", help="split 13 cards")
