@@ -4,7 +4,12 @@ running against the twin, as the TMflow project does on a real robot.
 
 Moves take the twin's robot time scaled by ``sim.emulator_time_scale``; the pose and joint
 registers follow the twin during the move. Faults can be injected for tests: e-stop, a robot
-error code, dropped connections, a stalled robot heartbeat, the project stopped.
+error code, dropped connections (each drop is recorded with how far the move then was), a
+stalled robot heartbeat, the project stopped, a controller that answers every request with a
+Modbus exception.
+
+The twin is called on a worker thread, never on the event loop: the twin's lock is also taken by
+its renders (~0.5 s), and a blocked loop would stop the heartbeats and fault a healthy robot.
 """
 from __future__ import annotations
 
@@ -12,9 +17,11 @@ import asyncio
 import logging
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
 import numpy as np
+from pymodbus.constants import ExcCodes
 from pymodbus.simulator import DataType, SimData, SimDevice
 from pymodbus.server import ModbusTcpServer
 
@@ -49,7 +56,11 @@ class ControllerEmulator:
         self.robot_error = 0
         self.heartbeat_stalled = False
         self.motion_s = 0.0
+        self.refusing = False
         self.executed: list[tuple[int, str]] = []  # (seq, command) of every command run, in order
+        self.drops: list[dict | None] = []  # per connection drop: the move then running, or None
+        self._motion: dict | None = None  # {"seq", "done": share of the move's steps}
+        self._twin_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tm-emulator-twin")
         self._pc_beat = (0, time.monotonic())
         self._busy = False
         self._latched = False  # an error stops the program's motion until CLEAR_FAULT
@@ -75,6 +86,10 @@ class ControllerEmulator:
     def stall_heartbeat(self, stalled: bool) -> None:
         self.heartbeat_stalled = stalled
 
+    def refuse_requests(self, refusing: bool) -> None:
+        """Answer every Modbus request with the exception 'device failure'."""
+        self.refusing = refusing
+
     def drop_connections(self, refuse_s: float = 0.0) -> None:
         """Close every client connection; with ``refuse_s`` also stop listening that long."""
         asyncio.run_coroutine_threadsafe(self._drop(refuse_s), self._loop).result(10 + refuse_s)
@@ -95,12 +110,14 @@ class ControllerEmulator:
 
     async def _access(self, fc, start, address, count, registers, set_values):
         """Every request passes here: the emulator's own model is the truth."""
+        if self.refusing:
+            return ExcCodes.DEVICE_FAILURE
         if fc in BIT_FCS:
             store = self.bits["di" if fc == 2 else "coil"]
             if set_values is not None:
                 for i, v in enumerate(set_values):
                     store[address + i] = bool(v)
-                    self._coil_written(address + i, bool(v))
+                    await self._coil_written(address + i, bool(v))
                 return None
             for k in range(len(registers)):
                 base = (start + k) * 16
@@ -138,17 +155,21 @@ class ControllerEmulator:
         out[tm.LAST_ERROR + 1] = self.robot_error & 0xFFFF
         return out
 
-    def _coil_written(self, address: int, value: bool) -> None:
+    async def _coil_written(self, address: int, value: bool) -> None:
         if value and address in (tm.COIL_STOP, tm.COIL_PAUSE):
             self._stop_requested = True
         if address == tm.END_DO0:
-            self.twin.grip(value)
+            await self._on_twin(self.twin.grip, value)
+
+    async def _on_twin(self, call: Callable, *args):
+        return await self._loop.run_in_executor(self._twin_worker, call, *args)
 
     async def _serve(self) -> None:
         self._server = ModbusTcpServer(self._device(), address=self.address)
         await self._server.serve_forever(background=True)
 
     async def _drop(self, refuse_s: float) -> None:
+        self.drops.append(dict(self._motion) if self._motion else None)
         server = self._server
         if refuse_s > 0:
             await server.shutdown()
@@ -210,7 +231,7 @@ class ControllerEmulator:
             if code is tm.Command.GRIP:
                 await self._grip(bool(h[tm.MB_PARAM]))
             elif code in (tm.Command.MOVE_PTP_POSE, tm.Command.MOVE_LINE_POSE, tm.Command.MOVE_PTP_JOINTS):
-                await self._move(code, target, max(1, h[tm.MB_SPEED]))
+                await self._move(seq, code, target, max(1, h[tm.MB_SPEED]))
             h[tm.MB_ERROR] = tm.MailboxError.NONE
             h[tm.MB_STATUS] = tm.Status.DONE
         except _Stopped as stop:
@@ -224,10 +245,10 @@ class ControllerEmulator:
         finally:
             h[tm.MB_DONE] = seq
             self._busy = False
-            self.on_change()
+            await self._on_twin(self.on_change)
 
     async def _grip(self, closed: bool) -> None:
-        seen = self.twin.grip(closed)
+        seen = await self._on_twin(self.twin.grip, closed)
         self.bits["coil"][tm.END_DO0] = closed
         self.holding[tm.MB_GRIPPER] = int(closed)
         observed = tm.Observed.NONE
@@ -240,7 +261,7 @@ class ControllerEmulator:
         self.motion_s += 0.3
         self._write_motion_time()
 
-    async def _move(self, code: tm.Command, target: list[float], speed: int) -> None:
+    async def _move(self, seq: int, code: tm.Command, target: list[float], speed: int) -> None:
         start = self.twin.joints.copy()
         if code is tm.Command.MOVE_PTP_JOINTS:
             goal = np.array(target)
@@ -253,15 +274,19 @@ class ControllerEmulator:
         steps = max(2, int(wall / TICK_S))
         self._stop_requested = False
         stale_after = 4 * self.config.arm.modbus.heartbeat_s
-        for q in interpolate(start, goal, steps)[1:]:
-            if self._stop_requested or self._faulted():
-                self._stop_requested = False
-                raise _Stopped(tm.MailboxError.STOPPED)
-            if time.monotonic() - self._pc_beat[1] > stale_after:
-                raise _Stopped(tm.MailboxError.STALE_PC_HEARTBEAT)  # the PC is gone: stop
-            self.twin.set_joints(q)
-            await asyncio.sleep(wall / steps)
-        self.twin.set_joints(goal)
+        try:
+            for k, q in enumerate(interpolate(start, goal, steps)[1:]):
+                self._motion = {"seq": seq, "done": k / (steps - 1)}
+                if self._stop_requested or self._faulted():
+                    self._stop_requested = False
+                    raise _Stopped(tm.MailboxError.STOPPED)
+                if time.monotonic() - self._pc_beat[1] > stale_after:
+                    raise _Stopped(tm.MailboxError.STALE_PC_HEARTBEAT)  # the PC is gone: stop
+                await self._on_twin(self.twin.set_joints, q)
+                await asyncio.sleep(wall / steps)
+        finally:
+            self._motion = None
+        await self._on_twin(self.twin.set_joints, goal)
         self.motion_s += duration
         self._write_motion_time()
 
@@ -276,3 +301,4 @@ class ControllerEmulator:
         asyncio.run_coroutine_threadsafe(stop(), self._loop).result(10)
         self._loop.call_soon_threadsafe(self._loop.stop)
         self._thread.join(timeout=5)
+        self._twin_worker.shutdown(wait=True)

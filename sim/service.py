@@ -3,6 +3,7 @@
 service when ``arm.backend = "sim"``."""
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import cv2
@@ -35,13 +36,16 @@ class SimService:
     def __init__(self, session: zenoh.Session, config: CellConfig, twin: Twin):
         self.twin = twin
         self.config = config
+        self._refreshing = threading.Lock()
         self.service = Service(session, config.prefix, "sim", twin.state())
         self.service.command("deal", self.deal, DealRequest)
         self.service.command("render", self.render, RenderRequest)
 
     def refresh(self) -> None:
-        """Publish the twin's state (called after anything that may have moved a card)."""
-        self.service.update_state(**self.twin.state())
+        """Publish the twin's state (called after anything that may have moved a card), made and
+        published under one lock: a state read earlier on another thread never lands last."""
+        with self._refreshing:
+            self.service.update_state(**self.twin.state())
 
     def deal(self, request: DealRequest) -> dict:
         cards = parse_cards(request.cards, count=13) if request.cards is not None else None

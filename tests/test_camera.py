@@ -1,6 +1,8 @@
 """The camera's OpenCV and folder backends on real image files, and its service over Zenoh."""
 from __future__ import annotations
 
+import json
+import threading
 from dataclasses import replace
 
 import cv2
@@ -60,4 +62,65 @@ def test_camera_service_captures_and_streams(sessions, tmp_path):
     client.call("camera", "stream", {"hz": 0})
     assert got[0] == "image/jpeg" and client.state("camera")["frames"] >= 4
     sub.undeclare()
+    service.close()
+
+
+def folder_service(sessions, folder):
+    config = replace(CellConfig(), camera=CameraConfig(backend=CameraBackend.FILES, folder=str(folder)))
+    service = CameraService(sessions(), config)
+    client = Client(sessions(), config.prefix)
+    assert wait_until(lambda: client.alive("camera"), 5)
+    return service, client
+
+
+def test_the_stream_and_a_capture_never_use_the_backend_at_once(sessions, tmp_path):
+    """The stream's capture is held open in the backend (a hook on the folder camera) while a
+    capture command comes in: it must wait for the backend, and every frame gets its own number."""
+    from services.camera.files import FolderCamera
+
+    class HeldOpen(FolderCamera):
+        def __init__(self, config):
+            super().__init__(config)
+            self.inside, self.most, self.calls = 0, 0, 0
+            self.count_lock, self.second = threading.Lock(), threading.Event()
+
+        def capture(self):
+            with self.count_lock:
+                self.inside, self.calls = self.inside + 1, self.calls + 1
+                self.most, first = max(self.most, self.inside), self.calls == 1
+                if self.inside > 1:
+                    self.second.set()
+            try:
+                if first:
+                    self.second.wait(2)  # until a second capture comes in beside it, or 2 s pass
+                return super().capture()
+            finally:
+                with self.count_lock:
+                    self.inside -= 1
+
+    for i, image in enumerate(frames()):
+        cv2.imwrite(str(tmp_path / f"{i:02d}.jpg"), image)
+    service, client = folder_service(sessions, tmp_path)
+    service.camera = camera = HeldOpen(service.config.camera)
+    numbers = []
+    sub = client.session.declare_subscriber(f"{service.config.prefix}/camera/frame",
+                                            lambda s: numbers.append(json.loads(s.attachment.to_bytes())["frame"]))
+    client.call("camera", "stream", {"hz": 30})
+    assert wait_until(lambda: camera.inside == 1, 5)
+    numbers.append(client.call("camera", "capture", timeout=10).meta["frame"])
+    client.call("camera", "stream", {"hz": 0})
+    assert camera.most == 1
+    assert wait_until(lambda: len(numbers) >= 2, 5) and len(numbers) == len(set(numbers))
+    sub.undeclare()
+    service.close()
+
+
+def test_a_failing_stream_shows_in_the_state(sessions, tmp_path):
+    cv2.imwrite(str(tmp_path / "00.jpg"), frames(1)[0])
+    (tmp_path / "01.jpg").write_bytes(b"not a jpeg")
+    service, client = folder_service(sessions, tmp_path)
+    assert client.state("camera")["stream_error"] is None
+    client.call("camera", "stream", {"hz": 20})
+    assert wait_until(lambda: "not a readable image" in (client.state("camera")["stream_error"] or ""), 5)
+    client.call("camera", "stream", {"hz": 0})
     service.close()

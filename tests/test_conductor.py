@@ -11,8 +11,9 @@ from pathlib import Path
 import pytest
 
 from services.conductor.robot import SERVICES, play_round, start_cell, start_services
-from services.conductor.round import expected_places
+from services.conductor.round import bookkept_places, expected_places, placement_check
 from services.core.config import CellConfig, ZenohConfig, ZenohMode, load_config
+from services.core.errors import NoSuchService, RemoteError
 from services.core.zservice import Client, open_session, wait_until
 from services.detector.inference import SHIPPED_RACK_MODEL
 from conftest import ROOT, free_port
@@ -49,32 +50,121 @@ def test_a_full_round_in_one_process(tmp_path):
         assert (tmp_path / "run" / "hands.png").exists() and (tmp_path / "run" / "detection.jpg").exists()
 
 
-def test_an_unread_rack_waits_for_a_person(tmp_path):
-    """With a detector that reads nothing, the round asks a person, who gives the cards."""
-    import torch
+def refused(client: Client, request: dict) -> str:
+    """The error code of a confirm the conductor refuses."""
+    with pytest.raises(RemoteError) as err:
+        client.call("conductor", "confirm", request)
+    return err.value.code
 
-    from services.detector.model import CornerNet
-    from services.detector.train import export_onnx
 
-    torch.manual_seed(0)
-    blind = export_onnx(CornerNet(), tmp_path / "blind.onnx")
-    config = cell_config(tmp_path, photo_attempts=2)
-    config = replace(config, detector=replace(config.detector, model=str(blind)))
+def test_an_unread_rack_waits_for_a_person_then_for_the_approval(tmp_path):
+    """With a detector that reads nothing, the round asks a person, who gives the cards; giving
+    them is not approving the hands (conductor.confirm), and a confirm before it is asked for is
+    refused, not kept for later. The players dealt (no seed, no cards: a real cell's round), so
+    the report checks the bookkeeping and the final rack photo."""
+    config = cell_config(tmp_path, photo_attempts=2, confirm=True)
+    config = replace(config, detector=replace(config.detector, model=str(blind_model(tmp_path / "blind.onnx"))))
     with ExitStack() as stack:
         client = start_cell(config, f"tcp/127.0.0.1:{free_port()}", stack)
         assert wait_until(lambda: all(client.alive(s) for s in SERVICES), 20)
+        phases = []
+        sub = client.session.declare_subscriber("poker/t1/conductor/event/phase",
+                                                lambda s: phases.append(json.loads(s.payload.to_bytes())["phase"]))
+        stack.callback(sub.undeclare)
         dealt = client.call("sim", "deal", {"seed": 3})["dealt"]
-        client.call("conductor", "start", {"cards": dealt})
-        assert wait_until(lambda: client.state("conductor")["phase"] == "waiting_for_person", 120, 0.2)
-        state = client.state("conductor")
-        assert "could not be read after 2 photos" in state["hold"]["reason"]
         by_slot = [dealt[12 - s] for s in range(13)]  # the last card dealt was taken first
+        client.call("conductor", "start", {})
+        assert refused(client, {}) == "not_ready"  # a stray approval, long before the hands exist
+        assert wait_until(lambda: phase(client) == "waiting_for_person", 120, 0.2)
+        assert "could not be read after 2 photos" in client.state("conductor")["hold"]["reason"]
+        assert refused(client, {}) == "not_ready"  # the cards are asked for, not the approval
         client.call("conductor", "confirm", {"read": by_slot})
-        assert wait_until(lambda: client.state("conductor")["phase"] == "done", 120, 0.2)
+        assert wait_until(lambda: "confirm the hands" in ((client.state("conductor")["hold"] or {}).get("reason") or ""),
+                          60, 0.1)
+        assert refused(client, {"read": by_slot}) == "not_ready"
+        approved_at = len(phases)
+        client.call("conductor", "confirm", {})
+        assert wait_until(lambda: phase(client) == "done" and "report" in client.state("conductor"), 120, 0.2)
+        assert "playing" not in phases[:approved_at]
         world = client.state("sim")["cards"]
-        arrangement = client.state("conductor")["arrangement"]
-        for card, where in expected_places(arrangement).items():
+        report = json.loads(Path(client.state("conductor")["report"]).read_text())
+        for card, where in expected_places(report["arrangement"]).items():
             assert world[card] == where
+        check = report["placement_check"]
+        assert report["every_card_placed"] and check["against"] == "bookkeeping" and "bookkeeping only" in check["checked"]
+        assert check["left_in_rack"] == [] and Path(check["rack_photo"]).exists()
+
+
+def test_the_placement_check_sees_a_card_left_in_the_final_rack_photo():
+    arrangement = {"front": ["AS", "KS", "QS"], "middle": ["2H", "3H", "4H", "5H", "6H"],
+                   "back": ["2C", "3C", "4C", "5C", "6C"]}
+    final = expected_places(arrangement)
+    photo = {"annotated": "final.jpg", "cards": [{"card": "KS", "confidence": 0.9}, {"card": "7D", "confidence": 0.9},
+                                                 {"card": "AS", "confidence": 0.2}]}
+    assert placement_check(arrangement, final, "twin", None, 0.5)["every_card_placed"]
+    check = placement_check(arrangement, final, "bookkeeping", photo, 0.5)
+    assert check["left_in_rack"] == ["KS"] and not check["every_card_placed"] and check["misplaced"] == []
+    moved = {**final, "QS": {"where": "table"}}
+    assert placement_check(arrangement, moved, "twin", None, 0.5)["misplaced"] == ["QS"]
+    kept = [{"card": card, "slot": slot, **where} for slot, (card, where) in enumerate(final.items())]
+    assert placement_check(arrangement, bookkept_places(kept), "bookkeeping", None, 0.5)["every_card_placed"]
+
+
+def test_the_cells_world_is_an_error_when_the_twin_is_missing(tmp_path, sessions):
+    """Only a round the twin dealt asks for its world: no twin then is an error, never silence."""
+    from services.conductor.cell import ZenohCell
+    from services.core.zservice import Service
+
+    service = Service(sessions(), "poker/t1", "conductor")
+    cell = ZenohCell(Client(sessions(), "poker/t1"), service, tmp_path)
+    try:
+        with pytest.raises(NoSuchService):
+            cell.world()
+    finally:
+        cell.close()
+        service.close()
+
+
+def test_a_start_while_the_journals_round_resumes_begins_no_second_round(tmp_path, sessions):
+    """The conductor's resume of the journal's unfinished round is held open (a hook on the
+    launch); a start sent meanwhile must not begin a second round on the same journal."""
+    import threading
+
+    from services.conductor.journal import Journal
+    from services.conductor.service import ConductorService
+
+    config = cell_config(tmp_path)
+    journal = Journal(config.conductor.journal)
+    journal.new_round({"seed": 1, "cards": None})
+    journal.close()
+    resuming, go_on = threading.Event(), threading.Event()
+
+    class HeldResume(ConductorService):
+        def _launch(self, round_id):
+            if not resuming.is_set():
+                resuming.set()
+                go_on.wait(10)
+            super()._launch(round_id)
+
+    started = []
+    builder = threading.Thread(target=lambda: started.append(HeldResume(sessions(), config)))
+    builder.start()
+    client = Client(sessions(), config.prefix)
+    assert resuming.wait(20) and wait_until(lambda: client.alive("conductor"), 10)
+    with pytest.raises(RemoteError) as err:
+        client.call("conductor", "start", {"seed": 2}, timeout=2)
+    assert err.value.code == "unknown_command"  # not yet open for commands
+    go_on.set()
+    builder.join()
+    conductor = started[0]
+    try:
+        with pytest.raises(RemoteError) as err:
+            client.call("conductor", "start", {"seed": 2}, timeout=5)
+        assert err.value.code == "not_ready" and "round 1 is still running" in err.value.message
+        assert conductor.journal.unfinished_round() == 1
+        assert conductor.journal.db.execute("SELECT COUNT(*) FROM rounds").fetchone()[0] == 1
+    finally:
+        conductor.close()
 
 
 def test_a_bad_start_request_is_refused(tmp_path):
@@ -82,8 +172,6 @@ def test_a_bad_start_request_is_refused(tmp_path):
     with ExitStack() as stack:
         client = start_cell(config, f"tcp/127.0.0.1:{free_port()}", stack, services=("conductor",))
         assert wait_until(lambda: client.alive("conductor"), 10)
-        from services.core.errors import RemoteError
-
         with pytest.raises(RemoteError) as err:
             client.call("conductor", "start", {"cards": ["AS"] * 13})
         assert err.value.code == "bad_request" and "AS is given twice" in err.value.message
@@ -119,8 +207,6 @@ def spawn(name: str, config: Path) -> subprocess.Popen:
 
 def phase(client: Client) -> str | None:
     """The conductor's phase, or None while no conductor answers (it is being restarted)."""
-    from services.core.errors import NoSuchService
-
     try:
         return client.state("conductor")["phase"]
     except NoSuchService:
@@ -216,6 +302,9 @@ def test_an_arm_service_that_dies_pauses_the_round_until_it_is_back(tmp_path):
             assert "arm" in client.state("conductor")["hold"]["reason"]
             arm = spawn("arm", config_path)
             check_world(client)
+            timings = client.state("conductor")["timings"]
+            assert "robot time could not be read" in timings["arrange"]["robot_s_lost"]
+            assert "robot_s_lost" in timings["play"] and "robot_s_lost" not in timings["get_cards"]
         finally:
             arm.kill()
 

@@ -78,12 +78,14 @@ def test_a_dropped_connection_mid_move_finishes_without_repeating(cell):
     arm.move_pose([300.0, -200.0, 300.0, 180.0, 0.0, 0.0])
     before = len(emulator.executed)
     emulator.scale = 0.5  # a move of about a second of wall time, so the drop lands in it
-    dropper = threading.Timer(0.15, lambda: emulator.drop_connections(refuse_s=0.6))
+    dropper = threading.Thread(target=lambda: wait_until(lambda: len(emulator.executed) > before, 10, 0.005)
+                               and emulator.drop_connections(refuse_s=0.6))
     dropper.start()
     arm.move_pose(far)
     dropper.join()
-    assert emulator.scale * 0.15 < 1  # the drop came while the arm was moving
     assert [code for _, code in emulator.executed[before:]] == ["MOVE_PTP_POSE"]  # exactly once
+    drop = emulator.drops[-1]  # where the move was when the link went down
+    assert drop is not None and drop["seq"] == emulator.executed[before][0] and 0 <= drop["done"] < 1
     assert backend.read().pose[:3] == pytest.approx(far[:3], abs=0.05)
     assert backend.read().connected
 
@@ -142,3 +144,70 @@ def test_unmapped_registers_and_malformed_replies_give_clear_errors(cell):
     finally:
         bad.close()
         junk.close()
+
+
+def test_a_render_during_a_move_does_not_fault_a_healthy_robot(cell):
+    """The twin's lock is held (as a render holds it) for more than four heartbeats while the
+    emulator moves the arm: heartbeats must go on, and the move end well."""
+    config, twin, emulator, backend, arm = cell
+    emulator.scale = 0.5
+    before = len(emulator.executed)
+    moved = []
+    mover = threading.Thread(target=lambda: moved.append(arm.move_pose([400.0, 300.0, 400.0, 180.0, 0.0, 45.0])))
+    mover.start()
+    assert wait_until(lambda: len(emulator.executed) > before, 10, 0.005)
+    beats = []
+    with twin.lock, ModbusTcpClient("127.0.0.1", port=config.arm.modbus.port, timeout=0.5, retries=0) as raw:
+        for _ in range(3):  # the robot's heartbeat, read straight from the controller during the "render"
+            beats.append(raw.read_holding_registers(tm.MB_ROBOT_HEARTBEAT, count=1, device_id=1).registers[0])
+            threading.Event().wait(2 * config.arm.modbus.heartbeat_s)
+    mover.join(30)
+    assert len(set(beats)) == 3
+    assert moved and moved[0]["done"] == "move"
+    assert backend.read().fault is None and backend.read().connected
+
+
+INJECTED = {
+    "heartbeat": (lambda e: e.stall_heartbeat(True), "mailbox heartbeat stopped"),
+    "robot error": (lambda e: e.set_robot_error(0x1234ABCD), "robot error, code 0x1234abcd"),
+    "project stopped": (lambda e: e.set_project_running(False), "TMflow project is not running"),
+    "refused": (lambda e: e.refuse_requests(True), "the controller refused the heartbeat"),
+}
+
+
+@pytest.mark.parametrize("fault", list(INJECTED))
+def test_a_fault_between_commands_shows_in_the_arm_state(cell, sessions, fault):
+    """No command runs: the heartbeat alone finds the fault, and the arm's Zenoh state shows it."""
+    from services.arm.service import ArmService
+    from services.core.zservice import Client
+
+    config, twin, emulator, backend, arm = cell
+    service = ArmService(sessions(), config)
+    client = Client(sessions(), config.prefix)
+    try:
+        assert wait_until(lambda: client.alive("arm") and client.state("arm")["connected"], 10)
+        assert client.state("arm")["fault"] is None
+        inject, words = INJECTED[fault]
+        inject(emulator)
+        assert wait_until(lambda: words in (client.state("arm")["fault"] or ""), 10), client.state("arm")
+    finally:
+        service.close()
+
+
+def test_a_controller_that_refuses_during_a_move_is_an_error_at_once(cell):
+    """A refusal is no lost link: the command ends with the device's error, not a retry until the
+    move's timeout, and the heartbeat puts the arm in fault."""
+    from services.arm.modbus import DeviceError
+
+    config, twin, emulator, backend, arm = cell
+    emulator.scale = 0.5
+    before = len(emulator.executed)
+    threading.Thread(target=lambda: wait_until(lambda: len(emulator.executed) > before, 10, 0.005)
+                     and emulator.refuse_requests(True)).start()
+    with pytest.raises(DeviceError) as err:
+        arm.move_pose([400.0, 300.0, 400.0, 180.0, 0.0, 45.0])
+    assert "device failure" in str(err.value)
+    assert wait_until(lambda: "refused the heartbeat" in (backend.read().fault or ""), 5)
+    emulator.refuse_requests(False)
+    arm.clear_fault()
+    assert backend.read().fault is None

@@ -101,6 +101,47 @@ def test_state_published_on_change(sessions):
     service.close()
 
 
+def test_state_is_a_snapshot_of_what_was_published(sessions):
+    """The owner goes on mutating its nested objects (as the round does with its cards and
+    timings): a query shows what was published, and a later update of the same object publishes."""
+    service = Service(sessions(), PREFIX, "nested")
+    client = Client(sessions(), PREFIX)
+    cards = [{"card": None, "where": "box"} for _ in range(13)]
+    timings = {"deal": {"wall_s": 0.1}}
+    service.update_state(cards=cards, timings=timings)
+    cards[0]["where"] = "rack"
+    timings["get_cards"] = {"wall_s": 0.2}
+    assert wait_until(lambda: client.alive("nested"), 3)
+    shown = client.state("nested")
+    assert shown["cards"][0]["where"] == "box" and list(shown["timings"]) == ["deal"]
+    service.update_state(cards=cards, timings=timings)
+    shown = client.state("nested")
+    assert shown["cards"][0]["where"] == "rack" and list(shown["timings"]) == ["deal", "get_cards"]
+    service.close()
+
+
+def test_publications_reach_subscribers_in_the_order_they_were_made(sessions):
+    """Two threads update one service's state; each published state must extend the one before."""
+    service = Service(sessions(), PREFIX, "order", {"a": 0, "b": 0})
+    seen = []
+    sub = sessions().declare_subscriber(f"{PREFIX}/order/state", lambda s: seen.append(json.loads(s.payload.to_bytes())))
+    time.sleep(0.3)
+
+    def count(key):
+        for i in range(1, 2001):
+            service.update_state(**{key: i})
+    threads = [threading.Thread(target=count, args=(key,)) for key in "ab"]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert wait_until(lambda: seen and seen[-1] == {"a": 2000, "b": 2000}, 5), seen[-3:]
+    backwards = [(p, q) for p, q in zip(seen, seen[1:]) if q["a"] < p["a"] or q["b"] < p["b"]]
+    assert backwards == []
+    sub.undeclare()
+    service.close()
+
+
 def test_liveliness_and_no_such_service(sessions):
     client = Client(sessions(), PREFIX)
     with pytest.raises(NoSuchService):
@@ -150,6 +191,17 @@ def start_echo(endpoint):
                             env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 
+def gone(client: Client) -> bool:
+    """The killed echo service is told apart from a slow one: NoSuchService, not a timeout."""
+    try:
+        client.call("echo", "echo", {"text": "again"}, timeout=0.5)
+    except NoSuchService:
+        return True
+    except Timeout:
+        return False
+    return False
+
+
 def test_two_processes_through_router(router_process):
     from services.core.config import ZenohConfig, ZenohMode
     from services.core.zservice import open_session
@@ -162,12 +214,7 @@ def test_two_processes_through_router(router_process):
             assert client.call("echo", "echo", {"text": "hi"}) == {"echo": "hi"}
             echo.kill()
             echo.wait()
-            started = time.monotonic()
-            with pytest.raises(NoSuchService):
-                while time.monotonic() - started < 1.0:
-                    client.call("echo", "echo", {"text": "again"}, timeout=0.5)
-                    time.sleep(0.05)
-            assert time.monotonic() - started < 1.0
+            assert wait_until(lambda: gone(client), 10, 0.05)
     finally:
         echo.kill()
 

@@ -11,6 +11,7 @@ import pytest
 from services.core.cards import Card, parse_cards
 from services.core.errors import CardError, RemoteError
 from services.strategy.evaluator import evaluate, evaluate3, evaluate5, describe
+from services.strategy.duel import duel
 from services.strategy.greedy import divide_hands
 from services.strategy.registry import make_judge, make_strategy
 from services.strategy.scoring import FOUL, Scoring, row_values, table_scores
@@ -146,16 +147,21 @@ def random_hands(n: int, seed: int):
         yield [Card.from_index(int(i)) for i in rng.permutation(52)[:13]]
 
 
-def test_no_strategy_fouls_and_optimal_is_never_below_greedy():
-    greedy, optimal, judge = make_strategy("greedy"), make_strategy("optimal"), make_judge()
+def test_no_strategy_fouls():
     for cards in random_hands(2000, 7):
-        points = {}
-        for strategy in (greedy, optimal):
+        for strategy in (make_strategy("greedy"), make_strategy("optimal")):
             front, middle, back = strategy.split(cards)
             assert sorted(front + middle + back) == sorted(cards)
             assert evaluate(front) <= evaluate(middle) <= evaluate(back), (strategy.name, cards)
-            points[strategy.name] = judge.expected_points(front, middle, back)
-        assert points["optimal"] >= points["greedy"] - 1e-9
+
+
+def test_optimal_beats_greedy_at_a_table_of_sampled_opponents():
+    """Scored by play, not by the tables the optimal split maximises: duplicate deals, exact
+    scoring against the three opponents' real hands, optimal alone against three greedy."""
+    result = duel(make_strategy("optimal"), make_strategy("greedy"), deals=400, seed=11, progress=False)
+    assert result["ci95"][0] > 0, result
+    mirror = duel(make_strategy("greedy"), make_strategy("greedy"), deals=50, seed=11, progress=False)
+    assert mirror["mean"] == 0  # the duplicate deal cancels the cards' luck exactly
 
 
 def test_monte_carlo_refinement_returns_a_legal_split():

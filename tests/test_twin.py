@@ -10,7 +10,7 @@ from services.core.poses import matrix_to_pose, pose_to_matrix
 from services.core.cards import parse_cards
 from services.core.cell import Geometry
 from services.core.config import CellConfig
-from services.core.errors import RemoteError
+from services.core.errors import BadRequest, RemoteError
 from services.core.zservice import Binary, Client, wait_until
 
 
@@ -151,6 +151,34 @@ def test_a_round_of_card_moves_over_zenoh(cell):
     assert arm_state["robot_time_s"] > 60 and not arm_state["busy"] and arm_state["fault"] is None
 
 
+def test_the_arm_state_is_published_in_the_order_it_was_made(cell):
+    """States are made on the command's thread and on others (as the Modbus watcher does): one
+    made earlier must never be published after a newer one, so robot time never goes back."""
+    import json
+    import threading
+
+    client, arm = cell
+    times, stop = [], threading.Event()
+    sub = client.session.declare_subscriber("poker/t1/arm/state",
+                                            lambda s: times.append(json.loads(s.payload.to_bytes())["robot_time_s"]))
+
+    def hammer():
+        while not stop.is_set():
+            arm.controller.notify()
+    others = [threading.Thread(target=hammer) for _ in range(2)]
+    for t in others:
+        t.start()
+    for k in range(40):
+        arm.controller.move_pose([300.0 + 20 * (k % 2), 100.0, 400.0, 180.0, 0.0, 90.0])
+    stop.set()
+    for t in others:
+        t.join()
+    final = arm.controller.state()["robot_time_s"]
+    assert wait_until(lambda: times and times[-1] == final, 5)
+    assert all(a <= b for a, b in zip(times, times[1:]))
+    sub.undeclare()
+
+
 def test_out_of_envelope_moves_are_refused_without_motion(cell):
     client, _ = cell
     before = client.state("arm")
@@ -190,9 +218,9 @@ def test_camera_to_base_from_three_points_is_exact_and_least_squares_reports_res
     assert np.allclose(exact.T, T) and exact.residual_mm < 1e-9
     noisy = base + [[0.5, 0], [0, -0.5], [-0.5, 0], [0, 0.5]]
     assert 0.1 < fit(pixels, noisy).residual_mm < 1.0
-    with pytest.raises(Exception, match="at least 3"):
+    with pytest.raises(BadRequest, match="at least 3"):
         fit(pixels[:2], base[:2])
-    with pytest.raises(Exception, match="collinear"):
+    with pytest.raises(BadRequest, match="collinear"):
         fit([[0, 0], [1, 1], [2, 2]], base[:3])
 
 

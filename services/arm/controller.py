@@ -34,6 +34,7 @@ class ArmController:
         self.backend = backend
         self.on_change = on_change
         self._busy = threading.Lock()
+        self._notifying = threading.Lock()
         self.activity = "idle"
         self.last_error: str | None = None
         self.completed: OrderedDict[str, dict] = OrderedDict()  # op id -> its reply
@@ -79,6 +80,12 @@ class ArmController:
                 "connected": r.connected, "robot_time_s": r.robot_time_s, "last_error": self.last_error,
                 "completed_ops": list(self.completed)[-8:], **r.extra}
 
+    def notify(self) -> None:
+        """Hand the state to ``on_change``; made and handed over under one lock, so a state made
+        earlier on another thread never lands after a newer one."""
+        with self._notifying:
+            self.on_change(self.state())
+
     def _run(self, activity: str, plan: list[skills.Step], op: str | None = None) -> dict:
         """Run a plan. ``op`` names the operation: asked again with the same op (after a lost
         reply or a restarted caller), the arm answers what it did and does not move twice."""
@@ -97,7 +104,7 @@ class ArmController:
                     joints = self.check_pose(step.target, joints, step.label)
                     solutions.append(joints)
             self.activity = activity
-            self.on_change(self.state())
+            self.notify()
             started, robot_before = time.monotonic(), reading.robot_time_s
             events = self._execute(plan, solutions)
             self.last_error = None
@@ -114,7 +121,7 @@ class ArmController:
         finally:
             self.activity = "idle"
             self._busy.release()
-            self.on_change(self.state())
+            self.notify()
 
     def _execute(self, plan, solutions) -> list[str]:
         speed = self.config.arm.speed_percent
@@ -165,7 +172,7 @@ class ArmController:
 
     def clear_fault(self) -> dict:
         self.backend.clear_fault()
-        self.on_change(self.state())
+        self.notify()
         return {"fault": self.backend.read().fault}
 
 

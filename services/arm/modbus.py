@@ -7,6 +7,8 @@ project's mailbox served by the TMflow program of docs/tmflow-mailbox.md.
   robot's ack tells whether it was taken, and only a command the robot never took is re-sent.
 - Heartbeats both ways: the PC writes its counter; a robot counter that stops moving, an e-stop,
   a robot error or a stopped project puts the backend in fault, and nothing moves until cleared.
+  So does a heartbeat that fails other than by a lost link (the controller refuses it, or its
+  reply makes no sense): the state then would only look healthy.
 """
 from __future__ import annotations
 
@@ -14,8 +16,10 @@ import asyncio
 import logging
 import threading
 import time
+from dataclasses import replace
 
 from pymodbus.client import AsyncModbusTcpClient
+from pymodbus.constants import ExcCodes
 from pymodbus.exceptions import ModbusException
 
 from services.core.config import CellConfig
@@ -32,6 +36,14 @@ class DeviceError(TransportError):
     """The controller answered, but with a Modbus exception or a malformed reply."""
 
     code = "device_error"
+
+
+def _exception_text(code) -> str:
+    try:
+        name = ExcCodes(code).name.lower().replace("_", " ")
+    except ValueError:
+        return f"Modbus exception {code}"
+    return f"Modbus exception {code}, {name}" + (" (an unmapped address)" if code == ExcCodes.ILLEGAL_ADDRESS else "")
 
 
 class ModbusBackend:
@@ -105,8 +117,7 @@ class ModbusBackend:
             self._client.close()
             raise TransportError(f"{what}: {exc}") from None
         if reply.isError():
-            raise DeviceError(f"{what}: the controller answered {reply} (Modbus exception "
-                              f"{getattr(reply, 'exception_code', '?')}: unmapped address or bad request)")
+            raise DeviceError(f"{what}: the controller answered {_exception_text(getattr(reply, 'exception_code', None))}")
         return reply
 
     async def _read_holding(self, address: int, count: int) -> list[int]:
@@ -136,12 +147,20 @@ class ModbusBackend:
                 self._pc_beat = (self._pc_beat + 1) & 0xFFFF
                 await self._write(tm.MB_PC_HEARTBEAT, [self._pc_beat])
                 await self._refresh()
+            except DeviceError as exc:
+                self._set_fault(f"the controller refused the heartbeat: {exc}")
             except TransportError as exc:
                 self.connected = False
                 self.last_transport_error = str(exc)
-            except Exception:  # the heartbeat never stops
+            except Exception as exc:  # the heartbeat never stops, and its failure is a fault
                 log.exception("heartbeat")
+                self._set_fault(f"the heartbeat failed: {type(exc).__name__}: {exc}")
             await asyncio.sleep(self.settings.heartbeat_s)
+
+    def _set_fault(self, why: str) -> None:
+        if self.fault is None:
+            self.fault = why
+            log.warning("fault: %s", why)
 
     async def _refresh(self) -> None:
         pose = tm.registers_to_floats(await self._read_input(tm.TCP_POSE_TOOL, 12))
@@ -162,9 +181,8 @@ class ModbusBackend:
             reasons.append("the TMflow project is not running")
         if now - self._robot_beat[1] > 4 * self.settings.heartbeat_s:
             reasons.append(f"the robot's mailbox heartbeat stopped {now - self._robot_beat[1]:.1f} s ago")
-        if reasons and self.fault is None:
-            self.fault = "; ".join(reasons)
-            log.warning("fault: %s", self.fault)
+        if reasons:
+            self._set_fault("; ".join(reasons))
         motion_s = tm.registers_to_floats(robot[tm.MB_MOTION_S - tm.MB_ACK:tm.MB_MOTION_S - tm.MB_ACK + 2])[0]
         self._reading = ArmReading([round(v, 3) for v in pose], [round(v, 3) for v in joints],
                                    bool(robot[tm.MB_GRIPPER - tm.MB_ACK]), round(motion_s, 3), True, self.fault,
@@ -191,6 +209,8 @@ class ModbusBackend:
                     await self._write(tm.MB_CODE, body)
                     await self._write(tm.MB_SEQ, [seq])
                     unsent = False
+            except DeviceError:
+                raise  # the controller answered: asking again changes nothing
             except TransportError as exc:
                 unsent = True  # the robot's ack decides, after the reconnect, whether to send again
                 self.last_transport_error = str(exc)
@@ -232,10 +252,7 @@ class ModbusBackend:
         return tm.Observed(robot[tm.MB_OBSERVED - tm.MB_ACK]).describe()
 
     def read(self) -> ArmReading:
-        reading = self._reading
-        reading.connected = self.connected
-        reading.fault = self.fault
-        return reading
+        return replace(self._reading, connected=self.connected, fault=self.fault)
 
     def stop(self) -> None:
         self._run(self._call("stop", lambda: self._client.write_coil(tm.COIL_STOP, True, device_id=self.settings.unit_id)),

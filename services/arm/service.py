@@ -2,6 +2,7 @@
 and ``{prefix}/arm/state``. With ``arm.backend = "sim"`` it also hosts the twin's Zenoh face."""
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import zenoh
@@ -13,6 +14,7 @@ from .backend import make_backend
 from .controller import ArmController
 
 Six = tuple[float, float, float, float, float, float]
+WATCH_S = 0.1  # how often the state of a backend that changes on its own is looked at
 ROTATION_LIMIT_DEG = 360.0  # a pose's rx, ry, rz beyond this are a typing error, not a turn
 OFFSET_LIMITS = (100.0, 20.0)  # another look from the photo pose: at most this far (mm) and turned (deg)
 
@@ -94,6 +96,15 @@ class ArmService:
         self.service.command("play_card", lambda r: c.play_card(r.slot, r.place, r.index, r.op), PlayCardRequest)
         self.service.command("photo_pose", lambda r: c.photo_pose(r.offset, r.op), PhotoRequest)
         self.service.command("clear_fault", c.clear_fault)
+        self._stop = threading.Event()
+        self._watcher = None
+        if config.arm.backend is Kind.MODBUS:  # faults and lost links come between commands too
+            self._watcher = threading.Thread(target=self._watch, name="arm-state", daemon=True)
+            self._watcher.start()
+
+    def _watch(self) -> None:
+        while not self._stop.wait(WATCH_S):
+            self.controller.notify()
 
     def _changed(self, state: dict) -> None:
         self.service.update_state(**state)
@@ -101,6 +112,9 @@ class ArmService:
             self.sim.refresh()
 
     def close(self) -> None:
+        self._stop.set()
+        if self._watcher is not None:
+            self._watcher.join(timeout=2)
         if self.sim is not None:
             self.sim.close()
         self.service.close()

@@ -30,8 +30,9 @@ class CameraService:
         self.config = config
         self.camera = make_camera(config, session)
         self.frames = 0
+        self._capturing = threading.Lock()  # the capture command and the stream share the backend
         self._hz = config.camera.stream_hz
-        self.service = Service(session, config.prefix, "camera", self._state())
+        self.service = Service(session, config.prefix, "camera", {**self._state(), "stream_error": None})
         self._stop = threading.Event()
         self.service.command("capture", self.capture)
         self.service.command("stream", self.stream, StreamRequest)
@@ -46,13 +47,15 @@ class CameraService:
         self.service.update_state(**self._state())
 
     def _frame(self) -> Binary:
-        image = self.camera.capture()
+        with self._capturing:
+            image = self.camera.capture()
+            self.frames += 1
+            number = self.frames
         ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.config.camera.jpeg_quality])
         if not ok:
             raise BadRequest("the frame could not be encoded")
-        self.frames += 1
         h, w = image.shape[:2]
-        return Binary(jpeg.tobytes(), "image/jpeg", {"width": w, "height": h, "frame": self.frames, "time": time.time()})
+        return Binary(jpeg.tobytes(), "image/jpeg", {"width": w, "height": h, "frame": number, "time": time.time()})
 
     def capture(self) -> Binary:
         frame = self._frame()
@@ -71,8 +74,10 @@ class CameraService:
                 continue
             try:
                 self.service.publish("frame", self._frame())
-            except Exception as exc:  # a bad frame never stops the stream
+                self.service.update_state(stream_error=None)
+            except Exception as exc:  # a bad frame never stops the stream; the state tells of it
                 self.service.log.warning("stream frame failed: %s", exc)
+                self.service.update_state(stream_error=f"{type(exc).__name__}: {exc}")
             self._stop.wait(1.0 / self._hz)
 
     def close(self) -> None:

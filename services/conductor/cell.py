@@ -8,7 +8,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from services.core.errors import NoSuchService, RemoteError
 from services.core.zservice import Binary, Client, Service
 from .pictures import hands_picture
 
@@ -56,11 +55,9 @@ class ZenohCell:
     def alive(self, service):
         return self.client.alive(service)
 
-    def world(self):
-        try:
-            return self.client.state("sim")
-        except (NoSuchService, RemoteError):
-            return None
+    def world(self) -> dict:
+        """The twin's state; only a round the twin dealt asks, so its absence is an error."""
+        return self.client.state("sim")
 
     def show(self, round_state: dict) -> dict:
         """Write (and publish) the pictures for the human double-check."""

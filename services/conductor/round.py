@@ -1,6 +1,7 @@
 """The paper's round as a state machine: wait for the deal; get-card thirteen times; photo
 pose; photo and detect (another look, up to a limit, then ask a person); arrange; show the result
-(and wait for a person's confirmation when asked to); play the front, the middle, the back.
+(and wait for a person's confirmation when asked to); play the front, the middle, the back; a
+last photo of the rack, which the report checks for cards left in it.
 
 Every step goes through the journal, written before it is reported done. Failures are states:
 a service that disappears or an arm fault pauses the round with the reason, and the round goes
@@ -16,7 +17,7 @@ from typing import Callable, Protocol
 
 from services.core.cell import PLACES, PLACE_SIZES
 from services.core.config import ConductorConfig
-from services.core.errors import NoSuchService, PokerError, RemoteError, Timeout
+from services.core.errors import NoSuchService, NotReady, PokerError, RemoteError, Timeout
 from .journal import Journal
 
 # small shifts of the photo pose (mm, deg) for another look when a read fails
@@ -35,7 +36,7 @@ class Cell(Protocol):
     def play_card(self, slot: int, place: str, index: int, op: str) -> dict: ...
     def arm_state(self) -> dict: ...
     def alive(self, service: str) -> bool: ...
-    def world(self) -> dict | None: ...
+    def world(self) -> dict: ...
     def show(self, round_state: dict) -> dict: ...
 
 
@@ -54,6 +55,14 @@ class Hold:
     fault: bool = False  # resume by itself when the arm's fault is cleared
 
 
+CHECKED_AGAINST = {
+    "twin": "the twin's world: where every card lies in the simulated cell",
+    "bookkeeping": "the conductor's own bookkeeping only: what the arm's skills replied (a real cell has no "
+                   "world state to compare with)",
+}
+
+ASKED = {"read": "the 13 cards (its photos could not be read)", "approval": "the approval of the hands"}
+
 SERVICE_OF_STEP = {"deal": "sim", "get": "arm", "photo": "arm", "detect": "detector", "arrange": "strategy", "play": "arm"}
 
 
@@ -69,6 +78,8 @@ class Round:
         self._abort = threading.Event()
         self._stop = threading.Event()
         self._manual_read: list[str] | None = None
+        self._asking = threading.Lock()
+        self._awaiting: str | None = None  # what a person's confirm answers now: "read" or "approval"
         self.round_id: int | None = None
         self.state: dict = {"phase": "idle", "step": None, "cards": [], "arrangement": None, "last_error": None,
                             "timings": {}, "round": None, "hold": None}
@@ -92,10 +103,23 @@ class Round:
         self._confirmed.set()
 
     def confirm(self, read: list[str] | None = None) -> None:
-        if read is not None:
-            self._manual_read = list(read)
-            self._resume.set()
-        self._confirmed.set()
+        """A person's answer to what the round asks now: the 13 cards it could not read, or the
+        approval of the hands. Refused at any other time, so it never counts for a later question."""
+        wanted = "approval" if read is None else "read"
+        with self._asking:
+            if self._awaiting != wanted:
+                now = f"it asks for {ASKED[self._awaiting]}" if self._awaiting else "it asks for nothing now"
+                raise NotReady(f"the round does not ask for {ASKED[wanted]}: {now}")
+            self._awaiting = None
+            if read is None:
+                self._confirmed.set()
+            else:
+                self._manual_read = list(read)
+                self._resume.set()
+
+    def _ask(self, what: str | None) -> None:
+        with self._asking:
+            self._awaiting = what
 
     # --- the round -------------------------------------------------------------------------
     def _publish(self, **changes) -> None:
@@ -151,6 +175,15 @@ class Round:
                     n, lambda: self.cell.play_card(s, p, i, self._op(n)),
                     moved=lambda: self._card_to(s, {"where": "play", "place": p, "index": i})))
         self.journal.set_fact(rid, "shown", shown)
+        self._final_look()
+
+    def _final_look(self) -> None:
+        """A photo of the emptied rack: what the report checks beyond the bookkeeping."""
+        self._phase("photo", "final_photo", lambda: self._step(
+            "photo final", lambda: self.cell.photo_pose(NUDGES[0], self._op("photo final"))))
+        seen = self._phase("detecting", "final_photo", lambda: self._step("detect final", self.cell.detect))
+        self.journal.set_fact(self.round_id, "final_photo", {"cards": seen.get("cards") or [],
+                                                             "annotated": seen.get("annotated")})
 
     def _read_cards(self) -> dict[int, str]:
         """Photo pose, photo, detect; another look on a failed read; then a person decides."""
@@ -172,7 +205,8 @@ class Round:
                 self._publish(last_error=f"photo {attempt + 1}: {problem}")
             self._manual_read = None
             self._wait(Hold(f"the cards could not be read after {self.settings.photo_attempts} photos ({problem}); "
-                            "confirm with the 13 cards in slot order, or resume to look again"), "waiting_for_person")
+                            "confirm with the 13 cards in slot order, or resume to look again"), "waiting_for_person",
+                       awaiting="read")
             if self._manual_read is not None:
                 read = dict(enumerate(self._manual_read))
                 return self._finish_read(read, {"manual": True})
@@ -188,9 +222,14 @@ class Round:
         return read
 
     def _wait_for_confirmation(self) -> dict:
+        self._confirmed.clear()
+        self._ask("approval")
         self._publish(phase="confirming", hold={"reason": "waiting for a person to confirm the hands"})
-        while not self._confirmed.wait(0.2):
-            self._halt_if_asked()
+        try:
+            while not self._confirmed.wait(0.2):
+                self._halt_if_asked()
+        finally:
+            self._ask(None)
         self._halt_if_asked()
         self._publish(hold=None)
         return {"confirmed": time.time()}
@@ -202,22 +241,29 @@ class Round:
     def _phase(self, phase: str, timing: str, body: Callable[[], dict]) -> dict:
         self._publish(phase=phase)
         wall0 = time.monotonic()
-        robot0 = self._robot_time()
+        robot0, lost0 = self._robot_time()
         try:
             return body()
         finally:
             t = self.state["timings"].setdefault(timing, {"wall_s": 0.0, "robot_s": 0.0})
             t["wall_s"] = round(t["wall_s"] + time.monotonic() - wall0, 3)
-            robot1 = self._robot_time()
-            if robot0 is not None and robot1 is not None and robot1 >= robot0:
+            robot1, lost1 = self._robot_time()
+            lost = lost0 or lost1 or (robot1 < robot0 and f"the arm's robot time went back from {robot0:g} s "
+                                                          f"to {robot1:g} s (a restarted arm)")
+            if lost:
+                t["robot_s_lost"] = lost  # robot_s then leaves this stretch out
+            else:
                 t["robot_s"] = round(t["robot_s"] + robot1 - robot0, 3)
             self.journal.set_fact(self.round_id, "timings", self.state["timings"])
 
-    def _robot_time(self) -> float | None:
+    def _robot_time(self) -> tuple[float, str | None]:
+        """The arm's robot time, or why it could not be had."""
         try:
-            return float(self.cell.arm_state()["robot_time_s"])
-        except (PokerError, KeyError, TypeError):
-            return None
+            return float(self.cell.arm_state()["robot_time_s"]), None
+        except PokerError as exc:
+            return 0.0, f"the arm's robot time could not be read: {exc}"
+        except (KeyError, TypeError, ValueError) as exc:
+            return 0.0, f"the arm's state holds no robot time ({exc!r})"
 
     def _step(self, name: str, action: Callable[[], dict], moved: Callable[[], None] | None = None) -> dict:
         """Run a journaled step once: a step already done is not run again."""
@@ -260,17 +306,21 @@ class Round:
         if self._pause_asked.is_set():
             self._wait(Hold("paused by a person"))
 
-    def _wait(self, hold: Hold, phase: str = "paused") -> None:
+    def _wait(self, hold: Hold, phase: str = "paused", awaiting: str | None = None) -> None:
         previous = self.state["phase"]
         self._resume.clear()
+        self._ask(awaiting)
         self._publish(phase=phase, hold={"reason": hold.reason}, last_error=hold.reason)
-        while not self._resume.wait(0.2):
-            self._halt_if_asked()
-            if hold.service and not self._pause_asked.is_set() and self.cell.alive(hold.service):
-                if not hold.fault or not self._arm_fault():
+        try:
+            while not self._resume.wait(0.2):
+                self._halt_if_asked()
+                if hold.service and not self._pause_asked.is_set() and self.cell.alive(hold.service):
+                    if not hold.fault or not self._arm_fault():
+                        break
+                if hold.fault and not hold.service and not self._arm_fault():
                     break
-            if hold.fault and not hold.service and not self._arm_fault():
-                break
+        finally:
+            self._ask(None)
         self._halt_if_asked()
         self._publish(phase=previous, hold=None)
 
@@ -283,6 +333,28 @@ class Round:
     def _card_to(self, slot: int, where: dict) -> None:
         entry = self.state["cards"][slot]
         self.state["cards"][slot] = {"card": entry["card"], "slot": slot, **where}
+
+
+def placement_check(arrangement: dict, final: dict, against: str, photo: dict | None, accept: float) -> dict:
+    """Whether every card ended where its hand says, ``final`` being ``{card: where}`` from
+    ``against`` (a key of CHECKED_AGAINST); where the round took a final rack photo, also that
+    no card of the round is seen in the rack at least ``accept`` sure."""
+    expected = expected_places(arrangement)
+    check = {"against": against, "checked": CHECKED_AGAINST[against],
+             "misplaced": sorted(c for c, where in expected.items() if final.get(c) != where)}
+    if photo is not None:
+        check["rack_photo"] = photo.get("annotated")
+        check["left_in_rack"] = sorted({c["card"] for c in photo["cards"]
+                                        if c["card"] in expected and c["confidence"] >= accept})
+    check["every_card_placed"] = not check["misplaced"] and not check.get("left_in_rack")
+    return check
+
+
+def bookkept_places(cards: list[dict]) -> dict[str, dict]:
+    """The round's own record of where each card is, written as the twin writes its world (a
+    card's rack slot is where it is only while it is in the rack)."""
+    return {e["card"]: {k: v for k, v in e.items() if k != "card" and (k != "slot" or e["where"] == "rack")}
+            for e in cards}
 
 
 def expected_places(arrangement: dict) -> dict[str, dict]:

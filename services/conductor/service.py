@@ -18,7 +18,7 @@ from services.core.errors import NotReady
 from services.core.zservice import Client, Service
 from .cell import ZenohCell
 from .journal import Journal
-from .round import Round, expected_places
+from .round import Round, bookkept_places, placement_check
 
 
 @dataclass(frozen=True)
@@ -42,14 +42,15 @@ class ConductorService:
         self.round: Round | None = None
         self._thread: threading.Thread | None = None
         self._last_phase = None
-        for verb, handler, request in (("start", self.start, StartRequest), ("pause", self.pause, None),
-                                       ("resume", self.resume, None), ("abort", self.abort, None),
-                                       ("confirm", self.confirm, ConfirmRequest)):
-            self.service.command(verb, handler, request)
         unfinished = self.journal.unfinished_round()
         if unfinished is not None:
             self.service.log.info("continuing round %s from the journal", unfinished)
             self._launch(unfinished)
+        # only now: a start that came before the journal's round runs would begin a second one
+        for verb, handler, request in (("start", self.start, StartRequest), ("pause", self.pause, None),
+                                       ("resume", self.resume, None), ("abort", self.abort, None),
+                                       ("confirm", self.confirm, ConfirmRequest)):
+            self.service.command(verb, handler, request)
 
     def _notify(self, state: dict) -> None:
         self.service.update_state(**state)
@@ -73,23 +74,25 @@ class ConductorService:
             self._notify({**self.round.state, "phase": "failed", "last_error": f"{type(exc).__name__}: {exc}"})
 
     def _write_report(self, round_id: int) -> None:
-        record = self.journal.round(round_id)
-        facts = record["facts"]
-        world = self.cell.world()
-        final = world["cards"] if world else {e["card"]: {k: v for k, v in e.items() if k != "card"}
-                                               for e in self.round.state["cards"]}
-        expected = expected_places(facts["arrangement"])
+        facts = self.journal.round(round_id)["facts"]
+        if facts.get("deal"):  # the twin dealt, so the twin's world says where the cards are
+            final, against = self.cell.world()["cards"], "twin"
+        else:
+            final, against = bookkept_places(self.round.state["cards"]), "bookkeeping"
+        check = placement_check(facts["arrangement"], final, against, facts.get("final_photo"),
+                                self.config.detector.accept_confidence)
         report = {"round": round_id, "deal": facts.get("deal"), "read": facts.get("read"),
                   "arrangement": facts["arrangement"], "final": final, "timings": facts.get("timings", {}),
-                  "every_card_placed": all(final.get(c) == where for c, where in expected.items())}
+                  "every_card_placed": check["every_card_placed"], "placement_check": check}
         self.out_dir.mkdir(parents=True, exist_ok=True)
         (self.out_dir / "round.json").write_text(json.dumps(report, indent=2))
-        self.service.update_state(report=str(self.out_dir / "round.json"), every_card_placed=report["every_card_placed"])
+        self.service.update_state(report=str(self.out_dir / "round.json"), every_card_placed=check["every_card_placed"],
+                                  checked_against=against)
 
     # --- commands --------------------------------------------------------------------------------
     def start(self, request: StartRequest) -> dict:
         if self._thread is not None and self._thread.is_alive():
-            raise NotReady(f"round {self.round.round_id} is still running ({self.round.state['phase']})")
+            raise NotReady(f"round {self.round.round_id} is still running ({self.service.state['phase']})")
         cards = [str(c) for c in parse_cards(request.cards, count=13)] if request.cards is not None else None
         round_id = self.journal.new_round({"seed": request.seed, "cards": cards})
         self._launch(round_id)

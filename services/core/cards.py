@@ -11,7 +11,6 @@ from .errors import CardError
 
 RANKS = ("2", "3", "4", "5", "6", "7", "8", "9", "10", "J", "Q", "K", "A")
 SUITS = ("C", "D", "H", "S")
-SUIT_NAMES = {"C": "clubs", "D": "diamonds", "H": "hearts", "S": "spades"}
 
 
 class Card(NamedTuple):
@@ -35,10 +34,6 @@ class Card(NamedTuple):
     @property
     def rank_text(self) -> str:
         return RANKS[self.rank]
-
-    @property
-    def suit_text(self) -> str:
-        return SUITS[self.suit]
 
     def __str__(self) -> str:
         return RANKS[self.rank] + SUITS[self.suit]

@@ -67,18 +67,6 @@ class Geometry:
         T[:3, 3] = card[:3, :3] @ np.array([0.0, CARD_H * 0.18, CARD_T / 2]) + card[:3, 3]
         return T
 
-    def board_quad(self, row: int) -> np.ndarray:
-        """The 4 corners (base frame) of the board hiding the lower part of a row's cards."""
-        first = 0 if row == 0 else self.config.rack_rows[0]
-        n = self.config.rack_rows[row]
-        left, right = self.slot_card(first), self.slot_card(first + n - 1)
-        h = CARD_H * self.config.rack_board_fraction
-        corners = []
-        for card, dx in ((left, -CARD_W / 2 - 8), (right, CARD_W / 2 + 8)):
-            for dy in (-CARD_H / 2 - 4, -CARD_H / 2 + h):
-                corners.append(card[:3, :3] @ np.array([dx, dy, 3.0]) + card[:3, 3])
-        return np.array([corners[0], corners[2], corners[3], corners[1]])
-
     # --- the box and the play area --------------------------------------------------------
     def box_card(self, height_index: int) -> np.ndarray:
         """Pose of the card ``height_index`` cards up the stack in the get-card box (face down)."""

@@ -78,7 +78,3 @@ class RemoteError(PokerError):
     def __str__(self) -> str:
         return f"{self.code}: {self.message}"
 
-
-CODES = {cls.code: cls for cls in (BadRequest, ConfigError, UnreachablePose, NotReady, Fault,
-                                    Timeout, SkillFailed, DetectionFailed, TransportError,
-                                    NoSuchService)}

@@ -51,6 +51,11 @@ def _dumps(obj: Any) -> bytes:
     return json.dumps(obj, separators=(",", ":")).encode()
 
 
+def _snapshot(obj: dict) -> dict:
+    """A deep copy that shares nothing with ``obj`` (and proves it is JSON)."""
+    return json.loads(_dumps(obj))
+
+
 def _error_wire(exc: BaseException) -> dict:
     if isinstance(exc, PokerError):
         return exc.to_wire()
@@ -75,7 +80,8 @@ class Service:
         self.name = name
         self.log = logging.getLogger(f"poker.{name}")
         self._lock = threading.Lock()
-        self._state: dict = dict(state or {})
+        self._publishing = threading.Lock()
+        self._state: dict = _snapshot(state or {})
         self._closed = False
         self._entities: list = []
         self._workers: list[threading.Thread] = []
@@ -90,15 +96,20 @@ class Service:
             return json.loads(json.dumps(self._state))
 
     def update_state(self, **changes: Any) -> None:
-        """Merge ``changes`` into the state; publish the whole state if anything changed."""
-        with self._lock:
-            new = {**self._state, **changes}
-            if new == self._state:
-                return
-            self._state = new
-            payload = _dumps(new)
-        if not self._closed:
-            self.session.put(self._state_key, payload, encoding=JSON)
+        """Merge ``changes`` into the state; publish the whole state if anything changed.
+
+        The changes are copied first, so the caller may go on mutating its own objects while
+        state queries are answered; the put happens inside the publishing lock, so subscribers
+        receive the states in the order they were made."""
+        changes = _snapshot(changes)
+        with self._publishing:
+            with self._lock:
+                new = {**self._state, **changes}
+                if new == self._state:
+                    return
+                self._state = new
+            if not self._closed:
+                self.session.put(self._state_key, _dumps(new), encoding=JSON)
 
     def _answer_state(self, query: zenoh.Query) -> None:
         with query:

@@ -24,7 +24,6 @@ from .evaluator import evaluate3, evaluate5
 from .scoring import Scoring
 from .splits import deal_values, split_index
 
-ROWS = ("front", "middle", "back")
 DEFAULT_TABLES = Path(__file__).with_name("tables.npz")
 
 
