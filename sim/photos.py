@@ -12,7 +12,7 @@ import numpy as np
 
 from services.core.poses import pose_to_matrix
 from services.core.cards import DETECTOR_CLASSES, full_deck
-from services.core.cell import CARD_H, CARD_W, Geometry
+from services.core.cell import CARD_H, CARD_T, CARD_W, Geometry
 from services.core.config import CellConfig
 from services.core import optics
 from services.core.datasets import contact_sheet, write_data_yaml, write_labels
@@ -56,6 +56,83 @@ def rack_photo(twin: Twin, rng: np.random.Generator, decks: tuple[Deck, ...], li
     if light:
         photo = optics.realistic(rng, photo)
     return photo, cards, index_boxes(twin, cards, camera, deck, 1.0), deck
+
+
+PHONE_SPOT = (650.0, 250.0)  # where on the table the card lies for its portrait, clear of the box and rack
+# Where the TinyRenderer draws a point, in pixel indices, against its projection in continuous pixel
+# coordinates: measured on a flat mark's rendered extent (x matches, rows come out one higher).
+RENDER_OFFSET_PX = np.array([0.0, -1.0])
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, roll_deg: float) -> np.ndarray:
+    """A camera frame (x right, y down, z forward) at ``eye`` looking at ``target``."""
+    z = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross(z, [0.0, 0.0, 1.0] if abs(z[2]) < 0.9 else [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    a = np.radians(roll_deg)
+    x, y = x * np.cos(a) + y * np.sin(a), -x * np.sin(a) + y * np.cos(a)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], 1)
+    T[:3, 3] = eye
+    return T
+
+
+def table_photo(twin: Twin, rng: np.random.Generator, deck: Deck, cards: list, columns: int = 4,
+                light: bool = True):
+    """A photo of ``cards`` lying face up on the table in rows of ``columns`` (each turned a little;
+    one card turned any way) as a phone would take it: from above, tilted up to 25 degrees, under
+    random light without glare, held still. Returns (photo, each card's four corners in the photo's
+    pixel indices: top-left, top-right, bottom-right, bottom-left of its face)."""
+    rest = [c for c in full_deck() if c not in cards]
+    twin.deal([rest[int(i)] for i in rng.permutation(len(rest))[:13 - len(cards)]] + list(cards), deck=deck)
+    pitch = np.array([CARD_W + 25.0, CARD_H + 25.0])
+    grid = np.array([((k % columns) - (min(columns, len(cards)) - 1) / 2, (len(cards) - 1) // columns / 2 - k // columns)
+                     for k in range(len(cards))]) * pitch
+    centre = np.array([*(np.array(PHONE_SPOT) + rng.uniform(-20, 20, 2)), twin.config.cell.table_z + CARD_T / 2])
+    spread = 180 if len(cards) == 1 else 8
+    corners_mm = np.array([[-CARD_W / 2, CARD_H / 2, 0], [CARD_W / 2, CARD_H / 2, 0],
+                           [CARD_W / 2, -CARD_H / 2, 0], [-CARD_W / 2, -CARD_H / 2, 0]]) + [0, 0, CARD_T / 2]
+    poses = []
+    for card, (dx, dy) in zip(cards, grid):
+        yaw = np.radians(rng.uniform(-spread, spread))
+        pose = np.eye(4)
+        pose[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        pose[:3, 3] = centre + [dx, dy, 0]
+        twin.lay(card, pose)
+        poses.append(pose)
+    tilt, azimuth = np.radians(rng.uniform(0, 25)), rng.uniform(0, 2 * np.pi)
+    distance = rng.uniform(250, 400) * max(1.0, 0.8 * np.ptp(grid[:, 0]) / 100 + 0.6 * np.ptp(grid[:, 1]) / 100)
+    eye = centre + distance * np.array([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)])
+    camera = look_at(eye, centre + [*rng.uniform(-15, 15, 2), 0], rng.uniform(-180, 180) if len(cards) == 1 else
+                     rng.uniform(-5, 5))
+    photo = twin.render(camera)
+    pixels = [twin.geometry.project(corners_mm @ pose[:3, :3].T + pose[:3, 3], twin.intrinsics, camera) + RENDER_OFFSET_PX
+              for pose in poses]
+    return (optics.realistic(rng, photo, 0.6, skip=("motion", "defocus", "glare")) if light else photo), pixels
+
+
+def write_card_photos(out: Path, deck: Deck, seed: int, config: CellConfig | None = None,
+                      progress: bool = True) -> dict[str, np.ndarray]:
+    """One phone-like photo per card of ``deck`` (``AS.jpg`` ...) in ``out``; returns each card's
+    true corners in its photo."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    twin = Twin(config or CellConfig())
+    rng = np.random.default_rng(seed)
+    truth = {}
+    try:
+        for k, card in enumerate(full_deck()):
+            photo, corners = table_photo(twin, rng, deck, [card])
+            cv2.imwrite(str(out / f"{card}.jpg"), photo, [cv2.IMWRITE_JPEG_QUALITY, 92])
+            truth[str(card)] = corners[0]
+            if progress:
+                print(f"\rcard photos {k + 1}/52", end="", file=sys.stderr, flush=True)
+    finally:
+        twin.close()
+    if progress:
+        print(file=sys.stderr)
+    return truth
 
 
 def write_twin_dataset(out: Path, count: int, seed: int, decks: tuple[Deck, ...], config: CellConfig | None = None,

@@ -175,6 +175,11 @@ class Twin:
         return list(cards)
 
     @_locked
+    def lay(self, card: Card, pose: np.ndarray) -> None:
+        """Put a dealt card on the table at ``pose`` (face up when its z points up; for photos)."""
+        self._set_card(card, CardState("table", pose))
+
+    @_locked
     def fill_rack(self, cards: list[Card], rng: np.random.Generator | None = None) -> None:
         """Put dealt cards straight into rack slots 0.. (for photos, without moving the arm); with
         ``rng``, each card sits as a real one does: shifted up to 2 mm and turned up to 2 degrees."""

@@ -105,9 +105,10 @@ _STEPS = ((light, 0.9), (shadow, 0.3), (glare, 0.25), (vignette, 0.4), (defocus,
           (noise, 0.6), (jpeg, 0.6))
 
 
-def realistic(rng: np.random.Generator, img: np.ndarray, strength: float = 1.0) -> np.ndarray:
-    """``img`` as a camera at a card table would take it; ``strength`` scales each kind's chance."""
+def realistic(rng: np.random.Generator, img: np.ndarray, strength: float = 1.0, skip: tuple[str, ...] = ()) -> np.ndarray:
+    """``img`` as a camera at a card table would take it; ``strength`` scales each kind's chance,
+    ``skip`` leaves kinds out (a phone held still over a card: no motion blur)."""
     for step, chance in _STEPS:
-        if rng.random() < chance * strength:
+        if rng.random() < chance * strength and step.__name__ not in skip:
             img = step(rng, img)
     return img

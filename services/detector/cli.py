@@ -2,6 +2,7 @@
 
     poker-detector [serve] [--config FILE]            run the service
     poker-detector synth [--decks DIR ...] --out DIR --count N --seed S  write a synthetic YOLO-format dataset
+    poker-detector enrol --photos DIR --out DECK_DIR   a deck folder from photos of a user's 52 cards
     poker-detector train [--data DIR]... [--out DIR]   train (and export) the project's detector
     poker-detector train --resume RUN/last.pt         go on with a stopped training run
     poker-detector eval [--data DIR] [--model M]       mAP on a YOLO-format dataset (per deck where it has decks.txt)
@@ -46,6 +47,14 @@ def _synth(args) -> int:
         yaml = write_yolo_dataset(Path(args.out), args.count, args.seed, decks)
     print(f"wrote {args.count} scenes of {', '.join(d.name for d in decks)}: {yaml} "
           f"(samples: {Path(args.out) / 'samples.jpg'})")
+    return 0
+
+
+def _enrol(args) -> int:
+    from .enrol import enrol_photos
+
+    out = enrol_photos(Path(args.photos), Path(args.out))
+    print(f"enrolled 52 cards into {out} (check {out / 'contact-sheet.png'})")
     return 0
 
 
@@ -105,7 +114,7 @@ def _serve(argv) -> int:
 
 
 def main(argv=None) -> int:
-    return service_or_command(argv, ("synth", "train", "eval", "export"), _serve, _command, __doc__)
+    return service_or_command(argv, ("synth", "enrol", "train", "eval", "export"), _serve, _command, __doc__)
 
 
 def _command(argv: list) -> int:
@@ -118,6 +127,9 @@ def _command(argv: list) -> int:
     p.add_argument("--decks", nargs="+", metavar="DECK", help="deck folders or shipped deck names")
     p.add_argument("--styles", help="comma-separated drawn card styles (default without --decks: the training styles)")
     p.add_argument("--twin", action="store_true", help="labelled rack photos from the twin instead of scenes")
+    p = sub.add_parser("enrol", help="a deck folder from photos of your 52 cards")
+    p.add_argument("--photos", required=True, help="one photo a card (AS.jpg ...), or photos with NAME.txt listing their cards")
+    p.add_argument("--out", required=True, help="the new deck folder")
     p = sub.add_parser("train", help="train the project's detector and export it to ONNX")
     p.add_argument("--data", action="append", help="YOLO-format dataset (repeatable); default: synthetic")
     p.add_argument("--val", help="validation dataset")
@@ -153,7 +165,7 @@ def _command(argv: list) -> int:
     p.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     try:
-        return {"synth": _synth, "train": _train, "eval": _eval, "export": _export}[args.cmd](args)
+        return {"synth": _synth, "enrol": _enrol, "train": _train, "eval": _eval, "export": _export}[args.cmd](args)
     except (PokerError, FileNotFoundError) as exc:  # a DeckError is a PokerError
         print(f"poker-detector {args.cmd}: {exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,242 @@
+"""Enrolling a user's own deck from photos: ``poker-detector enrol --photos DIR --out DECK_DIR``.
+
+Each photo holds one card (named by the card: ``AS.jpg``, ``10h.png``, any case) or several
+(a sheet of cards on the table, with ``NAME.txt`` beside ``NAME.jpg`` naming them in reading
+order: rows top to bottom, each left to right). In each photo the cards are found by their sharp outlines
+(shadows and glare on the table are soft), each outline's four sides are fitted as lines and their crossings taken as the card's corners, the face is
+rectified to 63 x 88 mm at ``PX_PER_MM``, turned so its index is top-left, and its index box
+found. The deck folder is written whole or not at all, with ``index.json`` recording where each
+face came from and ``contact-sheet.png`` showing the 52 faces with their boxes.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from services.core.cardface import card_mask
+from services.core.cards import full_deck, parse_card
+from services.core.datasets import contact_sheet
+from services.core.decks import DeckError, find_index_box, load_deck_folder
+from services.core.errors import CardError
+
+PX_PER_MM = 4.0
+FACE_PX = (int(63 * PX_PER_MM), int(88 * PX_PER_MM))  # (w, h)
+PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp"}
+MIN_CARD_FRACTION = 0.004  # an outline smaller than this share of the photo is not a card
+
+
+def _outline_mask(image: np.ndarray) -> np.ndarray:
+    """255 inside every closed sharp outline of the photo. A card's edge is sharp where shadows and
+    glare on the table are soft, so edges find cards where colour thresholds would find shadows."""
+    blurred = cv2.GaussianBlur(image, (3, 3), 0)
+    edges = np.max([cv2.Canny(blurred[..., c], 80, 200) for c in range(3)], 0)
+    edges = cv2.dilate(edges, np.ones((3, 3), np.uint8))
+    contours, _ = cv2.findContours(edges, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    h, w = edges.shape
+    inside = [c for c in contours if c[:, 0, 0].min() > 1 and c[:, 0, 1].min() > 1
+              and c[:, 0, 0].max() < w - 2 and c[:, 0, 1].max() < h - 2]  # cut by the photo's edge: not whole
+    mask = np.zeros((h, w), np.uint8)
+    cv2.drawContours(mask, inside, -1, 255, -1)
+    return cv2.erode(mask, np.ones((3, 3), np.uint8))
+
+
+def _sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a float image at (x, y) points of any shape."""
+    flat = points.reshape(-1, 2).astype(np.float32)
+    out = cv2.remap(image, flat[:, 0].reshape(1, -1), flat[:, 1].reshape(1, -1), cv2.INTER_LINEAR)
+    return out.reshape(*points.shape[:-1], *image.shape[2:])
+
+
+def _refine(image: np.ndarray, p: np.ndarray, d: np.ndarray, length: float, centre: np.ndarray):
+    """A side's line moved onto the card's edge within 4 px of it, along its middle: the outermost
+    strong colour step (a frame printed near the edge makes an inner one)."""
+    normal = np.array([-d[1], d[0]])
+    normal = normal if (p - centre) @ normal > 0 else -normal
+    along = np.linspace(-0.35, 0.35, 40)[:, None] * length * d + p
+    offsets = np.arange(-4, 4.01, 0.25)
+    profile = _sample(image, along[:, None, :] + offsets[None, :, None] * normal)  # 40 x 33 x 3
+    step = np.abs(np.diff(profile, axis=1)).sum(-1)  # 40 x 32, inside to outside
+    strong = step >= 0.15 * step.max(1, keepdims=True)  # the table to a dark border line is a weak step
+    best = step.shape[1] - 1 - strong[:, ::-1].argmax(1)
+    shift = (offsets[best] + offsets[best + 1]) / 2
+    edge = along + shift[:, None] * normal
+    vx, vy, x0, y0 = cv2.fitLine(edge.astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
+    return np.array([x0, y0]), np.array([vx, vy])
+
+
+def _fit_corners(contour: np.ndarray, image: np.ndarray) -> np.ndarray | None:
+    """The four corners of a card outline: its sides fitted as lines, each moved onto the photo's
+    edge to a fraction of a pixel, crossed."""
+    hull = cv2.convexHull(contour)
+    rough = cv2.approxPolyDP(hull, 0.03 * cv2.arcLength(hull, True), True).reshape(-1, 2).astype(np.float64)
+    if len(rough) != 4:
+        return None
+    points = contour.reshape(-1, 2).astype(np.float64)
+    smooth = cv2.GaussianBlur(image, (3, 3), 0).astype(np.float32)
+    lines = []
+    for a, b in zip(rough, np.roll(rough, -1, 0)):
+        side = b - a
+        length = np.linalg.norm(side)
+        t = (points - a) @ side / length ** 2
+        rel = points - a
+        off = np.abs(side[0] * rel[:, 1] - side[1] * rel[:, 0]) / length
+        near = points[(t > 0.15) & (t < 0.85) & (off < 0.05 * length)]  # the straight middle of the side
+        if len(near) < 5:
+            return None
+        vx, vy, x0, y0 = cv2.fitLine(near.astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
+        mid = np.array([x0, y0]) + ((a + b) / 2 - [x0, y0]) @ np.array([vx, vy]) * np.array([vx, vy])
+        lines.append(_refine(smooth, mid, np.array([vx, vy]), length, rough.mean(0)))
+    corners = []
+    for (p, d), (q, e) in zip(lines[-1:] + lines[:-1], lines):
+        t = np.linalg.solve(np.stack([d, -e], 1), q - p)[0]
+        corners.append(p + t * d)
+    return np.array(corners)
+
+
+def _order(corners: np.ndarray) -> np.ndarray:
+    """Corners as top-left, top-right, bottom-right, bottom-left of an upright card (long side
+    vertical), clockwise in the image; which short side is the top is settled by ``_upright``."""
+    centre = corners.mean(0)
+    angles = np.arctan2(corners[:, 1] - centre[1], corners[:, 0] - centre[0])
+    c = corners[np.argsort(angles)]  # clockwise in image coordinates (y down)
+    if np.linalg.norm(c[1] - c[0]) > np.linalg.norm(c[2] - c[1]):  # c0-c1 is a long side: start one later
+        c = np.roll(c, -1, 0)
+    return c
+
+
+def _card_shaped(corners: np.ndarray) -> bool:
+    sides = np.linalg.norm(corners - np.roll(corners, -1, 0), axis=1)
+    short, long = (sides[0] + sides[2]) / 2, (sides[1] + sides[3]) / 2
+    return 0.5 <= min(short, long) / max(short, long) <= 0.85
+
+
+def find_cards(image: np.ndarray, count: int | None = None) -> list[np.ndarray]:
+    """The corner quads (4 x 2, see ``_order``) of the cards in a photo, in reading order."""
+    mask = _outline_mask(image)
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    min_area = MIN_CARD_FRACTION * image.shape[0] * image.shape[1]
+    quads = []
+    for contour in sorted(contours, key=cv2.contourArea, reverse=True):
+        if cv2.contourArea(contour) < min_area or (count is not None and len(quads) == count):
+            break
+        corners = _fit_corners(contour, image)
+        if corners is not None and _card_shaped(corners):
+            quads.append(_order(corners))
+    return _reading_order(quads)
+
+
+def _reading_order(quads: list[np.ndarray]) -> list[np.ndarray]:
+    rows: list[list[np.ndarray]] = []
+    for quad in sorted(quads, key=lambda q: q[:, 1].mean()):
+        height = np.ptp(quad[:, 1])
+        if rows and abs(quad[:, 1].mean() - rows[-1][0][:, 1].mean()) < 0.5 * height:
+            rows[-1].append(quad)
+        else:
+            rows.append([quad])
+    return [q for row in rows for q in sorted(row, key=lambda q: q[:, 0].mean())]
+
+
+def rectify(image: np.ndarray, quad: np.ndarray) -> np.ndarray:
+    w, h = FACE_PX
+    target = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
+    return cv2.warpPerspective(image, cv2.getPerspectiveTransform(quad.astype(np.float32), target), (w, h),
+                               flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _ink_at(face: np.ndarray, corner: str) -> float:
+    h, w = face.shape[:2]
+    zone = face[: h // 4, : w // 4] if corner == "top-left" else face[-(h // 4):, -(w // 4):]
+    gray = cv2.cvtColor(zone, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    return float((gray < np.median(gray) - 40).mean())
+
+
+def upright(face: np.ndarray, quad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The face (and its quad) turned half round when its index sits at the bottom right."""
+    if _ink_at(face, "bottom-right") > 1.3 * _ink_at(face, "top-left") + 0.01:
+        return cv2.rotate(face, cv2.ROTATE_180), np.roll(quad, 2, 0)
+    return face, quad
+
+
+def _photo_cards(photo: Path) -> list[str]:
+    """The cards a photo holds: its name, or the names in its .txt beside it."""
+    listing = photo.with_suffix(".txt")
+    names = listing.read_text().split() if listing.exists() else [photo.stem]
+    try:
+        return [str(parse_card(n)) for n in names]
+    except CardError as exc:
+        where = listing if listing.exists() else photo
+        raise DeckError(f"{where}: {exc} (name a single-card photo by its card, e.g. AS.jpg or 10h.png)") from None
+
+
+def extract_faces(photos: Path, progress: bool = True) -> dict[str, tuple[np.ndarray, str, np.ndarray]]:
+    """Every card's rectified face from the photos in ``photos``: card -> (face, photo name, corners)."""
+    files = sorted(p for p in Path(photos).iterdir() if p.suffix.lower() in PHOTO_SUFFIXES)
+    if not files:
+        raise DeckError(f"{photos}: no photos (.jpg, .png, ...) in this folder")
+    faces: dict[str, tuple[np.ndarray, str, np.ndarray]] = {}
+    for k, photo in enumerate(files):
+        names = _photo_cards(photo)
+        image = cv2.imread(str(photo), cv2.IMREAD_COLOR)
+        if image is None:
+            raise DeckError(f"{photo}: not a readable image")
+        quads = find_cards(image, len(names))
+        if len(quads) < len(names):
+            raise DeckError(f"{photo}: found {len(quads)} card outline(s), the photo should hold {len(names)} "
+                            f"({' '.join(names)}); put the cards on a plain table, apart from each other, without glare on them")
+        for name, quad in zip(names, quads):
+            if name in faces:
+                raise DeckError(f"{photo}: card {name} was already found in {faces[name][1]}")
+            face, quad = upright(rectify(image, quad), quad)
+            faces[name] = (face, photo.name, quad)
+        if progress:
+            print(f"\renrolling photos {k + 1}/{len(files)}: {len(faces)} cards", end="", file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    missing = [str(c) for c in full_deck() if str(c) not in faces]
+    if missing:
+        raise DeckError(f"{photos}: no photo of {', '.join(missing)} (52 cards are needed)")
+    return faces
+
+
+def write_deck(faces: dict[str, tuple[np.ndarray, str, np.ndarray]], out: Path, source: str) -> Path:
+    """A deck folder in the collection's layout from rectified faces, written whole or not at all."""
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise DeckError(f"{out}: the folder exists and is not empty; choose a new deck folder")
+    w, h = FACE_PX
+    mask = cv2.resize(card_mask(), (w, h), interpolation=cv2.INTER_AREA)
+    boxes, origin = {}, {}
+    with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
+        staging = Path(tmp) / "deck"
+        staging.mkdir()
+        for name, (face, photo, quad) in faces.items():
+            box = find_index_box(face, mask)
+            if box is None:
+                raise DeckError(f"{photo}: no corner index found on {name}")
+            boxes[name] = [round(box[0] / w, 4), round(box[1] / h, 4), round(box[2] / w, 4), round(box[3] / h, 4)]
+            origin[name] = {"photo": photo, "corners_px": np.round(quad, 1).tolist()}
+            cv2.imwrite(str(staging / f"{name}.png"), np.dstack([face, mask]))
+        meta = {"source": source, "license": "the user's own photos", "size": [w, h],
+                "px_per_mm": PX_PER_MM, "index_boxes": boxes, "index_corners": ["top-left", "bottom-right"],
+                "back": None, "alpha": True, "enrolled_from": origin}
+        (staging / "index.json").write_text(json.dumps(meta, indent=1))
+        deck = load_deck_folder(staging)  # the same checks as any deck folder
+        cards = full_deck()
+        sheet = contact_sheet([deck.face(c).image for c in cards], [np.array(deck.face(c).boxes[:1]) for c in cards],
+                              [str(c) for c in cards], columns=13, width=w // 2)
+        cv2.imwrite(str(staging / "contact-sheet.png"), sheet)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if out.exists():
+            out.rmdir()
+        shutil.move(str(staging), str(out))
+    return out
+
+
+def enrol_photos(photos: Path, out: Path, progress: bool = True) -> Path:
+    return write_deck(extract_faces(photos, progress), out, f"photos in {Path(photos).resolve()}")

@@ -1,0 +1,98 @@
+"""Enrolling a deck from photos: single-card photos and a sheet of cards rendered by the twin
+(random light and pose), the faces' corners and index boxes against the truth, and the errors
+(a missing card, a card found twice, an unreadable photo) that leave nothing written."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from services.core.cards import full_deck, parse_cards
+from services.core.config import CellConfig
+from services.core.decks import DeckError, load_deck_folder, resolve_deck
+from services.detector.enrol import FACE_PX, enrol_photos, extract_faces
+from sim.photos import table_photo, write_card_photos
+from sim.twin import Twin
+
+
+@pytest.fixture(scope="module")
+def photos(tmp_path_factory):
+    """52 phone-like twin photos of the shipped knoll deck, and each card's true corners."""
+    folder = tmp_path_factory.mktemp("photos")
+    return folder, write_card_photos(folder, resolve_deck("knoll"), seed=21, progress=False)
+
+
+def _corner_error(quad: np.ndarray, truth: np.ndarray) -> float:
+    """Largest corner distance, the face read either way up (an index in both corners)."""
+    return min(float(np.linalg.norm(quad - np.roll(truth, k, 0), axis=1).max()) for k in (0, 2))
+
+
+def test_every_face_is_found_within_2_px_of_its_true_corners(photos):
+    folder, truth = photos
+    faces = extract_faces(folder, progress=False)
+    errors = {name: _corner_error(quad, truth[name]) for name, (_, _, quad) in faces.items()}
+    assert len(errors) == 52 and max(errors.values()) <= 2.0, sorted(errors.items(), key=lambda e: -e[1])[:5]
+
+
+def test_enrolled_deck_folder_loads_and_its_index_boxes_match_the_measured_ones(photos, tmp_path):
+    folder, _ = photos
+    out = enrol_photos(folder, tmp_path / "my-deck", progress=False)
+    deck = load_deck_folder(out)
+    assert len(deck.faces) == 52 and deck.face(full_deck()[0]).size == FACE_PX
+    meta = json.loads((out / "index.json").read_text())
+    assert meta["enrolled_from"]["AS"]["photo"] == "AS.jpg"
+    measured = json.loads((Path(resolve_deck("knoll").source) / "index.json").read_text())
+    w, h = FACE_PX
+    errors = []
+    for card, (x0, y0, x1, y1) in meta["index_boxes"].items():
+        m = measured["index_boxes"][card]
+        errors.append(max(abs(x0 - m[0]) * w, abs(x1 - m[2]) * w, abs(y0 - m[1]) * h, abs(y1 - m[3]) * h))
+    assert np.median(errors) <= 4.0 and np.mean(np.array(errors) <= 8.0) >= 0.9, sorted(errors)[-8:]
+    sheet = cv2.imread(str(out / "contact-sheet.png"))
+    assert sheet is not None and sheet.shape[1] >= 13 * FACE_PX[0] // 2
+
+
+def test_a_sheet_of_cards_is_read_in_reading_order(tmp_path):
+    cards = parse_cards("AS KH 10D 7C 2S 9H".split())
+    twin = Twin(CellConfig())
+    try:
+        photo, truth = table_photo(twin, np.random.default_rng(4), resolve_deck("knoll"), cards, columns=3)
+    finally:
+        twin.close()
+    cv2.imwrite(str(tmp_path / "sheet.jpg"), photo)
+    (tmp_path / "sheet.txt").write_text("as kh td\n7c 2s 9h\n")  # any case, T for ten
+    from services.detector.enrol import find_cards
+
+    quads = find_cards(photo, 6)
+    assert [_corner_error(q, t) <= 2.0 for q, t in zip(quads, truth)] == [True] * 6
+    with pytest.raises(DeckError, match="no photo of .*(2C|3C)"):  # the other 46 are missing
+        extract_faces(tmp_path, progress=False)
+
+
+def _enrol_fails(photos_dir, out, match):
+    with pytest.raises(DeckError, match=match):
+        enrol_photos(photos_dir, out, progress=False)
+    assert not out.exists()
+
+
+def test_enrolment_errors_name_the_card_or_photo_and_write_nothing(photos, tmp_path):
+    folder, _ = photos
+    broken = tmp_path / "photos"
+    shutil.copytree(folder, broken)
+    (broken / "QD.jpg").unlink()
+    _enrol_fails(broken, tmp_path / "a", "no photo of QD")
+    shutil.copy(broken / "AS.jpg", broken / "qd.png")
+    shutil.copy(broken / "AS.jpg", broken / "as.png")
+    _enrol_fails(broken, tmp_path / "b", "card AS was already found in")
+    (broken / "as.png").unlink()
+    (broken / "qd.png").write_bytes(b"not an image")
+    _enrol_fails(broken, tmp_path / "c", "qd.png: not a readable image")
+    (broken / "qd.png").unlink()
+    cv2.imwrite(str(broken / "QD.jpg"), np.full((480, 640, 3), (40, 90, 50), np.uint8))  # an empty table
+    _enrol_fails(broken, tmp_path / "d", "QD.jpg: found 0 card outline")
+    cv2.imwrite(str(broken / "QX.jpg"), np.zeros((10, 10, 3), np.uint8))
+    _enrol_fails(broken, tmp_path / "e", "QX.jpg: .*not a card")
