@@ -15,13 +15,12 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Protocol
 
-from services.core.cell import PLACES, PLACE_SIZES
+from services.core.cell import NUDGES, PLACES, PLACE_SIZES
 from services.core.config import ConductorConfig
 from services.core.errors import NoSuchService, NotReady, PokerError, RemoteError, Timeout
 from .journal import Journal
 
 # small shifts of the photo pose (mm, deg) for another look when a read fails
-NUDGES = ([0, 0, 0, 0, 0, 0], [6, -6, 0, 0, 0, 0], [-6, 6, 0, 0, 0, 0], [0, 0, 8, 0, 0, 0], [4, 4, -5, 0, 0, 1])
 WAITING_CODES = {"fault", "not_ready", "transport", "timeout", "no_such_service"}
 
 

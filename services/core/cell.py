@@ -20,6 +20,8 @@ PLACE_SIZES = {"front": 3, "middle": 5, "back": 5}
 # The top-left corner index's centre in card coordinates (mm from the card centre, +y = top edge).
 INDEX_CENTRE = (-CARD_W / 2 + 6.5, CARD_H / 2 - 9.5)
 DOWN = np.diag([1.0, -1.0, -1.0])  # tool z pointing down, tool x along base x
+# offsets from the photo pose (mm, deg) for another look when a photo cannot be read
+NUDGES = ([0, 0, 0, 0, 0, 0], [6, -6, 0, 0, 0, 0], [-6, 6, 0, 0, 0, 0], [0, 0, 8, 0, 0, 0], [4, 4, -5, 0, 0, 1])
 
 
 @dataclass(frozen=True)

@@ -53,7 +53,7 @@ def rack_read_rate(model: Model, photos: int, seed: int, attempts: int = 3, conf
     config's; cards sitting as real ones do; random light and optics with ``light``): how often
     the 13 cards are read exactly right from the first photo, and within ``attempts`` photos
     (nudging the camera as the conductor does), and how often a wrong read was accepted."""
-    from services.conductor.round import NUDGES
+    from services.core.cell import NUDGES
     from sim.photos import nudged_camera
     from services.core import optics
     from services.core.decks import resolve_deck

@@ -132,7 +132,7 @@ def giou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return iou - (enclose - union) / enclose.clamp(min=1e-6)
 
 
-def detection_loss(outputs, targets, nc: int):
+def detection_loss(outputs, targets):
     """Objectness BCE on every cell, rank and suit cross-entropy and GIoU on the positives."""
     ltrb, logits = flatten(outputs)
     h, w = outputs[0][0].shape[2] * STRIDES[0], outputs[0][0].shape[3] * STRIDES[0]
@@ -298,7 +298,7 @@ def train(settings: TrainSettings, log=print) -> dict:
         for i, (x, targets) in enumerate(batches.epoch(epoch)):
             for g in opt.param_groups:
                 g["lr"] = _lr_at(step, total, s.lr)
-            loss, cls_loss, box_loss = detection_loss(net(x), targets, len(DETECTOR_CLASSES))
+            loss, cls_loss, box_loss = detection_loss(net(x), targets)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
