@@ -19,7 +19,6 @@ from services.detector.inference import SHIPPED_RACK_MODEL
 from conftest import ROOT, free_port
 
 MODEL = SHIPPED_RACK_MODEL
-needs_model = pytest.mark.skipif(not MODEL.exists(), reason="the shipped detector model is not built yet")
 
 
 def cell_config(tmp_path: Path, **conductor) -> CellConfig:
@@ -38,7 +37,6 @@ def check_report(report: dict, world: dict) -> None:
     assert report["timings"]["get_cards"]["robot_s"] > 30 and report["timings"]["play"]["robot_s"] > 30
 
 
-@needs_model
 def test_a_full_round_in_one_process(tmp_path):
     config = cell_config(tmp_path)
     with ExitStack() as stack:
@@ -276,7 +274,6 @@ def modbus_cell(tmp_path: Path, stack: ExitStack, model: Path, arm_in_process: b
     return client, config_path
 
 
-@needs_model
 def test_a_full_round_through_the_modbus_backend(tmp_path):
     with ExitStack() as stack:
         client, _ = modbus_cell(tmp_path, stack, MODEL, arm_in_process=True)

@@ -16,6 +16,7 @@ from services.detector.synthetic import write_yolo_dataset
 from services.detector.inference import SHIPPED_MODEL
 
 MODEL = SHIPPED_MODEL
+SHIPPED_FLOOR = 0.75  # mAP@0.5 of the shipped model on a few drawn-style scenes (it scores ~0.9 on many)
 
 
 @pytest.fixture(scope="module")
@@ -41,18 +42,11 @@ def test_class_order_in_the_dataset_does_not_change_the_result(canonical, tmp_pa
     shuffled = shuffled_copy(canonical, tmp_path / "shuffled")
     a, b = load_dataset(canonical), load_dataset(shuffled)
     assert [i.classes.tolist() for i in a] == [i.classes.tolist() for i in b]
-    model_path = MODEL if MODEL.exists() else _tiny_model(tmp_path)
-    model = Model(model_path)
+    model = Model(MODEL)
     ra = evaluate_dataset(model, a, progress=False)
     rb = evaluate_dataset(model, b, progress=False)
+    assert ra["map50"] >= SHIPPED_FLOOR  # the shipped model reads the drawn styles
     assert ra["map50"] == pytest.approx(rb["map50"]) and ra["map50_95"] == pytest.approx(rb["map50_95"])
-
-
-def _tiny_model(tmp_path: Path) -> Path:
-    from services.detector.model import CornerNet
-    from services.detector.train import export_onnx
-
-    return export_onnx(CornerNet(), tmp_path / "tiny.onnx")
 
 
 def test_a_folder_without_data_yaml_uses_the_canonical_order(canonical, tmp_path):
@@ -86,7 +80,6 @@ def test_unknown_class_name_is_named(canonical, tmp_path):
     assert "class 5 'joker' is not a card" in str(err.value)
 
 
-@pytest.mark.skipif(not MODEL.exists(), reason="the shipped detector model is not built yet")
 def test_fine_tuning_from_the_shipped_model(canonical, tmp_path):
     from services.detector.train import TrainSettings, train
 
@@ -94,7 +87,10 @@ def test_fine_tuning_from_the_shipped_model(canonical, tmp_path):
                                  steps_per_epoch=2, batch=2, threads=1, init=str(MODEL), synthetic=str(canonical),
                                  synthetic_ratio=0.5), log=lambda *_: None)
     model = Model(result["onnx"])
-    assert len(model.detect(np.zeros((480, 640, 3), np.uint8)).scores) >= 0 and model.layout is not None
+    items = load_dataset(canonical)
+    # two tiny steps from the shipped weights: it still reads as the shipped model does (not from scratch)
+    tuned, shipped = (evaluate_dataset(m, items, progress=False)["map50"] for m in (model, Model(MODEL)))
+    assert tuned >= SHIPPED_FLOOR and tuned == pytest.approx(shipped, abs=0.05)
     # the fine-tuned model's card counts the shipped model's training time and this run's
     shipped_s = float(Model(MODEL).meta["train_wall_s_total"])
     assert float(model.meta["train_wall_s_total"]) == pytest.approx(shipped_s + result["train_wall_s"], abs=1.0)
