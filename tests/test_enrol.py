@@ -96,3 +96,71 @@ def test_enrolment_errors_name_the_card_or_photo_and_write_nothing(photos, tmp_p
     _enrol_fails(broken, tmp_path / "d", "QD.jpg: found 0 card outline")
     cv2.imwrite(str(broken / "QX.jpg"), np.zeros((10, 10, 3), np.uint8))
     _enrol_fails(broken, tmp_path / "e", "QX.jpg: .*not a card")
+
+
+def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path):
+    import time
+
+    from services.detector.finetune import DeckData, finetune_on_deck
+    from services.detector.inference import SHIPPED_MODEL, Model
+
+    started = time.time()
+    report = finetune_on_deck(str(SHIPPED_MODEL), str(resolve_deck("sylly").source), 0.75, str(tmp_path / "ft"),
+                              data=DeckData(scenes=6, twin_photos=2, replay=6, held_out=3), reserve_s=15,
+                              log=lambda *_: None)
+    assert time.time() - started < 0.75 * 60 + 30  # stopped on its budget (a generous margin for a busy machine)
+    assert report["steps"] >= 1 and set(report["before"]) == set(report["after"]) == {"sylly", "known decks"}
+    assert Model(report["onnx"]).input_hw == (480, 640) and Model(report["rack_onnx"]).input_hw == (192, 640)
+
+
+@pytest.fixture
+def detector(sessions, tmp_path):
+    from dataclasses import replace
+
+    from services.core.zservice import Client
+    from services.detector.service import DetectorService
+
+    config = CellConfig()
+    config = replace(config, detector=replace(config.detector, annotated_dir=str(tmp_path / "det")))
+    service = DetectorService(sessions(), config)
+    yield service, Client(sessions(), config.prefix)
+    service.close()
+
+
+def _rack_jpeg(deck: str = "classic") -> tuple[bytes, list[str]]:
+    from sim.photos import nudged_camera
+
+    twin = Twin(CellConfig())
+    try:
+        cards = twin.deal(seed=11, deck=resolve_deck(deck))
+        twin.fill_rack(cards)
+        photo = twin.render(nudged_camera(twin.geometry, [0] * 6))
+    finally:
+        twin.close()
+    return cv2.imencode(".jpg", photo)[1].tobytes(), [str(c) for c in cards]
+
+
+def test_a_model_is_swapped_only_after_it_reads_the_check_photo(detector, tmp_path):
+    from services.core.errors import RemoteError
+    from services.core.zservice import Binary
+    from services.detector.inference import SHIPPED_RACK_MODEL
+    from services.detector.model import CornerNet
+    from services.detector.train import export_onnx
+
+    service, client = detector
+    jpeg, cards = _rack_jpeg()
+    assert client.call("detector", "detect", Binary(jpeg), timeout=30)["ok"]
+    broken = tmp_path / "broken.onnx"
+    broken.write_bytes(SHIPPED_RACK_MODEL.read_bytes()[:4000])
+    untrained = export_onnx(CornerNet(), tmp_path / "untrained.onnx", (192, 640))
+    for path, code in ((broken, "bad_config"), (untrained, "detection_failed")):
+        with pytest.raises(RemoteError) as err:
+            client.call("detector", "load", {"model": str(path)}, timeout=30)
+        assert err.value.code == code and str(path.name) in err.value.message
+        assert client.state("detector")["model"] == str(SHIPPED_RACK_MODEL)  # the old one is still in use
+        assert [c["card"] for c in client.call("detector", "detect", Binary(jpeg), timeout=30)["cards"]] == cards
+    copy = tmp_path / "copy.onnx"
+    copy.write_bytes(SHIPPED_RACK_MODEL.read_bytes())
+    reply = client.call("detector", "load", {"model": str(copy)}, timeout=30)
+    assert reply["checked"] and reply["cards"] == cards
+    assert client.state("detector")["model"] == str(copy)

@@ -5,6 +5,7 @@
     poker-detector enrol --photos DIR --out DECK_DIR   a deck folder from photos of a user's 52 cards
     poker-detector train [--data DIR]... [--out DIR]   train (and export) the project's detector
     poker-detector train --resume RUN/last.pt         go on with a stopped training run
+    poker-detector train --from M --decks DECK_DIR --minutes N  fine-tune on a user's deck within N minutes
     poker-detector eval [--data DIR] [--model M]       mAP on a YOLO-format dataset (per deck where it has decks.txt)
     poker-detector export CHECKPOINT [--out M] [--hw H W]  export a training checkpoint to ONNX
 """
@@ -63,6 +64,8 @@ def _train(args) -> int:
 
     if args.resume:
         return _report(train(resume_settings(args.resume)))
+    if args.deck:
+        return _finetune(args)
     data = args.data or []
     synthetic = args.synthetic
     if not data:  # the synthetic recipe of the shipped model
@@ -84,8 +87,20 @@ def _train(args) -> int:
     settings = TrainSettings(train=data, val=val, out=args.out, epochs=args.epochs, batch=args.batch, lr=args.lr,
                              seed=args.seed, width=args.width, threads=args.threads, steps_per_epoch=args.steps,
                              init=args.init, synthetic=synthetic, synthetic_ratio=args.synthetic_ratio,
-                             extra={"command": " ".join(sys.argv)})
+                             minutes=args.minutes or 0.0, extra={"command": " ".join(sys.argv)})
     return _report(train(settings))
+
+
+def _finetune(args) -> int:
+    from .finetune import finetune_on_deck
+
+    if not args.init or not args.minutes:
+        raise PokerError("train --decks needs --from MODEL and --minutes M")
+    r = finetune_on_deck(args.init, args.deck, args.minutes, args.out, args.seed)
+    print(f"fine-tuned on {r['deck']} in {r['wall_s'] / 60:.1f} min ({r['steps']} steps): {r['onnx']}, {r['rack_onnx']}")
+    for name in r["before"]:
+        print(f"  mAP@0.5 on fresh scenes of {name}: {r['before'][name]:.4f} -> {r['after'][name]:.4f}")
+    return 0
 
 
 def _report(result: dict) -> int:
@@ -149,6 +164,8 @@ def _command(argv: list) -> int:
     p.add_argument("--synthetic", help="synthetic dataset to mix in")
     p.add_argument("--synthetic-ratio", type=float, default=0.0, help="share of synthetic images per batch")
     p.add_argument("--resume", metavar="LAST_PT", help="go on with a stopped run from its last.pt (its own settings)")
+    p.add_argument("--decks", dest="deck", metavar="DECK_DIR", help="fine-tune --from MODEL on this deck folder, replaying the known decks")
+    p.add_argument("--minutes", type=float, help="wall-time budget (with --decks: of the whole command)")
     p = sub.add_parser("export", help="export a training checkpoint (its EMA weights) to ONNX")
     p.add_argument("checkpoint")
     p.add_argument("--out", default=DEFAULT_MODEL)

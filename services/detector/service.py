@@ -1,9 +1,12 @@
 """The detector service: ``{prefix}/detector/@cmd/detect`` takes a JPEG (an empty payload asks
 the camera for one) and answers the 13 cards with their boxes, confidences and rack slots, or
-what was wrong; the annotated photo is written and published on ``{prefix}/detector/annotated``."""
+what was wrong; the annotated photo is written and published on ``{prefix}/detector/annotated``.
+``{prefix}/detector/@cmd/load`` swaps the model in a running cell, once the new one has read a
+check photo (the given one, else the last rack photo)."""
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -15,7 +18,7 @@ from services.core.cards import DETECTOR_CLASSES
 from services.core.cell import Geometry
 from services.core.cli import run_service
 from services.core.config import CellConfig
-from services.core.errors import BadRequest
+from services.core.errors import BadRequest, DetectionFailed
 from services.core.zservice import Binary, Client, Service
 from .annotate import annotate
 from .decode import Detections
@@ -93,6 +96,12 @@ class RackReader:
                                result.problem)
 
 
+@dataclass(frozen=True)
+class LoadRequest:
+    model: str  # an ONNX file the service can read
+    check_photo: str | None = None  # an image to read with it first (default: the last rack photo)
+
+
 class DetectorService:
     def __init__(self, session: zenoh.Session, config: CellConfig, reader: RackReader | None = None):
         self.config = config
@@ -103,7 +112,28 @@ class DetectorService:
             "confidence": config.detector.confidence, "bands": self.reader.bands, "detections": 0, "last": None})
         self.out = Path(config.detector.annotated_dir)
         self.count = 0
+        self.last_photo: np.ndarray | None = None
         self.service.command("detect", self.detect, binary=True)
+        self.service.command("load", self.load, LoadRequest)
+
+    def load(self, request: LoadRequest) -> dict:
+        """Load ``request.model``, read the check photo with it, and only then use it."""
+        photo = self.last_photo
+        if request.check_photo:
+            photo = cv2.imread(request.check_photo, cv2.IMREAD_COLOR)
+            if photo is None:
+                raise BadRequest(f"check_photo {request.check_photo}: not a readable image")
+        model = Model(request.model, runtime=self.config.detector.runtime)  # a bad file: bad_config, nothing changed
+        reader = RackReader(self.config, model)
+        check = reader.read(photo if photo is not None else np.zeros((self.config.camera.intrinsics.height,
+                                                                     self.config.camera.intrinsics.width, 3), np.uint8))[0]
+        if photo is not None and not check["ok"]:
+            raise DetectionFailed(f"{request.model} could not read the check photo ({check['problem']}); "
+                                  f"the model {self.reader.model.path} stays in use")
+        self.reader = reader
+        self.service.update_state(model=str(model.path), input=list(model.input_hw))
+        return {"model": str(model.path), "checked": photo is not None, "cards": [c["card"] for c in check["cards"]],
+                "ms": check["ms"]}
 
     def detect(self, payload: Binary) -> dict:
         if not payload.data:
@@ -115,6 +145,7 @@ class DetectorService:
             raise BadRequest(f"detect takes a JPEG (encoding image/jpeg), got {payload.encoding!r}")
         image = decode_image(payload.data, self.config.detector.max_image_pixels)
         reply, annotated = self.reader.read(image)
+        self.last_photo = image
         self.count += 1
         self.out.mkdir(parents=True, exist_ok=True)
         path = self.out / f"detect-{self.count:04d}.jpg"

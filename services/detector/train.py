@@ -50,6 +50,7 @@ class TrainSettings:
     resume: str | None = None  # a run's last.pt: go on from the epoch it ended
     synthetic: str | None = None  # mixed in with ``synthetic_ratio`` (share of each batch)
     synthetic_ratio: float = 0.0
+    minutes: float = 0.0  # a wall-time budget for the steps: the schedule follows the clock, the run stops on time
     export_hw: tuple[int, int] = EXPORT_HW
     model_name: str = "cards-detector"
     extra: dict = field(default_factory=dict)
@@ -250,11 +251,11 @@ def _ema_decay(updates: int) -> float:
     return 0.9995 * (1 - math.exp(-updates / 1000))
 
 
-def _lr_at(step: int, total: int, base: float, warmup: int = 300) -> float:
+def _lr_at(step: int, progress: float, base: float, warmup: int = 300) -> float:
+    """Linear warm-up over ``warmup`` steps, then a cosine to 5 % of ``base`` as ``progress`` goes 0 to 1."""
     if step < warmup:
         return base * (step + 1) / warmup
-    t = (step - warmup) / max(1, total - warmup)
-    return base * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * t)))
+    return base * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
 def train(settings: TrainSettings, log=print) -> dict:
@@ -292,12 +293,22 @@ def train(settings: TrainSettings, log=print) -> dict:
         f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters, {s.epochs} epochs x {steps_per_epoch} steps"
         + (f", resuming after epoch {first_epoch}" if s.resume else ""))
     step, started = first_epoch * steps_per_epoch, time.time() - elapsed
+    budget_s = s.minutes * 60
+    warmup = min(300, total // 10) if budget_s else 300
+
+    def progress() -> float:  # of the cosine, after the warm-up: by steps, or by the clock under a budget
+        by_steps = (step - warmup) / max(1, total - warmup)
+        return max(by_steps, (time.time() - started) / budget_s) if budget_s else by_steps
+
     for epoch in range(first_epoch, s.epochs):
         net.train()
         sums = np.zeros(3)
+        i = -1
         for i, (x, targets) in enumerate(batches.epoch(epoch)):
+            if budget_s and time.time() - started >= budget_s:
+                break
             for g in opt.param_groups:
-                g["lr"] = _lr_at(step, total, s.lr)
+                g["lr"] = _lr_at(step, progress(), s.lr, warmup)
             loss, cls_loss, box_loss = detection_loss(net(x), targets)
             opt.zero_grad()
             loss.backward()
@@ -312,8 +323,9 @@ def train(settings: TrainSettings, log=print) -> dict:
             _progress(epoch, s.epochs, i + 1, steps_per_epoch, sums / (i + 1), step - first_epoch * steps_per_epoch,
                       total - step, time.time() - started - elapsed)
         print(file=sys.stderr)
-        record = {"epoch": epoch + 1, "loss": sums[0] / steps_per_epoch, "cls_loss": sums[1] / steps_per_epoch,
-                  "box_loss": sums[2] / steps_per_epoch, "lr": opt.param_groups[0]["lr"],
+        done = max(1, i + 1)
+        record = {"epoch": epoch + 1, "loss": sums[0] / done, "cls_loss": sums[1] / done,
+                  "box_loss": sums[2] / done, "lr": opt.param_groups[0]["lr"], "steps": step,
                   "elapsed_s": round(time.time() - started, 1)}
         if val:
             metrics = evaluate(ema, val, s.export_hw)
@@ -325,6 +337,8 @@ def train(settings: TrainSettings, log=print) -> dict:
                     "settings": {**asdict(s), "resume": None}}, out / "last.pt")
         _write_logs(out, history)
         log(json.dumps(record))
+        if budget_s and time.time() - started >= budget_s:
+            break
     wall_s = time.time() - started
     onnx_path = export_onnx(ema, out / f"{s.model_name}.onnx", s.export_hw,
                             extra={"seed": s.seed, "epochs": s.epochs, "train_wall_s": round(wall_s),
