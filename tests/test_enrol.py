@@ -14,7 +14,8 @@ import pytest
 from services.core.cards import full_deck, parse_cards
 from services.core.config import CellConfig
 from services.core.decks import DeckError, load_deck_folder, resolve_deck
-from services.detector.enrol import FACE_PX, enrol_photos, extract_faces
+from services.core.decks import FACE_PX
+from services.detector.enrol import enrol_photos, extract_faces
 from sim.photos import table_photo, write_card_photos
 from sim.twin import Twin
 
@@ -164,3 +165,28 @@ def test_a_model_is_swapped_only_after_it_reads_the_check_photo(detector, tmp_pa
     reply = client.call("detector", "load", {"model": str(copy)}, timeout=30)
     assert reply["checked"] and reply["cards"] == cards
     assert client.state("detector")["model"] == str(copy)
+
+
+def test_the_cell_enrols_its_own_deck_from_rack_photos(tmp_path):
+    from contextlib import ExitStack
+    from dataclasses import replace
+
+    from services.conductor.enrol import SETS, enrol_cell
+    from services.conductor.robot import start_cell
+    from services.core.config import SimConfig
+    from tests.conftest import free_port
+
+    config = replace(CellConfig(), sim=SimConfig(deck="sylly"))
+    said = []
+    with ExitStack() as stack:
+        client = start_cell(config, f"tcp/127.0.0.1:{free_port()}", stack,
+                            ("arm", "camera", "detector", "strategy", "conductor"))
+        out = enrol_cell(client, config, tmp_path / "cell-deck", on_twin=True, log=said.append)
+        world = client.state("sim")["cards"]
+    assert said[0].startswith("set 1 of 4:") and " ".join(map(str, SETS[0])) in said[0]
+    assert all(state["where"] == "play" for state in world.values())  # the last set was played out of the rack
+    deck, truth = load_deck_folder(out), resolve_deck("sylly")
+    for card in full_deck():
+        mine = cv2.cvtColor(deck.face(card).image, cv2.COLOR_BGR2GRAY)[:FACE_PX[1] // 3]
+        true = cv2.cvtColor(cv2.resize(truth.face(card).image, FACE_PX), cv2.COLOR_BGR2GRAY)[:FACE_PX[1] // 3]
+        assert np.corrcoef(mine.ravel(), true.ravel())[0, 1] > 0.6, card  # the card's own upper face

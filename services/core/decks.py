@@ -14,6 +14,8 @@ folder path.
 from __future__ import annotations
 
 import json
+import shutil
+import tempfile
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -22,6 +24,7 @@ import cv2
 import numpy as np
 
 from .cardface import STYLES, card_mask, render_back, render_face
+from .datasets import contact_sheet
 from .cards import Card, full_deck
 from .errors import ConfigError
 
@@ -29,6 +32,8 @@ SHIPPED_DECKS = Path(__file__).with_name("shipped_decks")
 ASPECT_RANGE = (0.58, 0.80)  # width / height: bridge cards are 0.64, poker cards 0.72
 CORNERS = ("top-left", "top-right", "bottom-right", "bottom-left")
 Box = tuple[float, float, float, float]
+PX_PER_MM = 4.0  # of the faces an enrolment writes
+FACE_PX = (int(63 * PX_PER_MM), int(88 * PX_PER_MM))  # (w, h)
 
 
 class DeckError(ConfigError):
@@ -277,3 +282,38 @@ def resolve_deck(spec: str) -> Deck:
     if error:
         raise DeckError(error)
     return load_deck_folder(Path(spec))
+
+
+def write_deck(faces: dict[str, tuple[np.ndarray, dict]], out: Path, source: str) -> Path:
+    """A deck folder in the collection's layout from rectified faces (card -> (BGR face of FACE_PX,
+    where it came from)), index boxes found on each, with a contact sheet; written whole or not at all."""
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise DeckError(f"{out}: the folder exists and is not empty; choose a new deck folder")
+    w, h = FACE_PX
+    mask = cv2.resize(card_mask(), (w, h), interpolation=cv2.INTER_AREA)
+    boxes, origin = {}, {}
+    with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
+        staging = Path(tmp) / "deck"
+        staging.mkdir()
+        for name, (face, where) in faces.items():
+            box = find_index_box(face, mask)
+            if box is None:
+                raise DeckError(f"{where}: no corner index found on {name}")
+            boxes[name] = [round(box[0] / w, 4), round(box[1] / h, 4), round(box[2] / w, 4), round(box[3] / h, 4)]
+            origin[name] = where
+            cv2.imwrite(str(staging / f"{name}.png"), np.dstack([face, mask]))
+        meta = {"source": source, "license": "the user's own photos", "size": [w, h],
+                "px_per_mm": PX_PER_MM, "index_boxes": boxes, "index_corners": ["top-left", "bottom-right"],
+                "back": None, "alpha": True, "enrolled_from": origin}
+        (staging / "index.json").write_text(json.dumps(meta, indent=1))
+        deck = load_deck_folder(staging)  # the same checks as any deck folder
+        cards = full_deck()
+        sheet = contact_sheet([deck.face(c).image for c in cards], [np.array(deck.face(c).boxes[:1]) for c in cards],
+                              [str(c) for c in cards], columns=13, width=w // 2)
+        cv2.imwrite(str(staging / "contact-sheet.png"), sheet)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if out.exists():
+            out.rmdir()
+        shutil.move(str(staging), str(out))
+    return out

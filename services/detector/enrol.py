@@ -10,23 +10,16 @@ face came from and ``contact-sheet.png`` showing the 52 faces with their boxes.
 """
 from __future__ import annotations
 
-import json
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from services.core.cardface import card_mask
 from services.core.cards import full_deck, parse_card
-from services.core.datasets import contact_sheet
-from services.core.decks import DeckError, find_index_box, load_deck_folder
+from services.core.decks import FACE_PX, DeckError, write_deck
 from services.core.errors import CardError
 
-PX_PER_MM = 4.0
-FACE_PX = (int(63 * PX_PER_MM), int(88 * PX_PER_MM))  # (w, h)
 PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp"}
 MIN_CARD_FRACTION = 0.004  # an outline smaller than this share of the photo is not a card
 
@@ -204,39 +197,7 @@ def extract_faces(photos: Path, progress: bool = True) -> dict[str, tuple[np.nda
     return faces
 
 
-def write_deck(faces: dict[str, tuple[np.ndarray, str, np.ndarray]], out: Path, source: str) -> Path:
-    """A deck folder in the collection's layout from rectified faces, written whole or not at all."""
-    out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        raise DeckError(f"{out}: the folder exists and is not empty; choose a new deck folder")
-    w, h = FACE_PX
-    mask = cv2.resize(card_mask(), (w, h), interpolation=cv2.INTER_AREA)
-    boxes, origin = {}, {}
-    with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
-        staging = Path(tmp) / "deck"
-        staging.mkdir()
-        for name, (face, photo, quad) in faces.items():
-            box = find_index_box(face, mask)
-            if box is None:
-                raise DeckError(f"{photo}: no corner index found on {name}")
-            boxes[name] = [round(box[0] / w, 4), round(box[1] / h, 4), round(box[2] / w, 4), round(box[3] / h, 4)]
-            origin[name] = {"photo": photo, "corners_px": np.round(quad, 1).tolist()}
-            cv2.imwrite(str(staging / f"{name}.png"), np.dstack([face, mask]))
-        meta = {"source": source, "license": "the user's own photos", "size": [w, h],
-                "px_per_mm": PX_PER_MM, "index_boxes": boxes, "index_corners": ["top-left", "bottom-right"],
-                "back": None, "alpha": True, "enrolled_from": origin}
-        (staging / "index.json").write_text(json.dumps(meta, indent=1))
-        deck = load_deck_folder(staging)  # the same checks as any deck folder
-        cards = full_deck()
-        sheet = contact_sheet([deck.face(c).image for c in cards], [np.array(deck.face(c).boxes[:1]) for c in cards],
-                              [str(c) for c in cards], columns=13, width=w // 2)
-        cv2.imwrite(str(staging / "contact-sheet.png"), sheet)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        if out.exists():
-            out.rmdir()
-        shutil.move(str(staging), str(out))
-    return out
-
-
 def enrol_photos(photos: Path, out: Path, progress: bool = True) -> Path:
-    return write_deck(extract_faces(photos, progress), out, f"photos in {Path(photos).resolve()}")
+    faces = {name: (face, {"photo": photo, "corners_px": np.round(quad, 1).tolist()})
+             for name, (face, photo, quad) in extract_faces(photos, progress).items()}
+    return write_deck(faces, out, f"photos in {Path(photos).resolve()}")
