@@ -294,3 +294,33 @@ def test_fine_tuning_keeps_the_models_width_and_refuses_to_narrow_it(tmp_path, c
     assert not (tmp_path / "narrow").exists()
     assert main([*args, "--out", str(tmp_path / "run")]) == 0
     assert torch.load(tmp_path / "run" / "cards-detector.pt", weights_only=False)["width"] == shipped_width
+
+
+def test_onnx_runtime_and_opencv_dnn_read_the_same_model_alike(tmp_path):
+    """The runtime switch: the same ONNX file through both runtimes gives the same detections, and
+    the service's reader uses the runtime the config names."""
+    from dataclasses import replace
+
+    from services.core.config import CellConfig
+    from services.detector.inference import SHIPPED_RACK_MODEL
+    from services.detector.service import RackReader
+    from sim.photos import nudged_camera
+    from sim.twin import Twin
+
+    twin = Twin(CellConfig())
+    try:
+        cards = twin.deal(seed=5)
+        twin.fill_rack(cards)
+        photo = twin.render(nudged_camera(twin.geometry, [0] * 6))
+    finally:
+        twin.close()
+    reads = {}
+    for runtime in ("onnxruntime", "opencv"):
+        config = CellConfig()
+        config = replace(config, detector=replace(config.detector, runtime=runtime))
+        reader = RackReader(config)
+        assert reader.model.runtime == runtime
+        reads[runtime] = reader.read(photo)[0]
+    a, b = reads["onnxruntime"], reads["opencv"]
+    assert a["ok"] and [c["card"] for c in a["cards"]] == [c["card"] for c in b["cards"]] == [str(c) for c in cards]
+    assert np.allclose([c["confidence"] for c in a["cards"]], [c["confidence"] for c in b["cards"]], atol=1e-3)
