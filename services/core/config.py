@@ -6,6 +6,7 @@ message that names the file, the dotted key and what was expected.
 from __future__ import annotations
 
 import enum
+import socket
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -30,6 +31,21 @@ class ZenohMode(enum.Enum):
 
 
 @dataclass(frozen=True)
+class TlsConfig:
+    """TLS links with mutual authentication: the cell's authority, this identity's certificate
+    and key (``poker-certs init``); endpoints are then ``tls/host:port``."""
+
+    ca: str
+    certificate: str
+    key: str
+
+    def check(self) -> None:
+        for name in ("ca", "certificate", "key"):
+            if not Path(getattr(self, name)).is_file():
+                raise Invalid(name, f"file {getattr(self, name)} not found")
+
+
+@dataclass(frozen=True)
 class ZenohConfig:
     """Zenoh settings, inline or as a path to a Zenoh JSON5 file (then the inline ones are unused)."""
 
@@ -38,6 +54,7 @@ class ZenohConfig:
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = False
     config_file: str | None = None
+    tls: TlsConfig | None = None  # plain TCP when absent (the one-machine default)
 
     def check(self) -> None:
         for key in ("listen", "connect"):
@@ -71,6 +88,7 @@ def _check_endpoints(key: str, endpoints: tuple[str, ...]) -> None:
 @dataclass(frozen=True)
 class RouterConfig:
     listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    acl: str = ""  # the access-control file the router enforces (``poker-certs acl``); empty: none
 
     def check(self) -> None:
         _check_endpoints("listen", self.listen)
@@ -97,6 +115,9 @@ class ArmConfig:
     backend: ArmBackend
     speed_percent: int = 100
     modbus: ModbusConfig = field(default_factory=ModbusConfig)
+    # the arm's record of the operations it started and finished (SQLite), so that an arm restarted
+    # in the middle of a skill never runs it again; empty: beside conductor.journal (<journal>.arm-ops)
+    ops: str = ""
 
     def check(self) -> None:
         if not 5 <= self.speed_percent <= 100:
@@ -226,6 +247,9 @@ class SimConfig:
     time_scale: NonNegative = 0.0  # 0: as fast as possible; 1: real time (wall time follows robot time)
     emulator_time_scale: NonNegative = 0.01  # the TM emulator's wall seconds per robot second of motion
     emulator_listen: tuple[str, int] = ("127.0.0.1", 5020)  # where poker-sim serves the TM emulator
+    # where the twin hosted by the arm service keeps its world (cards, arm, sucker), so that it
+    # outlives a restart of the arm; empty: beside conductor.journal (<journal>.twin.json)
+    world: str = ""
 
     def check(self) -> None:
         from .decks import deck_spec_error
@@ -233,6 +257,32 @@ class SimConfig:
         error = deck_spec_error(self.deck)
         if error:
             raise Invalid("deck", error)
+
+
+@dataclass(frozen=True)
+class ViewConfig:
+    """The operator's page, ``poker-view``. Bound to 127.0.0.1, ::1 or localhost its controls are
+    open to whoever reaches the page; bound to any other address they need ``token`` (without one
+    the page is read-only). A token, once set, is needed on every address."""
+
+    host: str = "127.0.0.1"
+    port: Port = 8470
+    token: str = ""  # at least 16 characters; the operator opens http://host:port/#token=...
+
+    def check(self) -> None:
+        if not self.host.strip() or any(c in self.host for c in "/ "):
+            raise Invalid("host", f"expected an address or host name to bind, got {self.host!r}")
+        if self.token and (len(self.token) < 16 or not self.token.isprintable() or " " in self.token):
+            raise Invalid("token", "expected at least 16 printable characters without spaces (or none)")
+
+    @property
+    def loopback(self) -> bool:
+        return self.host in ("127.0.0.1", "::1", "localhost")
+
+    @property
+    def url(self) -> str:
+        host = socket.gethostname() if self.host in ("0.0.0.0", "::") else self.host
+        return f"http://{f'[{host}]' if ':' in host else host}:{self.port}/"
 
 
 @dataclass(frozen=True)
@@ -250,6 +300,7 @@ class CellConfig:
     cell: GeometryConfig = field(default_factory=GeometryConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    view: ViewConfig = field(default_factory=ViewConfig)
     source: str = field(default="<defaults>", compare=False)
 
     @property

@@ -16,14 +16,15 @@ from typing import Any, Callable
 import zenoh
 
 from .config import ZenohConfig
-from .errors import NoSuchService, PokerError, RemoteError, Timeout
+from .errors import NoSuchService, PokerError, RemoteError, Timeout, UnknownCommand
 from .typed import Invalid, build
 
 JSON = zenoh.Encoding.APPLICATION_JSON
 
 
-def zenoh_config(settings: ZenohConfig) -> zenoh.Config:
-    """A Zenoh config from the cell's settings: its JSON5 file, or the inline values."""
+def zenoh_config(settings: ZenohConfig, sections: dict[str, str] | None = None) -> zenoh.Config:
+    """A Zenoh config from the cell's settings: its JSON5 file, or the inline values; ``sections``
+    adds whole sections as JSON5 text (the router's ``access_control``)."""
     if settings.config_file:
         return zenoh.Config.from_file(settings.config_file)
     conf = zenoh.Config()
@@ -31,11 +32,19 @@ def zenoh_config(settings: ZenohConfig) -> zenoh.Config:
     conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    if settings.tls:
+        tls = settings.tls
+        conf.insert_json5("transport/link/tls", json.dumps({
+            "root_ca_certificate": tls.ca, "enable_mtls": True, "verify_name_on_connect": True,
+            "listen_certificate": tls.certificate, "listen_private_key": tls.key,
+            "connect_certificate": tls.certificate, "connect_private_key": tls.key}))
+    for key, text in (sections or {}).items():
+        conf.insert_json5(key, text)
     return conf
 
 
-def open_session(settings: ZenohConfig) -> zenoh.Session:
-    return zenoh.open(zenoh_config(settings))
+def open_session(settings: ZenohConfig, sections: dict[str, str] | None = None) -> zenoh.Session:
+    return zenoh.open(zenoh_config(settings, sections))
 
 
 @dataclass(frozen=True)
@@ -86,7 +95,9 @@ class Service:
         self._entities: list = []
         self._workers: list[threading.Thread] = []
         self._state_key = f"{prefix}/{name}/state"
+        self._verbs: list[str] = []
         self._entities.append(session.declare_queryable(self._state_key, self._answer_state))
+        self._entities.append(session.declare_queryable(f"{prefix}/{name}/@cmd/*", self._answer_unknown))
         self._token = session.liveliness().declare_token(f"{prefix}/@alive/{name}")
 
     # --- state and events -------------------------------------------------------------
@@ -117,6 +128,17 @@ class Service:
                 payload = _dumps(self._state)
             query.reply(self._state_key, payload, encoding=JSON)
 
+    def _answer_unknown(self, query: zenoh.Query) -> None:
+        """Every command query passes here too: a verb that is served is left to its own queryable;
+        any other gets an error reply naming the verbs there are."""
+        with query:
+            verb = str(query.key_expr).rsplit("/", 1)[-1]
+            if verb in self._verbs:
+                return
+            there = ", ".join(sorted(self._verbs)) or "none yet"
+            error = UnknownCommand(f"{self.name} has no command {verb[:40]!r}; its commands: {there}")
+            query.reply_err(_dumps(error.to_wire()), encoding=JSON)
+
     def event(self, name: str, body: dict) -> None:
         if not self._closed:
             self.session.put(f"{self.prefix}/{self.name}/event/{name}", _dumps(body), encoding=JSON)
@@ -134,6 +156,7 @@ class Service:
         key = f"{self.prefix}/{self.name}/@cmd/{verb}"
         queryable = self.session.declare_queryable(key, zenoh.handlers.FifoChannel(64))
         self._entities.append(queryable)
+        self._verbs.append(verb)
         worker = threading.Thread(target=self._serve, args=(queryable, verb, handler, request, binary),
                                   name=f"{self.name}-{verb}", daemon=True)
         worker.start()
@@ -193,8 +216,8 @@ class Client:
     """Calls other services' commands and reads their state.
 
     ``call`` returns the reply (a dict, or ``Binary``) or raises: ``NoSuchService`` (nothing
-    answered and the service's liveliness token is absent), ``Timeout``, or ``RemoteError``
-    carrying the error reply's code.
+    answered: every service answers even a verb it lacks, with ``unknown_command``), ``Timeout``,
+    or ``RemoteError`` carrying the error reply's code.
     """
 
     def __init__(self, session: zenoh.Session, prefix: str):
@@ -213,10 +236,9 @@ class Client:
         else:
             payload, encoding = _dumps(request or {}), JSON
         replies = list(self.session.get(key, payload=payload, encoding=encoding, timeout=timeout))
-        if not replies:
-            if not self.alive(service):
-                raise NoSuchService(f"no service {service!r} on {self.prefix} (no reply, no liveliness token)")
-            raise RemoteError("unknown_command", f"service {service!r} has no command {verb!r}")
+        if not replies:  # a service answers even a verb it lacks: it is gone, or going
+            alive = "" if self.alive(service) else ", no liveliness token"
+            raise NoSuchService(f"no service {service!r} on {self.prefix} answered {verb!r} (no reply{alive})")
         return self._decode(replies[0], key, timeout)
 
     def state(self, service: str, timeout: float = 2.0) -> dict:

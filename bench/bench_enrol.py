@@ -1,0 +1,73 @@
+"""Teaching the robot a deck it has never seen, per held-out deck: enrol it from 52 twin-rendered
+phone photos (one card a photo, random light and pose), fine-tune the shipped model on it within
+a wall-time budget, then print mAP@0.5 before and after on fresh scenes of that deck and of the
+known decks, the enrolment's accuracy (face corners, index boxes), and the rack reads of that
+deck after the swap.
+
+    python bench/bench_enrol.py [--decks bellot nicu ...] [--minutes 20] [--photos 1000]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from services.core.decks import FACE_PX, resolve_deck
+from services.detector.enrol import enrol_photos, extract_faces
+from services.detector.evaluation import rack_read_rate
+from services.detector.finetune import finetune_on_deck
+from services.detector.inference import SHIPPED_MODEL, Model
+from sim.photos import write_card_photos
+
+ROOT = Path(__file__).resolve().parent.parent
+HELD_OUT_DECKS = ("bellot", "nicu", "penguins", "spider", "warwick")
+
+
+def enrolment_errors(photos: Path, truth: dict, deck_dir: Path, measured: Path) -> tuple[float, float]:
+    """(worst face corner error px, median index-box edge error px at the enrolled faces' scale)."""
+    faces = extract_faces(photos, progress=False)
+    corners = max(min(float(np.linalg.norm(quad - np.roll(truth[name], k, 0), axis=1).max()) for k in (0, 2))
+                  for name, (_, _, quad) in faces.items())
+    mine = json.loads((deck_dir / "index.json").read_text())["index_boxes"]
+    theirs = json.loads((measured / "index.json").read_text())["index_boxes"]
+    w, h = FACE_PX
+    edges = [max(abs(a[0] - b[0]) * w, abs(a[2] - b[2]) * w, abs(a[1] - b[1]) * h, abs(a[3] - b[3]) * h)
+             for a, b in ((mine[c], theirs[c]) for c in mine)]
+    return corners, float(np.median(edges))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--decks", nargs="+", default=list(HELD_OUT_DECKS))
+    parser.add_argument("--decks-dir", default=str(ROOT.parent / "shared" / "decks"))
+    parser.add_argument("--minutes", type=float, default=20.0, help="budget of each fine-tune")
+    parser.add_argument("--photos", type=int, default=1000, help="rack photos of each deck after the swap")
+    parser.add_argument("--seed", type=int, default=2027)
+    args = parser.parse_args()
+    for k, name in enumerate(args.decks):
+        source = Path(args.decks_dir) / name
+        with tempfile.TemporaryDirectory() as tmp:
+            tmp = Path(tmp)
+            t = time.time()
+            truth = write_card_photos(tmp / "photos", resolve_deck(str(source)), args.seed + k, progress=False)
+            deck_dir = enrol_photos(tmp / "photos", tmp / "deck", progress=False)
+            corners, boxes = enrolment_errors(tmp / "photos", truth, deck_dir, source)
+            print(f"{name}: enrolled from 52 twin photos in {time.time() - t:.0f} s; face corners within "
+                  f"{corners:.2f} px (worst), index boxes {boxes:.1f} px from index.json (median edge)", flush=True)
+            r = finetune_on_deck(str(SHIPPED_MODEL), str(deck_dir), args.minutes, str(tmp / "ft"), args.seed + k,
+                                 log=lambda *_: None)
+            print(f"  fine-tune: {r['wall_s'] / 60:.1f} min in all, {r['steps']} steps")
+            for row in r["before"]:
+                print(f"  mAP@0.5 {row}: {r['before'][row]:.4f} -> {r['after'][row]:.4f}")
+            rack = rack_read_rate(Model(r["rack_onnx"]), args.photos, args.seed + 100 + k, deck=str(source),
+                                  progress=False)
+            print(f"  rack photos of {name} after the swap ({args.photos}): first photo {rack['first_photo_rate']:.1%}, "
+                  f"within 3 {rack['within_3_rate']:.1%}, wrong accepted {rack['wrong_accepted']}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
