@@ -138,18 +138,23 @@ with open_session(config.zenoh) as s, open_session(config.zenoh) as impostor:
 """)
         assert seen["state"] == ["poker/t1/conductor/state"]
         assert seen["move"] == seen["any_cmd"] == seen["everything"] == [] and not seen["fake_answered"]
+        other = tmp_path / "other-ca"
+        init(other)  # a stranger's own authority, with an "operator" of its own
         stranger = run_in_host(hosts["x"], f"""
 import json
-from services.core.config import ZenohConfig, ZenohMode
+from services.core.config import TlsConfig, ZenohConfig, ZenohMode
 from services.core.zservice import open_session
-try:
-    with open_session(ZenohConfig(mode=ZenohMode.CLIENT, connect=("tcp/{HOSTS['r']}:{PORT}", "tls/{HOSTS['r']}:{PORT}"))) as s:
-        out = [str(r.ok.key_expr) for r in s.get("poker/t1/arm/state", timeout=3) if r.ok is not None]
-except Exception as exc:
-    out = "refused: " + str(exc)[:80]
-print(json.dumps({{"stranger": out}}))
+def attempt(endpoint, tls=None):
+    try:
+        with open_session(ZenohConfig(mode=ZenohMode.CLIENT, connect=(endpoint,), tls=tls)) as s:
+            return [str(r.ok.key_expr) for r in s.get("poker/t1/arm/state", timeout=3) if r.ok is not None]
+    except Exception as exc:
+        return "refused: " + str(exc)[:80]
+forged = TlsConfig("{other / 'ca.pem'}", "{other / 'operator.pem'}", "{other / 'operator.key'}")
+print(json.dumps({{"plain": attempt("tcp/{HOSTS['r']}:{PORT}"), "no_certificate": attempt("tls/{HOSTS['r']}:{PORT}"),
+                  "other_ca": attempt("tls/{HOSTS['r']}:{PORT}", forged)}}))
 """)
-        assert str(stranger["stranger"]).startswith("refused"), stranger
+        assert all(str(v).startswith("refused") for v in stranger.values()), stranger
     finally:
         for proc in reversed(procs):
             try:
