@@ -22,6 +22,10 @@ def make_camera(config: CellConfig, session=None) -> CameraBackend:
         from .twin import TwinCamera
 
         return TwinCamera(session, config)
+    if kind is Kind.TMVISION:
+        from .tmvision import TmVisionCamera
+
+        return TmVisionCamera(session, config)
     if kind is Kind.OPENCV:
         from .opencv import OpenCVCamera
 

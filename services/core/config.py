@@ -128,6 +128,16 @@ class CameraBackend(enum.Enum):
     SIM = "sim"
     OPENCV = "opencv"
     FILES = "files"
+    TMVISION = "tmvision"  # the TM5-900's eye-in-hand camera: TMflow posts its pictures to us
+
+
+@dataclass(frozen=True)
+class TmVisionConfig:
+    """The external-detection HTTP server TMflow's Vision node posts to (its address in TMflow)."""
+
+    host: str = "127.0.0.1"
+    port: Port = 6189
+    timeout_s: Positive = 10.0  # for the robot's picture after the vision job is asked for
 
 
 @dataclass(frozen=True)
@@ -143,6 +153,7 @@ class CameraConfig:
     intrinsics: Intrinsics = field(default_factory=Intrinsics)
     device: str = "0"
     folder: str = ""
+    tmvision: TmVisionConfig = field(default_factory=TmVisionConfig)
     jpeg_quality: Annotated[int, Range(1, 100)] = 92
     stream_hz: Annotated[float, Range(0, 60)] = 0.0
 
