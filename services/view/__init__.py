@@ -1,0 +1,1 @@
+"""The operator's web page: ``poker-view``."""
