@@ -130,17 +130,18 @@ def main() -> None:
     parser.add_argument("--photos", type=int, default=1000, help="twin rack photos, shared among the held-out decks")
     parser.add_argument("--seed", type=int, default=2026)
     parser.add_argument("--skip-map", action="store_true", help="only the rack reads and the times")
+    parser.add_argument("--skip-times", action="store_true", help="leave the runtime and service timings out")
     args = parser.parse_args()
     decks_dir = Path(args.decks_dir)
     model, rack_model = Model(args.model), Model(args.rack_model)
 
-    photo = sample_photo(deck_spec(HELD_OUT_DECKS[0], decks_dir))
-    times = read_times(Path(args.rack_model), photo)
-    for runtime, (full, bare) in times.items():
-        print(f"rack read, {runtime}, input {rack_model.input_hw[1]}x{rack_model.input_hw[0]}: {full:.1f} ms p50 "
-              f"(strips, letterbox, forward, NMS, filters, slots), bare forward {bare:.1f} ms")
-    print(f"the service's detect verb through Zenoh (decode, read, annotate, encode, write, publish): "
-          f"{service_ms(photo):.1f} ms p50 with {CellConfig().detector.runtime}")
+    if not args.skip_times:
+        photo = sample_photo(deck_spec(HELD_OUT_DECKS[0], decks_dir))
+        for runtime, (full, bare) in read_times(Path(args.rack_model), photo).items():
+            print(f"rack read, {runtime}, input {rack_model.input_hw[1]}x{rack_model.input_hw[0]}: {full:.1f} ms p50 "
+                  f"(strips, letterbox, forward, NMS, filters, slots), bare forward {bare:.1f} ms")
+        print(f"the service's detect verb through Zenoh (decode, read, annotate, encode, write, publish): "
+              f"{service_ms(photo):.1f} ms p50 with {CellConfig().detector.runtime}")
 
     if not args.skip_map:
         print_table(f"held-out decks ({args.scenes} scenes each)", map_per_deck(model, HELD_OUT_DECKS, decks_dir, args.scenes))
@@ -148,10 +149,20 @@ def main() -> None:
         print_table("drawn styles (trained)", map_per_deck(model, TRAINED_STYLES, decks_dir, args.scenes))
         print_table("drawn style never trained on", map_per_deck(model, HELD_OUT_STYLES, decks_dir, args.scenes))
 
-    per_deck = max(1, args.photos // len(HELD_OUT_DECKS))
+    if args.photos:
+        rack_reads(rack_model, args.photos, args.seed, decks_dir)
+    meta = model.meta
+    if "train_wall_s" in meta:
+        total = float(meta.get("train_wall_s_total", meta["train_wall_s"]))
+        print(f"training wall time of this model: {total / 60:.1f} min in all, its last run "
+              f"{float(meta['train_wall_s']) / 60:.1f} min ({meta.get('command', '')})")
+
+
+def rack_reads(rack_model: Model, photos: int, seed: int, decks_dir: Path) -> None:
+    per_deck = max(1, photos // len(HELD_OUT_DECKS))
     first = within = wrong = 0
     for k, name in enumerate(HELD_OUT_DECKS):
-        r = rack_read_rate(rack_model, per_deck, args.seed + k, deck=deck_spec(name, decks_dir), progress=False)
+        r = rack_read_rate(rack_model, per_deck, seed + k, deck=deck_spec(name, decks_dir), progress=False)
         print(f"  twin rack photos of {name} ({per_deck}, random light): first photo {r['first_photo_rate']:.1%}, "
               f"within 3 {r['within_3_rate']:.1%}, wrong accepted {r['wrong_accepted']}"
               + (f"; e.g. {r['failures'][0]}" if r["failures"] else ""))
@@ -161,11 +172,6 @@ def main() -> None:
     n = per_deck * len(HELD_OUT_DECKS)
     print(f"twin rack photos of the held-out decks ({n}): 13 cards right from the first photo {first / n:.1%}, "
           f"within 3 photos {within / n:.1%}, wrong reads accepted {wrong}")
-    meta = model.meta
-    if "train_wall_s" in meta:
-        total = float(meta.get("train_wall_s_total", meta["train_wall_s"]))
-        print(f"training wall time of this model: {total / 60:.1f} min in all, its last run "
-              f"{float(meta['train_wall_s']) / 60:.1f} min ({meta.get('command', '')})")
 
 
 if __name__ == "__main__":

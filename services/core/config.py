@@ -161,7 +161,7 @@ class CameraConfig:
 @dataclass(frozen=True)
 class DetectorConfig:
     model: str = ""  # an ONNX file; empty: the model shipped with the project
-    runtime: str = "onnxruntime"  # or "opencv" (OpenCV DNN); bench/bench_detector.py compares them
+    runtime: str = "opencv"  # or "onnxruntime"; bench/bench_detector.py compares them (OpenCV DNN measured faster)
     confidence: Annotated[float, Range(0, 1, above=True)] = 0.1
     nms_iou: Annotated[float, Range(0, 1, above=True)] = 0.45
     # a read is accepted only when every one of its 13 cards is at least this confident: an

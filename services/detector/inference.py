@@ -84,7 +84,7 @@ class Model:
     image's pixels with the project's class indices (DETECTOR_CLASSES order)."""
 
     def __init__(self, path: str | Path = "", names_file: str | Path | None = None,
-                 input_hw: tuple[int, int] | None = None, runtime: str = "onnxruntime"):
+                 input_hw: tuple[int, int] | None = None, runtime: str = "opencv"):
         path = Path(path) if path else SHIPPED_MODEL
         if not path.exists():
             raise ConfigError(f"detector model {path} not found")
