@@ -27,7 +27,7 @@ from services.core.config import CellConfig
 from services.core.decks import resolve_deck
 from services.detector.dataset import load_dataset
 from services.detector.evaluation import evaluate_dataset, rack_read_rate
-from services.detector.inference import RUNTIMES, SHIPPED_MODEL, SHIPPED_RACK_MODEL, Model
+from services.detector.inference import RUNTIMES, SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_MODEL, Model
 from services.detector.service import RackReader
 from services.detector.synthetic import write_yolo_dataset
 
@@ -123,8 +123,8 @@ def service_ms(photo: np.ndarray, runs: int = 30) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--model", default=str(SHIPPED_MODEL), help="for the mAP on scenes")
-    parser.add_argument("--rack-model", default=str(SHIPPED_RACK_MODEL), help="for reading the rack")
+    parser.add_argument("--model", default=str(SHIPPED_DECKS_MODEL), help="for the mAP on scenes")
+    parser.add_argument("--rack-model", default=str(SHIPPED_DECKS_RACK_MODEL), help="for reading the rack")
     parser.add_argument("--decks-dir", default=str(ROOT.parent / "shared" / "decks"))
     parser.add_argument("--scenes", type=int, default=100, help="fresh scenes per deck")
     parser.add_argument("--photos", type=int, default=1000, help="twin rack photos, shared among the held-out decks")
@@ -137,7 +137,7 @@ def main() -> None:
 
     if not args.skip_times:
         photo = sample_photo(deck_spec(HELD_OUT_DECKS[0], decks_dir))
-        for runtime, (full, bare) in read_times(Path(args.rack_model), photo).items():
+        for runtime, (full, bare) in read_times(rack_model.path, photo).items():
             print(f"rack read, {runtime}, input {rack_model.input_hw[1]}x{rack_model.input_hw[0]}: {full:.1f} ms p50 "
                   f"(strips, letterbox, forward, NMS, filters, slots), bare forward {bare:.1f} ms")
         print(f"the service's detect verb through Zenoh (decode, read, annotate, encode, write, publish): "

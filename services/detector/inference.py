@@ -19,6 +19,16 @@ from .decode import Detections, Letterbox, Layout, decode, detect_layout, nms, t
 SHIPPED_MODEL = Path(__file__).with_name("weights") / "cards-detector.onnx"  # 480 x 640 input
 # the same weights for a 192 x 640 input: the two rows' strips of a photo stacked, at under half the cost
 SHIPPED_RACK_MODEL = SHIPPED_MODEL.with_name("cards-detector-rack.onnx")
+# trained on real deck faces too (15 decks, real light): for cells that play with a printed deck;
+# the drawn-style model above stays the twin's default, which it reads more surely (MODEL_CARD.md)
+SHIPPED_DECKS_MODEL = SHIPPED_MODEL.with_name("cards-decks.onnx")
+SHIPPED_DECKS_RACK_MODEL = SHIPPED_MODEL.with_name("cards-decks-rack.onnx")
+SHIPPED_NAMES = {p.stem: p for p in (SHIPPED_MODEL, SHIPPED_RACK_MODEL, SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_MODEL)}
+
+
+def model_path(spec: str | Path) -> Path:
+    """A model file from a path, or the name of a shipped model (``cards-decks-rack``)."""
+    return SHIPPED_NAMES.get(str(spec), Path(spec))
 
 
 def read_metadata(path: Path) -> tuple[dict, tuple[int, int] | None]:
@@ -85,7 +95,7 @@ class Model:
 
     def __init__(self, path: str | Path = "", names_file: str | Path | None = None,
                  input_hw: tuple[int, int] | None = None, runtime: str = "opencv"):
-        path = Path(path) if path else SHIPPED_MODEL
+        path = model_path(path) if path else SHIPPED_MODEL
         if not path.exists():
             raise ConfigError(f"detector model {path} not found")
         meta, graph_hw = read_metadata(path)
