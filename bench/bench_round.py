@@ -1,7 +1,9 @@
 """A whole simulated round (every service in this process, through Zenoh): wall time and robot
 time per phase, the whole round's wall time, and one card transfer's robot time.
 
-    python bench/bench_round.py [--seed 1] [--rounds 3]
+    python bench/bench_round.py [--seed 1] [--rounds 3] [--stream HZ]
+
+``--stream HZ``: the camera streams its frames all the while (a round must not slow down for it).
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--stream", type=float, default=0.0, help="camera frames per second during the round")
     args = parser.parse_args()
     for k in range(args.rounds):
         with tempfile.TemporaryDirectory() as tmp, ExitStack() as stack, socket.socket() as s:
@@ -33,6 +36,7 @@ def main() -> None:
                              detector=replace(base.detector, annotated_dir=f"{tmp}/det"))
             started = time.perf_counter()
             client = start_cell(config, endpoint, stack)
+            client.call("camera", "stream", {"hz": args.stream})
             ready = time.perf_counter()
             state = play_round(client, args.seed + k)
             done = time.perf_counter()

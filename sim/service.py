@@ -30,6 +30,11 @@ class DealRequest:
 @dataclass(frozen=True)
 class RenderRequest:
     pose: tuple[float, float, float, float, float, float] | None = None  # a camera pose; default: eye-in-hand
+    size: float = 1.0  # a share of the camera's width and height: a smaller, cheaper picture (a stream's frame)
+
+    def check(self) -> None:
+        if not 0.05 <= self.size <= 1.0:
+            raise ValueError(f"size: expected 0.05 .. 1 (a share of the camera's width and height), got {self.size}")
 
 
 class SimService:
@@ -55,7 +60,7 @@ class SimService:
 
     def render(self, request: RenderRequest) -> Binary:
         camera = pose_to_matrix(request.pose) if request.pose is not None else None
-        image = self.twin.render(camera)
+        image = self.twin.render(camera, request.size)
         ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.config.camera.jpeg_quality])
         if not ok:
             raise BadRequest("the render could not be encoded")

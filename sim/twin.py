@@ -7,7 +7,9 @@ to the cup). The twin owns its physics client (no global state) and a seeded RNG
 from __future__ import annotations
 
 import functools
+import json
 import math
+import os
 import tempfile
 import threading
 from dataclasses import dataclass
@@ -17,10 +19,10 @@ import cv2
 import numpy as np
 
 from services.arm.kinematics import forward
-from services.core.cards import Card, full_deck
+from services.core.cards import Card, full_deck, parse_card
 from services.core.cell import CARD_H, CARD_T, CARD_W, PLACE_SIZES, Geometry
 from services.core.config import CellConfig, Intrinsics
-from services.core.errors import BadRequest
+from services.core.errors import BadRequest, ConfigError
 from services.core.decks import Deck, resolve_deck
 from .quiet import native_output_silenced
 from .urdf import write_urdf
@@ -76,6 +78,11 @@ def _card_obj(path: Path) -> Path:
     return path
 
 
+def world_path(config: CellConfig) -> Path:
+    """``sim.world``, or beside the conductor's journal."""
+    return Path(config.sim.world or f"{config.conductor.journal}.twin.json")
+
+
 def _locked(method):
     """The twin is shared by the arm, the camera and its own Zenoh face, each on its own thread."""
     @functools.wraps(method)
@@ -88,8 +95,11 @@ def _locked(method):
 class Twin:
     """The simulated cell. All lengths in mm at this interface (PyBullet works in metres)."""
 
-    def __init__(self, config: CellConfig):
+    def __init__(self, config: CellConfig, world: Path | None = None):
+        """``world``: a file the twin keeps its world in after every change, and starts from when it
+        exists, so the world outlives the process that hosts the twin."""
         self.lock = threading.RLock()
+        self.world = world
         self.config = config
         self.geometry = Geometry(config.cell)
         self.intrinsics: Intrinsics = config.camera.intrinsics
@@ -105,8 +115,12 @@ class Twin:
         self.cards: dict[Card, CardState] = {}
         self._bodies: dict[Card, int] = {}
         self._textures: dict[tuple[Card, str], int] = {}
+        self.picks: dict[str, int] = {}  # how often each card was picked up, since its deal
         self._build_scene()
         self._card_mesh = _card_obj(self.workdir / "card.obj")
+        self.restored = world is not None and world.exists()
+        if self.restored:
+            self._restore_file(world)
 
     # --- the scene ---------------------------------------------------------------------------
     def _box(self, centre_mm, half_mm, rgba, R=np.eye(3)) -> int:
@@ -167,12 +181,50 @@ class Twin:
         self.gripper_closed = False
         deck = deck or resolve_deck(self.config.sim.deck)
         vis = self.client.createVisualShape(pybullet.GEOM_MESH, fileName=str(self._card_mesh))
+        self.picks = {}
         for k, card in enumerate(cards):
             body = self.client.createMultiBody(0, -1, vis, [0, 0, -1])
             self.client.changeVisualShape(body, -1, textureUniqueId=self._texture(card, deck), rgbaColor=[1, 1, 1, 1])
             self._bodies[card] = body
             self._set_card(card, CardState("box", self.geometry.box_card(k), index=k))
+        self._save()
         return list(cards)
+
+    # --- a world that outlives the process ------------------------------------------------------
+    def _save(self) -> None:
+        if self.world is None:
+            return
+        cards = {str(c): {"where": s.where, "pose": s.pose.ravel().tolist(), "slot": s.slot, "place": s.place,
+                          "index": s.index} for c, s in self.cards.items()}
+        world = {"cards": cards, "joints": self.joints.tolist(), "gripper_closed": self.gripper_closed,
+                 "attached": str(self.attached) if self.attached else None,
+                 "attach_offset": self._attach_offset.ravel().tolist(), "picks": self.picks}
+        self.world.parent.mkdir(parents=True, exist_ok=True)
+        partial = self.world.with_name(self.world.name + ".partial")
+        partial.write_text(json.dumps(world))
+        os.replace(partial, self.world)  # a killed process leaves the old world or the new, never half
+
+    def _restore_file(self, path: Path) -> None:
+        try:
+            self._restore(json.loads(path.read_text()))
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ConfigError(f"{path}: the twin's kept world is unreadable ({type(exc).__name__}: {exc}); "
+                              "remove the file to start with a fresh twin") from None
+
+    def _restore(self, world: dict) -> None:
+        cards = [parse_card(c) for c in world["cards"]]
+        if cards:
+            self.deal(cards)
+        for card in cards:
+            s = world["cards"][str(card)]
+            pose = np.array(s["pose"], float).reshape(4, 4)
+            self._set_card(card, CardState(s["where"], pose, s["slot"], s["place"], s["index"]))
+        self.joints = np.array(world["joints"], float)
+        self.gripper_closed = world["gripper_closed"]
+        self.attached = parse_card(world["attached"]) if world["attached"] else None
+        self._attach_offset = np.array(world["attach_offset"], float).reshape(4, 4)
+        self.picks = dict(world["picks"])
+        self.set_joints(self.joints)
 
     @_locked
     def lay(self, card: Card, pose: np.ndarray) -> None:
@@ -193,6 +245,14 @@ class Twin:
                 pose = pose @ local
             self._set_card(card, CardState("rack", pose, slot=slot))
 
+    @_locked
+    def hand(self, card: Card, slot: int) -> None:
+        """A person's hand: ``card`` into rack slot ``slot``, taken off the sucker if it is there."""
+        if self.attached == card:
+            self.attached = None
+        self._set_card(card, CardState("rack", self.geometry.slot_card(slot), slot=slot))
+        self._save()
+
     def _set_card(self, card: Card, state: CardState) -> None:
         self.cards[card] = state
         T = state.pose
@@ -210,9 +270,15 @@ class Twin:
             self.client.resetJointState(self.robot, i, q)
         if self.attached is not None:
             self._set_card(self.attached, CardState("cup", self.tcp @ self._attach_offset))
+        self._save()
 
     @_locked
     def grip(self, closed: bool) -> str:
+        seen = self._grip(closed)
+        self._save()
+        return seen
+
+    def _grip(self, closed: bool) -> str:
         """Close (squeeze the ball) or open the gripper. Opening on a card sucks it; closing with
         a card on the cup squirts it off and it lands in the slot or place below. Returns what
         happened: "picked CARD", "released CARD to ...", or "none"."""
@@ -228,6 +294,7 @@ class Twin:
                 self.attached = card
                 self._attach_offset = np.linalg.inv(self.tcp) @ self.cards[card].pose
                 self._set_card(card, CardState("cup", self.cards[card].pose))
+                self.picks[str(card)] = self.picks.get(str(card), 0) + 1
                 return f"picked {card}"
         return "none"
 
@@ -268,14 +335,15 @@ class Twin:
     def state(self) -> dict:
         return {"cards": {str(c): s.to_json() for c, s in self.cards.items()},
                 "gripper": "closed" if self.gripper_closed else "open",
-                "attached": str(self.attached) if self.attached else None}
+                "attached": str(self.attached) if self.attached else None, "picks": dict(self.picks)}
 
     @_locked
-    def render(self, camera: np.ndarray | None = None) -> np.ndarray:
-        """A BGR photo from ``camera`` (4x4 camera frame, mm; default: the eye-in-hand camera)."""
+    def render(self, camera: np.ndarray | None = None, size: float = 1.0) -> np.ndarray:
+        """A BGR photo from ``camera`` (4x4 camera frame, mm; default: the eye-in-hand camera);
+        ``size`` < 1 gives a smaller picture of the same view, rendered at its own size (cheaper)."""
         cam = self.geometry.camera_frame(self.tcp) if camera is None else camera
-        scale = self.config.sim.render_scale
-        w, h = self.intrinsics.width, self.intrinsics.height
+        scale = self.config.sim.render_scale if size == 1.0 else 1.0
+        w, h = int(round(self.intrinsics.width * size)), int(round(self.intrinsics.height * size))
         rw, rh = int(round(w * scale)), int(round(h * scale))
         _, _, rgba, _, _ = self.client.getCameraImage(rw, rh, *self._view(cam), renderer=pybullet.ER_TINY_RENDERER,
                                                        lightDirection=[0.3, -0.4, 1.0], shadow=0)

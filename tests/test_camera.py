@@ -124,3 +124,43 @@ def test_a_failing_stream_shows_in_the_state(sessions, tmp_path):
     assert wait_until(lambda: "not a readable image" in (client.state("camera")["stream_error"] or ""), 5)
     client.call("camera", "stream", {"hz": 0})
     service.close()
+
+
+def test_the_state_counts_the_frames_while_it_streams(sessions, tmp_path):
+    """No capture asked: the stream's own frames show in the state as they go."""
+    for i, image in enumerate(frames()):
+        cv2.imwrite(str(tmp_path / f"{i:02d}.jpg"), image)
+    service, client = folder_service(sessions, tmp_path)
+    client.call("camera", "stream", {"hz": 20})
+    assert wait_until(lambda: client.state("camera")["frames"] >= 3, 10)
+    client.call("camera", "stream", {"hz": 0})
+    service.close()
+
+
+def test_a_stream_at_30_hz_on_the_twin_sends_previews_beside_the_arm(tmp_path):
+    """A twin photo holds the arm's process up whole while it renders: the stream sends a quarter
+    of the width and height (a sixteenth of the render) while the arm takes the 13 cards, and a
+    capture (the round's photo) stays full size."""
+    from contextlib import ExitStack
+
+    from services.conductor.robot import start_cell
+    from conftest import free_port
+    from test_conductor import cell_config
+
+    config = cell_config(tmp_path)
+    with ExitStack() as stack:
+        client = start_cell(config, f"tcp/127.0.0.1:{free_port()}", stack, services=("arm", "camera"))
+        sizes = []
+        sub = client.session.declare_subscriber(f"{config.prefix}/camera/frame",
+                                                lambda s: sizes.append(json.loads(s.attachment.to_bytes())["width"]))
+        stack.callback(sub.undeclare)
+        dealt = client.call("sim", "deal", {"seed": 4})["dealt"]
+        client.call("camera", "stream", {"hz": 30})
+        for slot in range(13):
+            client.call("arm", "get_card", {"slot": slot}, timeout=60)
+        assert wait_until(lambda: len(sizes) >= 2, 20)
+        client.call("camera", "stream", {"hz": 0})
+        cards = client.state("sim")["cards"]
+        assert all(cards[dealt[12 - s]] == {"where": "rack", "slot": s} for s in range(13))
+        assert set(sizes) == {config.camera.intrinsics.width // 4}
+        assert client.call("camera", "capture", timeout=30).meta["width"] == config.camera.intrinsics.width

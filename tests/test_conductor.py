@@ -250,7 +250,8 @@ def test_a_killed_conductor_continues_its_round(tmp_path):
 
 def modbus_cell(tmp_path: Path, stack: ExitStack, model: Path, arm_in_process: bool):
     """The twin with its TM controller emulator and the services, the arm on the Modbus backend
-    (in this process, or left for the caller to start as its own process)."""
+    (in this process, or left for the caller to start as its own process). Returns the client,
+    the config file, the twin and the emulator."""
     from services.core.config import ArmBackend
     from sim.emulator import ControllerEmulator
     from sim.service import SimService
@@ -269,14 +270,15 @@ def modbus_cell(tmp_path: Path, stack: ExitStack, model: Path, arm_in_process: b
     sim = SimService(stack.enter_context(open_session(ZenohConfig(mode=ZenohMode.CLIENT, connect=(endpoint,)))),
                      config, twin)
     stack.callback(sim.close)
-    stack.callback(ControllerEmulator(config, twin, on_change=sim.refresh).close)
+    emulator = ControllerEmulator(config, twin, on_change=sim.refresh)
+    stack.callback(emulator.close)
     start_services(config, endpoint, stack, services)  # after the emulator: the arm finds its controller
-    return client, config_path
+    return client, config_path, twin, emulator
 
 
 def test_a_full_round_through_the_modbus_backend(tmp_path):
     with ExitStack() as stack:
-        client, _ = modbus_cell(tmp_path, stack, MODEL, arm_in_process=True)
+        client, *_ = modbus_cell(tmp_path, stack, MODEL, arm_in_process=True)
         state = play_round(client, seed=12, timeout_s=600)
         assert state["phase"] == "done", state.get("last_error")
         check_report(json.loads(Path(state["report"]).read_text()), client.state("sim"))
@@ -285,7 +287,8 @@ def test_a_full_round_through_the_modbus_backend(tmp_path):
 def test_an_arm_service_that_dies_pauses_the_round_until_it_is_back(tmp_path):
     """Over Modbus, so the twin (with the controller emulator) outlives the arm service."""
     with ExitStack() as stack:
-        client, config_path = modbus_cell(tmp_path, stack, blind_model(tmp_path / "blind.onnx"), arm_in_process=False)
+        client, config_path, *_ = modbus_cell(tmp_path, stack, blind_model(tmp_path / "blind.onnx"),
+                                              arm_in_process=False)
         arm = spawn("arm", config_path)
         try:
             assert wait_until(lambda: client.alive("arm"), 20)

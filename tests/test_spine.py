@@ -258,3 +258,16 @@ def test_a_service_is_never_seen_without_its_state(sessions):
     assert client.state("ready") == {"phase": "idle"}
     token_watch.undeclare()
     service.close()
+
+
+def test_an_unknown_verb_gets_an_error_naming_the_verbs_there_are(sessions):
+    """Not silence: the reply comes from the service itself, and a served verb answers once."""
+    service, _ = make_demo(sessions())
+    client = Client(sessions(), PREFIX)
+    assert wait_until(lambda: client.alive("demo"), 3)
+    replies = list(client.session.get(f"{PREFIX}/demo/@cmd/fly", payload=b"{}", timeout=3))
+    assert len(replies) == 1 and replies[0].err is not None
+    body = json.loads(replies[0].err.payload.to_bytes())
+    assert body["error"] == "unknown_command" and "crash, move, slow" in body["message"] and "'fly'" in body["message"]
+    assert len(list(client.session.get(f"{PREFIX}/demo/@cmd/move", payload=b'{"x": 1}', timeout=3))) == 1
+    service.close()

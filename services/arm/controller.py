@@ -8,26 +8,26 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import OrderedDict
 from typing import Callable
 
 import numpy as np
 
 from services.core.cell import PLACE_SIZES, Geometry
 from services.core.config import CellConfig
-from services.core.errors import BadRequest, Fault, NotReady, SkillFailed, UnreachablePose
+from services.core.errors import BadRequest, Fault, Interrupted, NotReady, SkillFailed, UnreachablePose
 from . import skills
 from .backend import ArmBackend, ArmReading
+from .ops import OpsRecord
 from services.core.poses import matrix_to_pose, pose_to_matrix
 from .kinematics import JOINT_LIMITS, Tool, forward, inverse
 from .trajectory import interpolate
 
 PATH_SAMPLES = 12
-REMEMBERED_OPS = 64
 
 
 class ArmController:
-    def __init__(self, config: CellConfig, backend: ArmBackend, on_change: Callable[[dict], None] = lambda s: None):
+    def __init__(self, config: CellConfig, backend: ArmBackend, on_change: Callable[[dict], None] = lambda s: None,
+                 ops: OpsRecord | None = None):
         self.config = config
         self.geometry = Geometry(config.cell)
         self.tool = Tool(config.cell.tool)
@@ -37,7 +37,8 @@ class ArmController:
         self._notifying = threading.Lock()
         self.activity = "idle"
         self.last_error: str | None = None
-        self.completed: OrderedDict[str, dict] = OrderedDict()  # op id -> its reply
+        self.ops = ops or OpsRecord(":memory:")  # op id -> started / done with its reply
+        self._running_op: str | None = None  # the op this process runs now (started, and not cut)
 
     # --- the envelope ----------------------------------------------------------------------
     def check_pose(self, T: np.ndarray, current_joints, label: str = "") -> np.ndarray:
@@ -78,7 +79,7 @@ class ArmController:
         return {"pose": r.pose, "joints": r.joints, "gripper": "closed" if r.gripper_closed else "open",
                 "busy": self._busy.locked(), "activity": self.activity, "fault": r.fault,
                 "connected": r.connected, "robot_time_s": r.robot_time_s, "last_error": self.last_error,
-                "completed_ops": list(self.completed)[-8:], **r.extra}
+                "completed_ops": self.ops.recent(), "backend": self.config.arm.backend.value, **r.extra}
 
     def notify(self) -> None:
         """Hand the state to ``on_change``; made and handed over under one lock, so a state made
@@ -88,9 +89,11 @@ class ArmController:
 
     def _run(self, activity: str, plan: list[skills.Step], op: str | None = None) -> dict:
         """Run a plan. ``op`` names the operation: asked again with the same op (after a lost
-        reply or a restarted caller), the arm answers what it did and does not move twice."""
-        if op is not None and op in self.completed:
-            return {**self.completed[op], "repeated": True}
+        reply or a restarted caller), the arm answers what it did and does not move twice; an op
+        an earlier arm process started and never finished is refused as ``interrupted``."""
+        done = self._finished(op) if op is not None else None
+        if done is not None:
+            return done
         if not self._busy.acquire(blocking=False):
             raise NotReady(f"the arm is busy ({self.activity})")
         try:
@@ -106,22 +109,38 @@ class ArmController:
             self.activity = activity
             self.notify()
             started, robot_before = time.monotonic(), reading.robot_time_s
+            if op is not None:
+                self._running_op = op  # before the record: a second ask meanwhile is told it runs
+                self.ops.start(op, activity)
             events = self._execute(plan, solutions)
             self.last_error = None
             reply = {"done": activity, "events": events, "wall_s": round(time.monotonic() - started, 3),
                      "robot_s": round(self.backend.read().robot_time_s - robot_before, 3)}
             if op is not None:
-                self.completed[op] = reply
-                while len(self.completed) > REMEMBERED_OPS:
-                    self.completed.popitem(last=False)
+                self.ops.finish(op, reply)
             return reply
         except Exception as exc:
             self.last_error = f"{activity}: {exc}"
+            if op is not None:
+                self.ops.forget(op)  # this process saw where it stopped: asking again runs it again
             raise
         finally:
             self.activity = "idle"
+            self._running_op = None
             self._busy.release()
             self.notify()
+
+    def _finished(self, op: str) -> dict | None:
+        """The reply of ``op`` when it finished before; None when it never started."""
+        record = self.ops.get(op)
+        if record is None:
+            return None
+        if record["status"] == "done":
+            return {**record["reply"], "repeated": True}
+        if op == self._running_op:
+            raise NotReady(f"{record['activity']} (op {op}) is running: ask again once it is done")
+        raise Interrupted(f"{record['activity']} (op {op}) was cut in the middle by a restart of the arm service: "
+                          "where its card is now the arm cannot know, so it does not run it again")
 
     def _execute(self, plan, solutions) -> list[str]:
         speed = self.config.arm.speed_percent
@@ -159,16 +178,42 @@ class ArmController:
 
     def play_card(self, slot: int, place: str, index: int, op: str | None = None) -> dict:
         _check_slot(slot)
-        if place not in PLACE_SIZES:
-            raise BadRequest(f"place {place!r} is not one of front, middle, back")
-        if not 0 <= index < PLACE_SIZES[place]:
-            raise BadRequest(f"index {index} is outside the {place}'s 0..{PLACE_SIZES[place] - 1}")
+        self._check_place(place, index)
         return self._run(f"play_card {slot}->{place}{index}", skills.play_card(self.geometry, slot, place, index), op)
+
+    def carry(self, slot: int | None, place: str | None, index: int | None, op: str | None = None) -> dict:
+        """The card on the sucker, lifted clear, into rack slot ``slot`` or onto ``place`` ``index``:
+        the end of a get-card or play-card that was cut after its pick."""
+        tail, where = self._carry_plan(slot, place, index)
+        done = self._finished(op) if op is not None else None
+        if done is not None:
+            return done  # asked again: what it did, even though the sucker is empty now
+        reading = self.backend.read()
+        if reading.extra.get("holding", "unknown") is None:  # a backend that can tell says so
+            raise NotReady(f"the sucker holds no card: nothing to carry to {where}")
+        lift = skills.raised(pose_to_matrix(reading.pose), self.config.cell.approach_mm)
+        return self._run(f"carry to {where}", [skills.Move(lift, "lift clear"), *tail], op)
+
+    def _carry_plan(self, slot: int | None, place: str | None, index: int | None) -> tuple[list, str]:
+        if (slot is None) == (place is None):
+            raise BadRequest("give either 'slot' (a rack slot) or 'place' and 'index'")
+        if slot is not None:
+            _check_slot(slot)
+            return skills.carry_to_rack(self.geometry, slot), f"rack slot {slot}"
+        self._check_place(place, index)
+        return skills.carry_to_play(self.geometry, place, index), f"{place} {index}"
 
     def photo_pose(self, offset: list[float] | None = None, op: str | None = None) -> dict:
         """The photo pose, or the photo pose shifted by ``offset`` (mm, deg) for another look."""
         pose = np.array(self.config.cell.photo_pose) + (np.asarray(offset, float) if offset is not None else 0.0)
         return self._run("photo_pose", [skills.Move(pose_to_matrix(pose), "photo pose")], op)
+
+    @staticmethod
+    def _check_place(place: str, index: int | None) -> None:
+        if place not in PLACE_SIZES:
+            raise BadRequest(f"place {place!r} is not one of front, middle, back")
+        if index is None or not 0 <= index < PLACE_SIZES[place]:
+            raise BadRequest(f"index {index} is outside the {place}'s 0..{PLACE_SIZES[place] - 1}")
 
     def clear_fault(self) -> dict:
         self.backend.clear_fault()

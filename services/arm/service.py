@@ -1,7 +1,8 @@
-"""The arm service: ``{prefix}/arm/@cmd/{move,grip,get_card,photo_pose,play_card,clear_fault}``
+"""The arm service: ``{prefix}/arm/@cmd/{move,grip,get_card,photo_pose,play_card,carry,clear_fault}``
 and ``{prefix}/arm/state``. With ``arm.backend = "sim"`` it also hosts the twin's Zenoh face."""
 from __future__ import annotations
 
+import logging
 import threading
 from dataclasses import dataclass
 
@@ -12,7 +13,9 @@ from services.core.config import ArmBackend as Kind, CellConfig
 from services.core.zservice import Service
 from .backend import make_backend
 from .controller import ArmController
+from .ops import OpsRecord, ops_path
 
+log = logging.getLogger("poker.arm")
 Six = tuple[float, float, float, float, float, float]
 WATCH_S = 0.1  # how often the state of a backend that changes on its own is looked at
 ROTATION_LIMIT_DEG = 360.0  # a pose's rx, ry, rz beyond this are a typing error, not a turn
@@ -51,6 +54,16 @@ class GetCardRequest:
 
 
 @dataclass(frozen=True)
+class CarryRequest:
+    """The card on the sucker into rack slot ``slot``, or onto ``place`` ``index``."""
+
+    slot: int | None = None
+    place: str | None = None
+    index: int | None = None
+    op: str | None = None
+
+
+@dataclass(frozen=True)
 class PhotoRequest:
     offset: Six | None = None  # shift from the photo pose, for another look
     op: str | None = None
@@ -75,14 +88,11 @@ class PlayCardRequest:
 class ArmService:
     def __init__(self, session: zenoh.Session, config: CellConfig, twin=None):
         self.sim = None
-        if config.arm.backend is Kind.SIM and twin is None:
-            from sim.twin import Twin
-
-            twin = self._own_twin = Twin(config)
-        else:
-            self._own_twin = None
+        self._own_twin = self._twin(config) if config.arm.backend is Kind.SIM and twin is None else None
+        twin = twin or self._own_twin
         self.backend = make_backend(config, twin)
-        self.controller = ArmController(config, self.backend, self._changed)
+        self.ops = OpsRecord(ops_path(config))
+        self.controller = ArmController(config, self.backend, self._changed, self.ops)
         c = self.controller
         self.service = Service(session, config.prefix, "arm", c.state())
         if config.arm.backend is Kind.SIM and self._own_twin is not None:
@@ -94,6 +104,7 @@ class ArmService:
         self.service.command("grip", lambda r: c.grip(r.closed), GripRequest)
         self.service.command("get_card", lambda r: c.get_card(r.slot, r.stack, r.op), GetCardRequest)
         self.service.command("play_card", lambda r: c.play_card(r.slot, r.place, r.index, r.op), PlayCardRequest)
+        self.service.command("carry", lambda r: c.carry(r.slot, r.place, r.index, r.op), CarryRequest)
         self.service.command("photo_pose", lambda r: c.photo_pose(r.offset, r.op), PhotoRequest)
         self.service.command("clear_fault", c.clear_fault)
         self._stop = threading.Event()
@@ -101,6 +112,16 @@ class ArmService:
         if config.arm.backend is Kind.MODBUS:  # faults and lost links come between commands too
             self._watcher = threading.Thread(target=self._watch, name="arm-state", daemon=True)
             self._watcher.start()
+
+    @staticmethod
+    def _twin(config: CellConfig):
+        """The twin this service hosts, its world kept in a file so that it outlives a restart."""
+        from sim.twin import Twin, world_path
+
+        twin = Twin(config, world_path(config))
+        if twin.restored:
+            log.info("the twin's world is restored from %s", twin.world)
+        return twin
 
     def _watch(self) -> None:
         while not self._stop.wait(WATCH_S):
@@ -119,6 +140,7 @@ class ArmService:
             self.sim.close()
         self.service.close()
         self.backend.close()
+        self.ops.close()
         if self._own_twin is not None:
             self._own_twin.close()
 

@@ -73,7 +73,6 @@ def get_card(g: Geometry, slot: int, stack: int) -> list[Step]:
     above = raised(touch, g.config.approach_mm)
     shake_at = raised(touch, 12.0)
     dx = touch[:3, 0] * 6.0
-    place = g.slot_touch(slot)
     return [
         _via(g.config.middle_pose, "middle position"),
         *_suck(above, touch, "the get-card box"),
@@ -81,6 +80,14 @@ def get_card(g: Geometry, slot: int, stack: int) -> list[Step]:
         Move(_shifted(shake_at, dx), "shake"),
         Move(_shifted(shake_at, -dx), "shake"),
         Move(above, "above the get-card box"),
+        *carry_to_rack(g, slot),
+    ]
+
+
+def carry_to_rack(g: Geometry, slot: int) -> list[Step]:
+    """The card on the cup through the middle position into rack slot ``slot`` (get-card's end)."""
+    place = g.slot_touch(slot)
+    return [
         _via(g.config.middle_pose, "middle position"),
         Move(backed_off(place, g.config.approach_mm), f"in front of rack slot {slot}"),
         *_let_go(place, backed_off(place, g.config.approach_mm), f"rack slot {slot}", "rack"),
@@ -92,10 +99,17 @@ def play_card(g: Geometry, slot: int, place: str, index: int) -> list[Step]:
     through the middle position, release it there."""
     touch = g.slot_touch(slot)
     out = backed_off(touch, g.config.approach_mm)
-    put = g.place_touch(place, index)
     return [
         *_suck(out, touch, f"rack slot {slot}"),
         Move(out, f"out of rack slot {slot}"),
+        *carry_to_play(g, place, index),
+    ]
+
+
+def carry_to_play(g: Geometry, place: str, index: int) -> list[Step]:
+    """The card on the cup through the middle position onto ``place`` ``index`` (play-card's end)."""
+    put = g.place_touch(place, index)
+    return [
         _via(g.config.middle_pose, "middle position"),
         Move(raised(put, g.config.approach_mm), f"above {place} {index}"),
         *_let_go(put, raised(put, g.config.approach_mm), f"{place} {index}", "play"),

@@ -54,7 +54,9 @@ class TwinBackend:
             joints = self.twin.joints.copy()
             tcp = matrix_to_pose(self.twin.tcp)
             return ArmReading(_rounded(tcp), _rounded(joints), self.twin.gripper_closed,
-                              round(self.robot_time, 3), True, self.fault, {"flange": _rounded(forward_pose(joints))})
+                              round(self.robot_time, 3), True, self.fault,
+                              {"flange": _rounded(forward_pose(joints)),
+                               "holding": str(self.twin.attached) if self.twin.attached else None})
 
     def stop(self) -> None:
         pass  # twin moves complete atomically

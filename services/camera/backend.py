@@ -10,7 +10,8 @@ from services.core.config import CameraBackend as Kind, CellConfig
 
 class CameraBackend(Protocol):
     def capture(self) -> np.ndarray:
-        """One BGR frame; raises PokerError when no frame can be had."""
+        """One BGR frame; raises PokerError when no frame can be had. A backend whose frames are
+        dear may also have ``preview()``: a cheaper frame for the stream."""
 
     def close(self) -> None:
         ...

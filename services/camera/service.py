@@ -16,6 +16,11 @@ from services.core.zservice import Binary, Service
 from .backend import make_camera
 
 
+# the stream takes at most this share of the camera's time (on the twin: of the arm's process,
+# which a render holds up whole), so a round, and a capture, never starve behind it
+STREAM_SHARE = 0.25
+
+
 @dataclass(frozen=True)
 class StreamRequest:
     hz: float
@@ -31,6 +36,7 @@ class CameraService:
         self.camera = make_camera(config, session)
         self.frames = 0
         self._capturing = threading.Lock()  # the capture command and the stream share the backend
+        self._asked = 0  # captures waiting for the backend: the stream lets them go first
         self._hz = config.camera.stream_hz
         self.service = Service(session, config.prefix, "camera", {**self._state(), "stream_error": None})
         self._stop = threading.Event()
@@ -46,9 +52,10 @@ class CameraService:
     def _publish_state(self) -> None:
         self.service.update_state(**self._state())
 
-    def _frame(self) -> Binary:
+    def _frame(self, stream: bool = False) -> Binary:
+        grab = getattr(self.camera, "preview", self.camera.capture) if stream else self.camera.capture
         with self._capturing:
-            image = self.camera.capture()
+            image = grab()
             self.frames += 1
             number = self.frames
         ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.config.camera.jpeg_quality])
@@ -58,7 +65,11 @@ class CameraService:
         return Binary(jpeg.tobytes(), "image/jpeg", {"width": w, "height": h, "frame": number, "time": time.time()})
 
     def capture(self) -> Binary:
-        frame = self._frame()
+        self._asked += 1  # only the capture worker writes it
+        try:
+            frame = self._frame()
+        finally:
+            self._asked -= 1
         self._publish_state()
         return frame
 
@@ -69,16 +80,18 @@ class CameraService:
 
     def _stream_loop(self) -> None:
         while not self._stop.is_set():
-            if self._hz <= 0:
-                self._stop.wait(0.1)
+            if self._hz <= 0 or self._asked:
+                self._stop.wait(0.1 if self._hz <= 0 else 0.005)
                 continue
+            started = time.monotonic()
             try:
-                self.service.publish("frame", self._frame())
-                self.service.update_state(stream_error=None)
+                self.service.publish("frame", self._frame(stream=True))
+                self.service.update_state(stream_error=None, frames=self.frames)
             except Exception as exc:  # a bad frame never stops the stream; the state tells of it
                 self.service.log.warning("stream frame failed: %s", exc)
                 self.service.update_state(stream_error=f"{type(exc).__name__}: {exc}")
-            self._stop.wait(1.0 / self._hz)
+            cost = time.monotonic() - started
+            self._stop.wait(max(1.0 / self._hz - cost, cost * (1 / STREAM_SHARE - 1)))
 
     def close(self) -> None:
         self._stop.set()

@@ -49,6 +49,9 @@ class ZenohCell:
         return self.client.call("arm", "play_card", {"slot": slot, "place": place, "index": index, "op": op},
                                 timeout=SKILL_TIMEOUT_S)
 
+    def carry(self, to, op):
+        return self.client.call("arm", "carry", {**to, "op": op}, timeout=SKILL_TIMEOUT_S)
+
     def arm_state(self):
         return self.client.state("arm")
 

@@ -2,8 +2,10 @@
 the whereabouts of every card, so a conductor that is killed picks the round up where it stopped.
 
 A step is first written ``started`` (before its command is sent) and then ``done`` (after its
-reply). On restart, a step found ``started`` is settled with the device's own record of the
-operations it finished (the arm reports the ids of its completed skills), never by guessing.
+reply). On restart, a step found ``started`` is sent again with the same operation id, and the
+arm's own record settles it (services/arm/ops.py): a finished op is answered without moving, an op
+cut in the middle is refused as ``interrupted`` and settled by the twin's world or by a person
+(round.py), never by guessing.
 """
 from __future__ import annotations
 

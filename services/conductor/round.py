@@ -33,6 +33,7 @@ class Cell(Protocol):
     def detect(self) -> dict: ...
     def arrange(self, cards: list[str], slots: dict[str, int]) -> dict: ...
     def play_card(self, slot: int, place: str, index: int, op: str) -> dict: ...
+    def carry(self, to: dict, op: str) -> dict: ...
     def arm_state(self) -> dict: ...
     def alive(self, service: str) -> bool: ...
     def world(self) -> dict: ...
@@ -60,7 +61,34 @@ CHECKED_AGAINST = {
                    "world state to compare with)",
 }
 
-ASKED = {"read": "the 13 cards (its photos could not be read)", "approval": "the approval of the hands"}
+ASKED = {"read": "the 13 cards (its photos could not be read)", "approval": "the approval of the hands",
+         "settle": "a person's word that the card of an interrupted skill is in its place"}
+
+ANSWERS = ("Confirm: `poker-robot confirm` (conductor/@cmd/confirm with {}); resume: `poker-robot resume` "
+           "(conductor/@cmd/resume); abort: `poker-robot abort` (conductor/@cmd/abort)")
+
+
+@dataclass(frozen=True)
+class Skill:
+    """A card move, as a cut one is settled: where its card comes from and goes to, how it is run
+    again from the start, and what carries the card on from the sucker."""
+
+    name: str
+    card: str | None
+    source: dict
+    target: dict
+    redo: Callable[[str], dict]
+    carry: dict
+
+
+def describe(where: dict | None) -> str:
+    if where is None:
+        return "nowhere in the twin"
+    if where["where"] == "rack":
+        return f"in rack slot {where['slot']}"
+    if where["where"] == "play":
+        return f"on {where['place']} {where['index']}"
+    return {"box": "in the get-card box", "cup": "on the sucker"}.get(where["where"], f"on the {where['where']}")
 
 SERVICE_OF_STEP = {"deal": "sim", "get": "arm", "photo": "arm", "detect": "detector", "arrange": "strategy", "play": "arm"}
 
@@ -77,6 +105,8 @@ class Round:
         self._abort = threading.Event()
         self._stop = threading.Event()
         self._manual_read: list[str] | None = None
+        self._settled = False  # a person said the card of a cut skill is in its place
+        self._token = ""
         self._asking = threading.Lock()
         self._awaiting: str | None = None  # what a person's confirm answers now: "read" or "approval"
         self.round_id: int | None = None
@@ -104,17 +134,19 @@ class Round:
     def confirm(self, read: list[str] | None = None) -> None:
         """A person's answer to what the round asks now: the 13 cards it could not read, or the
         approval of the hands. Refused at any other time, so it never counts for a later question."""
-        wanted = "approval" if read is None else "read"
         with self._asking:
+            wanted = "read" if read is not None else ("settle" if self._awaiting == "settle" else "approval")
             if self._awaiting != wanted:
                 now = f"it asks for {ASKED[self._awaiting]}" if self._awaiting else "it asks for nothing now"
                 raise NotReady(f"the round does not ask for {ASKED[wanted]}: {now}")
             self._awaiting = None
-            if read is None:
+            if wanted == "approval":
                 self._confirmed.set()
-            else:
+                return
+            if wanted == "read":
                 self._manual_read = list(read)
-                self._resume.set()
+            self._settled = wanted == "settle"
+            self._resume.set()
 
     def _ask(self, what: str | None) -> None:
         with self._asking:
@@ -130,10 +162,12 @@ class Round:
         self.round_id = round_id
         record = self.journal.round(round_id)
         request, facts = record["request"], record["facts"]
+        self._token = request.get("token", "")
         self.state["timings"] = facts.get("timings", {})
         cards = self.journal.last_cards(round_id) or [{"card": None, "where": "box", "slot": None} for _ in range(13)]
         self._publish(round=round_id, cards=cards, arrangement=facts.get("arrangement"), last_error=None)
         try:
+            self._check_world(facts.get("deal"))
             self._play(request)
             self.journal.set_status(round_id, "done")
             self._publish(phase="done", step=None)
@@ -157,7 +191,7 @@ class Round:
         for slot in range(13):
             self._phase("getting", "get_cards", lambda s=slot: self._step(
                 f"get {s}", lambda: self.cell.get_card(s, self._op(f"get {s}")),
-                moved=lambda s=s: self._card_to(s, {"where": "rack", "slot": s})))
+                moved=lambda s=s: self._card_to(s, {"where": "rack", "slot": s}), skill=self._get_skill(s)))
         read = self._read_cards()
         arrangement = self._phase("arranging", "arrange", lambda: self._step(
             "arrange", lambda: self.cell.arrange([read[s] for s in range(13)], {read[s]: s for s in range(13)})))
@@ -172,14 +206,86 @@ class Round:
                 name = f"play {place} {index}"
                 self._phase("playing", "play", lambda n=name, s=slot, p=place, i=index: self._step(
                     n, lambda: self.cell.play_card(s, p, i, self._op(n)),
-                    moved=lambda: self._card_to(s, {"where": "play", "place": p, "index": i})))
+                    moved=lambda: self._card_to(s, {"where": "play", "place": p, "index": i}),
+                    skill=self._play_skill(n, s, p, i)))
         self.journal.set_fact(rid, "shown", shown)
         self._final_look()
+
+    def _get_skill(self, slot: int) -> Skill:
+        return Skill(f"get {slot}", self.state["cards"][slot]["card"], {"where": "box"},
+                     {"where": "rack", "slot": slot}, lambda op: self.cell.get_card(slot, op), {"slot": slot})
+
+    def _play_skill(self, name: str, slot: int, place: str, index: int) -> Skill:
+        return Skill(name, self.state["cards"][slot]["card"], {"where": "rack", "slot": slot},
+                     {"where": "play", "place": place, "index": index},
+                     lambda op: self.cell.play_card(slot, place, index, op), {"place": place, "index": index})
+
+    # --- a round continued, a skill cut in the middle ---------------------------------------------
+    def _check_world(self, deal: list[str] | None) -> None:
+        """A round the twin dealt continues only on a twin that still holds its cards; a fresh
+        twin never inherits it silently: the round waits, saying so, until it is abandoned."""
+        while deal:
+            try:
+                held = set(self.cell.world()["cards"]) if self.cell.alive("sim") else None
+            except PokerError:
+                held = None
+            if held == set(deal):
+                return
+            what = "no twin answers" if held is None else (
+                "the twin holds none of its cards (a fresh twin)" if not held else "the twin holds another deal")
+            self._wait(Hold(f"round {self.round_id} was interrupted and its world is gone: {what}, so it cannot go on. "
+                            "Abandon it: `poker-robot abandon` (or conductor/@cmd/abort), then start a new round; "
+                            "resume looks again", service="sim" if held is None else None), "stale")
+
+    def _settle(self, skill: Skill, exc: RemoteError) -> dict:
+        """A skill an earlier arm process started and never finished: never run it again blindly.
+        On the twin its world says where the card is; anywhere else a person does."""
+        if skill.card is not None and self._arm_backend() == "sim":
+            return self._settle_by_world(skill)
+        return self._settle_by_person(skill, exc.message)
+
+    def _arm_backend(self) -> str | None:
+        try:
+            return self.cell.arm_state().get("backend")
+        except PokerError:
+            return None
+
+    def _settle_by_world(self, skill: Skill) -> dict:
+        attempt = 0
+        while True:
+            attempt += 1
+            where = self._call(skill.name, self.cell.world)["cards"].get(skill.card)
+            if where == skill.target:
+                return {"done": skill.name, "settled": f"the twin's world shows {skill.card} {describe(where)}"}
+            if where is not None and where["where"] == "cup":
+                action = lambda: self.cell.carry(skill.carry, self._op(f"{skill.name} carry {attempt}"))  # noqa: E731
+            elif where is not None and {k: where.get(k) for k in skill.source} == skill.source:
+                action = lambda: skill.redo(self._op(f"{skill.name} again {attempt}"))  # noqa: E731
+            else:
+                return self._settle_by_person(skill, f"the arm restarted in the middle of {skill.name} and the twin "
+                                                     f"shows {skill.card} {describe(where)}")
+            result = self._call(skill.name, action, settle=lambda exc: None)
+            if result is not None:
+                return result
+
+    def _settle_by_person(self, skill: Skill, why: str) -> dict:
+        card, target, source = skill.card or "its card", describe(skill.target), describe(skill.source)
+        while True:
+            self._settled = False
+            self._wait(Hold(f"{skill.name}: {why}. Put {card} {target} by hand and confirm; or put it back {source} "
+                            f"and resume to run {skill.name} again; or abort. {ANSWERS}"), "waiting_for_person",
+                       awaiting="settle")
+            if self._settled:
+                return {"done": skill.name, "settled": f"a person put {card} {target}"}
+            result = self._call(skill.name, lambda: skill.redo(self._op(f"{skill.name} again {time.time():.3f}")),
+                                settle=lambda exc: None)
+            if result is not None:
+                return result
 
     def _final_look(self) -> None:
         """A photo of the emptied rack: what the report checks beyond the bookkeeping."""
         self._phase("photo", "final_photo", lambda: self._step(
-            "photo final", lambda: self.cell.photo_pose(NUDGES[0], self._op("photo final"))))
+            "photo final", lambda: self.cell.photo_pose(NUDGES[0], self._op(f"photo final {time.time():.0f}"))))
         seen = self._phase("detecting", "final_photo", lambda: self._step("detect final", self.cell.detect))
         self.journal.set_fact(self.round_id, "final_photo", {"cards": seen.get("cards") or [],
                                                              "annotated": seen.get("annotated")})
@@ -235,7 +341,8 @@ class Round:
 
     # --- step machinery -------------------------------------------------------------------------
     def _op(self, name: str) -> str:
-        return f"round{self.round_id}:{name}"
+        """An operation id no other round shares, even in another journal (the arm keeps them)."""
+        return f"round{self.round_id}{'.' + self._token if self._token else ''}:{name}"
 
     def _phase(self, phase: str, timing: str, body: Callable[[], dict]) -> dict:
         self._publish(phase=phase)
@@ -264,21 +371,25 @@ class Round:
         except (KeyError, TypeError, ValueError) as exc:
             return 0.0, f"the arm's state holds no robot time ({exc!r})"
 
-    def _step(self, name: str, action: Callable[[], dict], moved: Callable[[], None] | None = None) -> dict:
-        """Run a journaled step once: a step already done is not run again."""
+    def _step(self, name: str, action: Callable[[], dict], moved: Callable[[], None] | None = None,
+              skill: Skill | None = None) -> dict:
+        """Run a journaled step once: a step already done is not run again; a card move the arm
+        reports cut in the middle is settled (``_settle``), never run twice."""
         done = self.journal.step(self.round_id, name)
         if done and done["status"] == "done":
             return done["detail"]
         self.journal.start_step(self.round_id, name, {})
-        result = self._call(name, action)
+        result = self._call(name, action, settle=(lambda exc: self._settle(skill, exc)) if skill else None)
         if moved is not None:
             moved()
         self.journal.finish_step(self.round_id, name, result, self.state["cards"])
         self._publish(cards=self.state["cards"])
         return result
 
-    def _call(self, name: str, action: Callable[[], dict]) -> dict:
-        """``action``, retried after every hold until it succeeds or the round is aborted."""
+    def _call(self, name: str, action: Callable[[], dict],
+              settle: Callable[[RemoteError], dict | None] | None = None) -> dict | None:
+        """``action``, retried after every hold until it succeeds or the round is aborted; an
+        ``interrupted`` skill goes to ``settle``, whose answer is returned."""
         while True:
             self._checkpoint()
             self._publish(step=name)
@@ -288,9 +399,13 @@ class Round:
                 service = SERVICE_OF_STEP.get(name.split()[0])
                 self._wait(Hold(f"{name}: {exc}", service=service))
             except RemoteError as exc:
+                if exc.code == "interrupted" and settle is not None:
+                    return settle(exc)
                 if exc.code in WAITING_CODES:
-                    self._wait(Hold(f"{name}: {exc.message}", service=SERVICE_OF_STEP.get(name.split()[0]),
-                                    fault=exc.code == "fault"))
+                    fault = exc.code == "fault"
+                    cleared = "; it goes on once the fault is cleared (arm/@cmd/clear_fault)" if fault else ""
+                    self._wait(Hold(f"{name}: {exc.message}{cleared}", service=SERVICE_OF_STEP.get(name.split()[0]),
+                                    fault=fault))
                 else:
                     self._wait(Hold(f"{name} failed: {exc.code}: {exc.message}; resume to try again"), "waiting_for_person")
 

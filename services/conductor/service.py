@@ -4,6 +4,7 @@ in the journal at start is continued."""
 from __future__ import annotations
 
 import json
+import secrets
 import threading
 import time
 from dataclasses import dataclass
@@ -19,6 +20,9 @@ from services.core.zservice import Client, Service
 from .cell import ZenohCell
 from .journal import Journal
 from .round import Round, bookkept_places, placement_check
+
+
+ENDED = ("done", "aborted", "failed")
 
 
 @dataclass(frozen=True)
@@ -91,12 +95,25 @@ class ConductorService:
 
     # --- commands --------------------------------------------------------------------------------
     def start(self, request: StartRequest) -> dict:
+        if self._thread is not None and self.service.state["phase"] in ENDED:
+            self._thread.join(5)  # a round that says it ended is writing its last words
         if self._thread is not None and self._thread.is_alive():
-            raise NotReady(f"round {self.round.round_id} is still running ({self.service.state['phase']})")
+            raise NotReady(self._running())
         cards = [str(c) for c in parse_cards(request.cards, count=13)] if request.cards is not None else None
-        round_id = self.journal.new_round({"seed": request.seed, "cards": cards})
+        round_id = self.journal.new_round({"seed": request.seed, "cards": cards, "token": secrets.token_hex(4)})
         self._launch(round_id)
         return {"round": round_id}
+
+    def _running(self) -> str:
+        """Why no round can start now, and the user's choices."""
+        state = self.service.state
+        hold = (state.get("hold") or {}).get("reason")
+        if state["phase"] == "stale":
+            return (f"round {self.round.round_id} is still running, unfinished from an earlier start, and cannot go "
+                    f"on: {hold}")
+        return (f"round {self.round.round_id} is still running ({state['phase']}{': ' + hold if hold else ''}): let it "
+                "finish (it goes on by itself; `poker-robot up` keeps the cell running for it) or abandon it with "
+                "`poker-robot abandon` (conductor/@cmd/abort)")
 
     def _active(self) -> Round:
         if self.round is None or self._thread is None or not self._thread.is_alive():

@@ -52,6 +52,19 @@ class SkillFailed(PokerError):
     code = "skill_failed"
 
 
+class Interrupted(PokerError):
+    """A skill was cut in the middle (its process died): where its card is now is not known to
+    the one who ran it, so it is never run again blindly."""
+
+    code = "interrupted"
+
+
+class UnknownCommand(PokerError):
+    """A verb the service does not have; the message names the ones it has."""
+
+    code = "unknown_command"
+
+
 class DetectionFailed(PokerError):
     code = "detection_failed"
 

@@ -78,7 +78,8 @@ class Service:
     take raw payloads, or nothing) and returns a JSON-able value or a ``Binary``; a raised
     ``PokerError`` becomes an error reply with its code, any other exception an ``internal``
     error reply that is logged. Each verb has its own worker thread, so a long command never
-    blocks state queries or other verbs.
+    blocks state queries or other verbs. A verb the service lacks gets ``unknown_command``,
+    naming the verbs it has.
     """
 
     def __init__(self, session: zenoh.Session, prefix: str, name: str, state: dict | None = None):
@@ -192,6 +193,10 @@ class Service:
             body = json.loads(raw) if raw.strip() else {}
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise Invalid("", f"request is not valid JSON: {exc}") from None
+        except RecursionError:
+            raise Invalid("", "request nests too deep to be read") from None
+        except RecursionError:
+            raise Invalid("", "request is nested too deeply to be a command") from None
         if not isinstance(body, dict):
             raise Invalid("", f"request must be a JSON object, got {type(body).__name__}")
         if request is None:
