@@ -28,3 +28,13 @@ def test_the_twin_prints_nothing_of_its_own():
     done = subprocess.run(python_command("-c", script), capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert done.returncode == 0, done.stderr
     assert done.stdout == "done\n" and "pybullet build time" not in done.stderr and "argv[0]" not in done.stderr
+
+
+def test_a_service_with_nothing_to_reach_says_so():
+    proc = subprocess.Popen(python_command("-m", "services.strategy.cli"), stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        line = proc.stderr.readline()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    assert "nothing to reach: no --connect endpoint" in line

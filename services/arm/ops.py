@@ -5,12 +5,12 @@ middle (it refuses to run them again: where their card is now, it cannot know)."
 from __future__ import annotations
 
 import json
-import sqlite3
 import threading
 import time
 from pathlib import Path
 
 from services.core.config import CellConfig
+from services.core.store import open_store
 
 KEPT = 2000  # the newest ops kept; older ones belong to rounds long finished
 
@@ -29,12 +29,8 @@ def ops_path(config: CellConfig) -> Path:
 class OpsRecord:
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
-        self.db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None)
-        self.db.execute("PRAGMA journal_mode=WAL")
-        self.db.execute("PRAGMA synchronous=FULL")
-        self.db.executescript(SCHEMA)
+        self.db = open_store(self.path, SCHEMA)
 
     def get(self, op: str) -> dict | None:
         """``{"activity", "status", "reply"}`` of ``op``, or None when it was never started."""

@@ -15,6 +15,8 @@ import threading
 import time
 from pathlib import Path
 
+from services.core.store import open_store
+
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS rounds (
     id INTEGER PRIMARY KEY, created REAL NOT NULL, status TEXT NOT NULL,
@@ -31,12 +33,8 @@ CREATE TABLE IF NOT EXISTS steps (
 class Journal:
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
-        self.db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None)
-        self.db.execute("PRAGMA journal_mode=WAL")
-        self.db.execute("PRAGMA synchronous=FULL")
-        self.db.executescript(SCHEMA)
+        self.db = open_store(self.path, SCHEMA)
 
     def _write(self, sql: str, args: tuple) -> sqlite3.Cursor:
         with self._lock:

@@ -87,6 +87,15 @@ def service_or_command(argv: Sequence[str] | None, commands: Sequence[str], serv
     return serve(argv[1:] if argv[:1] == ["serve"] else argv)
 
 
+def warn_if_alone(prog: str, config: CellConfig) -> None:
+    """Say so when a service has nothing to reach and nothing can reach it."""
+    z = config.zenoh
+    if not (z.connect or z.listen or z.multicast_scouting or z.config_file) and z.mode is not ZenohMode.ROUTER:
+        print(f"{prog}: nothing to reach: no --connect endpoint, no --listen, multicast scouting off; "
+              f"give --connect tcp/ROUTER-HOST:7447 (poker-router) or run the cell with poker-robot up",
+              file=sys.stderr, flush=True)
+
+
 def run_service(prog: str, description: str, make: Factory, argv: Sequence[str] | None = None) -> int:
     """The body of every service script: parse, load config, open a session, build the service
     with ``make(session, config)``, wait for Ctrl-C or SIGTERM, close it, close the session."""
@@ -94,6 +103,7 @@ def run_service(prog: str, description: str, make: Factory, argv: Sequence[str] 
     setup_logging(args.verbose)
     try:
         config = config_from_args(args)
+        warn_if_alone(prog, config)
         with ExitStack() as stack:
             session = stack.enter_context(open_session(config.zenoh))
             stack.callback(make(session, config).close)
