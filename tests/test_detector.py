@@ -223,18 +223,11 @@ def test_the_shipped_rack_model_reads_a_twin_photo_through_the_service(sessions,
     from services.core.config import CellConfig
     from services.core.zservice import Binary, Client, wait_until
     from services.detector.service import DetectorService
-    from sim.photos import nudged_camera
-    from sim.twin import Twin
+    from tests.conftest import twin_rack_photo
 
     config = CellConfig()
     config = replace(config, detector=replace(config.detector, annotated_dir=str(tmp_path)))
-    twin = Twin(config)
-    try:
-        cards = twin.deal(seed=11)
-        twin.fill_rack(cards)
-        photo = twin.render(nudged_camera(twin.geometry, [3, -3, 0, 0, 0, 0]))
-    finally:
-        twin.close()
+    photo, cards = twin_rack_photo(11, nudge=(3, -3, 0, 0, 0, 0))
     service = DetectorService(sessions(), config)
     watcher = sessions()
     published = []
@@ -304,16 +297,9 @@ def test_onnx_runtime_and_opencv_dnn_read_the_same_model_alike(tmp_path):
     from services.core.config import CellConfig
     from services.detector.inference import SHIPPED_RACK_MODEL
     from services.detector.service import RackReader
-    from sim.photos import nudged_camera
-    from sim.twin import Twin
+    from tests.conftest import twin_rack_photo
 
-    twin = Twin(CellConfig())
-    try:
-        cards = twin.deal(seed=5)
-        twin.fill_rack(cards)
-        photo = twin.render(nudged_camera(twin.geometry, [0] * 6))
-    finally:
-        twin.close()
+    photo, cards = twin_rack_photo(5)
     reads = {}
     for runtime in ("onnxruntime", "opencv"):
         config = CellConfig()

@@ -131,15 +131,9 @@ def detector(sessions, tmp_path):
 
 
 def _rack_jpeg(deck: str = "classic") -> tuple[bytes, list[str]]:
-    from sim.photos import nudged_camera
+    from tests.conftest import twin_rack_photo
 
-    twin = Twin(CellConfig())
-    try:
-        cards = twin.deal(seed=11, deck=resolve_deck(deck))
-        twin.fill_rack(cards)
-        photo = twin.render(nudged_camera(twin.geometry, [0] * 6))
-    finally:
-        twin.close()
+    photo, cards = twin_rack_photo(11, deck=resolve_deck(deck))
     return cv2.imencode(".jpg", photo)[1].tobytes(), [str(c) for c in cards]
 
 

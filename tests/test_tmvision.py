@@ -93,18 +93,12 @@ def test_each_post_is_answered_with_the_detectors_read(sessions, tmp_path):
     from services.camera.tmvision import TmVisionCamera
     from services.core.zservice import Binary, Client
     from services.detector.service import DetectorService
-    from sim.photos import nudged_camera
-    from sim.twin import Twin
+    from tests.conftest import twin_rack_photo
 
     config = tm_config()
     config = replace(config, detector=replace(config.detector, annotated_dir=str(tmp_path)))
-    twin = Twin(config)
-    try:
-        cards = twin.deal(seed=12)
-        twin.fill_rack(cards)
-        photo = jpeg(twin.render(nudged_camera(twin.geometry, [0] * 6)))
-    finally:
-        twin.close()
+    image, cards = twin_rack_photo(12)
+    photo = jpeg(image)
     detector = DetectorService(sessions(), config)
     cam = TmVisionCamera(sessions(), config)
     try:

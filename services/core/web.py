@@ -10,6 +10,7 @@ import threading
 import uvicorn
 
 from .errors import ConfigError, PokerError
+from .zservice import wait_until
 
 START_TIMEOUT_S = 10.0
 
@@ -31,11 +32,7 @@ class WebServer:
 
     def start(self) -> None:
         self.thread.start()
-        deadline = threading.Event()
-        for _ in range(int(START_TIMEOUT_S / 0.02)):
-            if self.server.started or not self.thread.is_alive():
-                break
-            deadline.wait(0.02)
+        wait_until(lambda: self.server.started or not self.thread.is_alive(), START_TIMEOUT_S)
         if not self.server.started:
             raise PokerError(f"the web server on port {self.port} did not start")
 

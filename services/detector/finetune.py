@@ -51,9 +51,10 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
 
     started = time.time()
     deck = load_deck_folder(deck_dir)
-    if minutes * 60 <= reserve_s + 60 * (data is DeckData()) + 10:
+    needed_s = reserve_s + 10 + 60 * (data == DeckData())  # the default data takes a minute to write
+    if minutes * 60 <= needed_s:
         raise ConfigError(f"--minutes {minutes:g}: too short a budget (data, export and figures take "
-                          f"{(reserve_s + 70) / 60:.1f} minutes of it)")
+                          f"{needed_s / 60:.1f} minutes of it)")
     work = Path(out) / "data"
     known = known_decks()
     log(f"fine-tuning {model} on deck {deck.name} within {minutes:g} min: writing scenes")
