@@ -34,6 +34,10 @@ class ArmBackend(Protocol):
         """Close (squeeze the suction ball) or open the gripper; return what the device observed
         ("picked AS", "released AS to rack", "none", or "unknown" where it cannot tell)."""
 
+    def vision_job(self) -> None:
+        """Run the robot's vision job: TMflow's Vision node photographs from where the arm is and
+        posts the picture to the camera service's TMvision server (camera.backend = "tmvision")."""
+
     def read(self) -> ArmReading:
         ...
 

@@ -208,6 +208,16 @@ class ArmController:
         pose = np.array(self.config.cell.photo_pose) + (np.asarray(offset, float) if offset is not None else 0.0)
         return self._run("photo_pose", [skills.Move(pose_to_matrix(pose), "photo pose")], op)
 
+    def vision_job(self) -> dict:
+        """The robot's vision job, from where the arm stands. It moves nothing, so it takes no op
+        and never holds the arm busy: the skill after a photo starts at once, and its first
+        motion waits in the backend for the job (TMflow runs one mailbox command at a time)."""
+        if self._busy.locked():
+            raise NotReady(f"the arm is busy ({self.activity}): a photo waits until it stands still")
+        started = time.monotonic()
+        self.backend.vision_job()
+        return {"done": "vision_job", "wall_s": round(time.monotonic() - started, 3)}
+
     @staticmethod
     def _check_place(place: str, index: int | None) -> None:
         if place not in PLACE_SIZES:

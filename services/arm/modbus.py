@@ -23,7 +23,7 @@ from pymodbus.constants import ExcCodes
 from pymodbus.exceptions import ModbusException
 
 from services.core.config import CellConfig
-from services.core.errors import Fault, Timeout, TransportError, UnreachablePose
+from services.core.errors import Fault, Timeout, TransportError, UnreachablePose, VisionFailed
 from . import tm_map as tm
 from .backend import ArmReading
 
@@ -227,6 +227,9 @@ class ModbusBackend:
             why = "; ".join(conditions) if conditions else error.name.lower().replace("_", " ")
             self.fault = f"the robot program stopped {code.name}: {why}"
             raise Fault(self.fault)
+        if error is tm.MailboxError.VISION_FAILED:
+            raise VisionFailed("the robot's Vision node could not deliver its photo: no answer from the external-"
+                               "detection server set in its settings (the camera service, camera.backend = tmvision)")
         raise DeviceError(f"the robot program refused {code.name}: {error.name.lower()}")
 
     def _guarded(self, code: tm.Command, target=(0.0,) * 6, speed=100, param=0) -> list[int]:
@@ -250,6 +253,9 @@ class ModbusBackend:
     def grip(self, closed: bool) -> str:
         robot = self._guarded(tm.Command.GRIP, param=int(closed))
         return tm.Observed(robot[tm.MB_OBSERVED - tm.MB_ACK]).describe()
+
+    def vision_job(self) -> None:
+        self._guarded(tm.Command.VISION_JOB)
 
     def read(self) -> ArmReading:
         return replace(self._reading, connected=self.connected, fault=self.fault)

@@ -1,5 +1,5 @@
-"""The arm service: ``{prefix}/arm/@cmd/{move,grip,get_card,photo_pose,play_card,carry,clear_fault}``
-and ``{prefix}/arm/state``. With ``arm.backend = "sim"`` it also hosts the twin's Zenoh face."""
+"""The arm service: ``{prefix}/arm/@cmd/{move,grip,get_card,photo_pose,play_card,carry,vision_job,
+clear_fault}`` and ``{prefix}/arm/state``. With ``arm.backend = "sim"`` it also hosts the twin's Zenoh face."""
 from __future__ import annotations
 
 import logging
@@ -106,6 +106,7 @@ class ArmService:
         self.service.command("play_card", lambda r: c.play_card(r.slot, r.place, r.index, r.op), PlayCardRequest)
         self.service.command("carry", lambda r: c.carry(r.slot, r.place, r.index, r.op), CarryRequest)
         self.service.command("photo_pose", lambda r: c.photo_pose(r.offset, r.op), PhotoRequest)
+        self.service.command("vision_job", c.vision_job)
         self.service.command("clear_fault", c.clear_fault)
         self._stop = threading.Event()
         self._watcher = None

@@ -48,6 +48,7 @@ class Command(enum.IntEnum):
     MOVE_LINE_POSE = 3  # Line("CAP", ...)
     GRIP = 4  # end-module DO0 = param
     CLEAR_FAULT = 5  # the program resets its error status
+    VISION_JOB = 6  # Vision_DoJob: the Vision node photographs and posts to the PC's external-detection server
 
 
 class Status(enum.IntEnum):
@@ -65,6 +66,7 @@ class MailboxError(enum.IntEnum):
     STALE_PC_HEARTBEAT = 4
     STOPPED = 5  # stop coil, e-stop, or a robot error during the motion
     NOT_CLEARED = 6  # a command while the program is in error: clear it first
+    VISION_FAILED = 7  # the Vision node failed: its photo did not reach the external-detection server
 
 
 class Observed(enum.IntEnum):

@@ -8,7 +8,7 @@ import time
 import numpy as np
 
 from services.core.config import CellConfig
-from services.core.errors import Fault
+from services.core.errors import ConfigError, Fault
 from .backend import ArmReading
 from services.core.poses import matrix_to_pose
 from .kinematics import forward_pose
@@ -48,6 +48,11 @@ class TwinBackend:
         with self._lock:
             self.robot_time += 0.3  # the gripper's travel
             return self.twin.grip(closed)
+
+    def vision_job(self) -> None:
+        raise ConfigError('the twin arm (arm.backend = "sim") runs no TMflow project, so no Vision node posts a '
+                          'photo: give it camera.backend = "sim", or drive the twin through the TM emulator '
+                          '(arm.backend = "modbus")')
 
     def read(self) -> ArmReading:
         with self._lock:

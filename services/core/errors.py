@@ -69,6 +69,13 @@ class DetectionFailed(PokerError):
     code = "detection_failed"
 
 
+class VisionFailed(PokerError):
+    """The robot's vision job ran, but its photo did not reach the camera service (TMflow's
+    Vision node got no answer from its external-detection server)."""
+
+    code = "vision_failed"
+
+
 class TransportError(PokerError, ConnectionError):
     """The link to a device is down (kept apart from faults the device itself reports)."""
 
