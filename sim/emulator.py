@@ -3,10 +3,13 @@
 running against the twin, as the TMflow project does on a real robot.
 
 Moves take the twin's robot time scaled by ``sim.emulator_time_scale``; the pose and joint
-registers follow the twin during the move. Faults can be injected for tests: e-stop, a robot
-error code, dropped connections (each drop is recorded with how far the move then was), a
-stalled robot heartbeat, the project stopped, a controller that answers every request with a
-Modbus exception.
+registers follow the twin during the move. The vision job does what TMflow's Vision node does:
+it photographs the twin from the arm's eye-in-hand camera, posts the JPEG over HTTP to the
+external-detection URL (the camera's TMvision server of the cell config; multipart form file
+``file``, ``model_id`` in the query) and waits for the server's answer. Faults can be injected
+for tests: e-stop, a robot error code, dropped connections (each drop is recorded with how far
+the move then was), a stalled robot heartbeat, the project stopped, a controller that answers
+every request with a Modbus exception, a Vision node that posts nothing.
 
 The twin is called on a worker thread, never on the event loop: the twin's lock is also taken by
 its renders (~0.5 s), and a blocked loop would stop the heartbeats and fault a healthy robot.
@@ -14,12 +17,17 @@ its renders (~0.5 s), and a blocked loop would stop the heartbeats and fault a h
 from __future__ import annotations
 
 import asyncio
+import http.client
+import json
 import logging
 import threading
 import time
+import urllib.request
+import uuid
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
+import cv2
 import numpy as np
 from pymodbus.constants import ExcCodes
 from pymodbus.simulator import DataType, SimData, SimDevice
@@ -35,6 +43,7 @@ logging.getLogger("pymodbus").setLevel(logging.WARNING)  # its debug log traces 
 log = logging.getLogger("poker.emulator")
 TICK_S = 0.01
 BIT_FCS = (1, 2, 5, 15)
+VISION_POST_TIMEOUT_S = 30.0  # the Vision node waits this long for the external-detection server's answer
 
 
 class _Stopped(Exception):
@@ -59,8 +68,13 @@ class ControllerEmulator:
         self.refusing = False
         self.executed: list[tuple[int, str]] = []  # (seq, command) of every command run, in order
         self.drops: list[dict | None] = []  # per connection drop: the move then running, or None
+        server = config.camera.tmvision  # what TMflow's Vision node is set to post to
+        self.vision_url = f"http://{server.host}:{server.port}/api/DET?model_id=cards"
+        self.vision_posting = True
+        self.vision_replies: list[dict] = []  # the server's answer to each photo posted, as TMflow shows it
         self._motion: dict | None = None  # {"seq", "done": share of the move's steps}
         self._twin_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tm-emulator-twin")
+        self._vision_worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tm-emulator-vision")
         self._pc_beat = (0, time.monotonic())
         self._busy = False
         self._latched = False  # an error stops the program's motion until CLEAR_FAULT
@@ -89,6 +103,11 @@ class ControllerEmulator:
     def refuse_requests(self, refusing: bool) -> None:
         """Answer every Modbus request with the exception 'device failure'."""
         self.refusing = refusing
+
+    def set_vision_posting(self, posting: bool) -> None:
+        """Off: the vision job runs and ends well, but posts nothing (a Vision node without
+        external detection)."""
+        self.vision_posting = posting
 
     def drop_connections(self, refuse_s: float = 0.0) -> None:
         """Close every client connection; with ``refuse_s`` also stop listening that long."""
@@ -230,6 +249,8 @@ class ControllerEmulator:
             self.executed.append((seq, code.name))
             if code is tm.Command.GRIP:
                 await self._grip(bool(h[tm.MB_PARAM]))
+            elif code is tm.Command.VISION_JOB:
+                await self._vision_job()
             elif code in (tm.Command.MOVE_PTP_POSE, tm.Command.MOVE_LINE_POSE, tm.Command.MOVE_PTP_JOINTS):
                 await self._move(seq, code, target, max(1, h[tm.MB_SPEED]))
             h[tm.MB_ERROR] = tm.MailboxError.NONE
@@ -290,6 +311,24 @@ class ControllerEmulator:
         self.motion_s += duration
         self._write_motion_time()
 
+    async def _vision_job(self) -> None:
+        if not self.vision_posting:
+            return
+        jpeg = await self._on_twin(self._photo)
+        try:
+            reply = await self._loop.run_in_executor(self._vision_worker, post_photo, self.vision_url, jpeg)
+        except (OSError, ValueError, http.client.HTTPException) as exc:  # no server, an HTTP error, not JSON
+            log.warning("the vision job's post to %s failed: %s", self.vision_url, exc)
+            raise _Stopped(tm.MailboxError.VISION_FAILED) from None
+        self.vision_replies.append(reply)
+        if not isinstance(reply, dict) or reply.get("message") != "success":
+            raise _Stopped(tm.MailboxError.VISION_FAILED)
+
+    def _photo(self) -> bytes:
+        """The eye-in-hand camera's picture from where the arm stands, as the Vision node sends it."""
+        quality = [cv2.IMWRITE_JPEG_QUALITY, self.config.camera.jpeg_quality]
+        return cv2.imencode(".jpg", self.twin.render(), quality)[1].tobytes()
+
     def _write_motion_time(self) -> None:
         for i, reg in enumerate(tm.floats_to_registers([self.motion_s])):
             self.holding[tm.MB_MOTION_S + i] = reg
@@ -302,3 +341,14 @@ class ControllerEmulator:
         self._loop.call_soon_threadsafe(self._loop.stop)
         self._thread.join(timeout=5)
         self._twin_worker.shutdown(wait=True)
+        self._vision_worker.shutdown(wait=True)
+
+
+def post_photo(url: str, jpeg: bytes) -> dict:
+    """POST ``jpeg`` as TMflow's Vision node does (multipart form file ``file``); the JSON answer."""
+    boundary = uuid.uuid4().hex
+    body = (f'--{boundary}\r\nContent-Disposition: form-data; name="file"; filename="image.jpg"\r\n'
+            f"Content-Type: image/jpeg\r\n\r\n".encode() + jpeg + f"\r\n--{boundary}--\r\n".encode())
+    request = urllib.request.Request(url, data=body, headers={"Content-Type": f"multipart/form-data; boundary={boundary}"})
+    with urllib.request.urlopen(request, timeout=VISION_POST_TIMEOUT_S) as answer:
+        return json.loads(answer.read())

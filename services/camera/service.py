@@ -1,5 +1,6 @@
 """The camera service: ``{prefix}/camera/@cmd/capture`` replies a JPEG; ``@cmd/stream``
-turns publishing of frames on ``{prefix}/camera/frame`` on or off."""
+turns publishing of frames on ``{prefix}/camera/frame`` on or off. A backend whose pictures come
+by themselves (TMvision: every photo the robot posts) has them published there as they come."""
 from __future__ import annotations
 
 import threading
@@ -39,6 +40,8 @@ class CameraService:
         self._asked = 0  # captures waiting for the backend: the stream lets them go first
         self._hz = config.camera.stream_hz
         self.service = Service(session, config.prefix, "camera", {**self._state(), "stream_error": None})
+        if hasattr(self.camera, "on_post"):
+            self.camera.on_post = self._posted
         self._stop = threading.Event()
         self.service.command("capture", self.capture)
         self.service.command("stream", self.stream, StreamRequest)
@@ -58,11 +61,17 @@ class CameraService:
             image = grab()
             self.frames += 1
             number = self.frames
+        return self._jpeg(image, frame=number)
+
+    def _jpeg(self, image, **meta) -> Binary:
         ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.config.camera.jpeg_quality])
         if not ok:
             raise BadRequest("the frame could not be encoded")
         h, w = image.shape[:2]
-        return Binary(jpeg.tobytes(), "image/jpeg", {"width": w, "height": h, "frame": number, "time": time.time()})
+        return Binary(jpeg.tobytes(), "image/jpeg", {"width": w, "height": h, **meta, "time": time.time()})
+
+    def _posted(self, image) -> None:
+        self.service.publish("frame", self._jpeg(image, posted=True))
 
     def capture(self) -> Binary:
         self._asked += 1  # only the capture worker writes it

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Callable
 
 import cv2
@@ -49,6 +50,7 @@ class TmVisionCamera:
         self._posted = threading.Condition()
         self._latest: np.ndarray | None = None
         self._count = 0
+        self._jobs = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tmvision-job")  # one vision job at a time
         self.web = WebServer(self._app(), self.settings.host, self.settings.port, "camera.tmvision.host, port")
         self.web.start()
 
@@ -112,14 +114,18 @@ class TmVisionCamera:
             return self._latest
 
     def capture(self) -> np.ndarray:
-        """Ask the robot to take a picture and wait for the one it posts next."""
+        """Ask the robot to take a picture and wait for the one it posts next. The vision job's
+        reply is not waited for: the robot's job ends only once its post is answered with the
+        detector's read, and that read may wait behind the very detect that asked this capture."""
         with self._posted:
             asked_after = self._count
-        if self.client is not None:
-            self.client.call("arm", "vision_job", {}, timeout=self.settings.timeout_s)
+        job = self._jobs.submit(self._vision_job)
+        job.add_done_callback(self._job_ended)
         deadline = time.monotonic() + self.settings.timeout_s
         with self._posted:
             while self._count == asked_after:
+                if job.done() and job.exception() is not None:
+                    raise job.exception()  # the arm refused it, or the robot's job failed
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise Timeout(f"no image from the robot's camera within {self.settings.timeout_s:g} s: TMflow's "
@@ -127,5 +133,14 @@ class TmVisionCamera:
                 self._posted.wait(left)
             return self._latest
 
+    def _vision_job(self) -> None:
+        if self.client is not None:
+            self.client.call("arm", "vision_job", {}, timeout=self.settings.timeout_s)
+
+    def _job_ended(self, job: Future) -> None:
+        with self._posted:
+            self._posted.notify_all()
+
     def close(self) -> None:
         self.web.stop()
+        self._jobs.shutdown(wait=False, cancel_futures=True)
