@@ -248,10 +248,10 @@ def test_a_killed_conductor_continues_its_round(tmp_path):
             conductor.kill()
 
 
-def modbus_cell(tmp_path: Path, stack: ExitStack, model: Path, arm_in_process: bool):
+def modbus_cell(tmp_path: Path, stack: ExitStack, model: Path, arm_in_process: bool, camera: str = ""):
     """The twin with its TM controller emulator and the services, the arm on the Modbus backend
-    (in this process, or left for the caller to start as its own process). Returns the client,
-    the config file, the twin and the emulator."""
+    (in this process, or left for the caller to start as its own process), the camera as the
+    config lines ``camera`` say. Returns the client, the config file, the twin and the emulator."""
     from services.core.config import ArmBackend
     from sim.emulator import ControllerEmulator
     from sim.service import SimService
@@ -259,7 +259,7 @@ def modbus_cell(tmp_path: Path, stack: ExitStack, model: Path, arm_in_process: b
 
     endpoint, port = f"tcp/127.0.0.1:{free_port()}", free_port()
     extra = (f'[arm]\nbackend = "modbus"\n[arm.modbus]\nport = {port}\nheartbeat_s = 0.2\n'
-             f'[sim]\nemulator_listen = ["127.0.0.1", {port}]\n')
+             f'[sim]\nemulator_listen = ["127.0.0.1", {port}]\n{camera}')
     config_path = write_config(tmp_path, model, endpoint, extra)
     config = load_config(config_path)
     assert config.arm.backend is ArmBackend.MODBUS
@@ -282,6 +282,26 @@ def test_a_full_round_through_the_modbus_backend(tmp_path):
         state = play_round(client, seed=12, timeout_s=600)
         assert state["phase"] == "done", state.get("last_error")
         check_report(json.loads(Path(state["report"]).read_text()), client.state("sim"))
+
+
+def test_a_full_round_through_the_modbus_backend_with_the_robots_own_camera(tmp_path):
+    """camera.backend = "tmvision": every photo of the round is the emulator's, posted over HTTP
+    as TMflow's Vision node posts it, published by the camera, and answered with what was read."""
+    camera = f'[camera]\nbackend = "tmvision"\n[camera.tmvision]\nport = {free_port()}\n'
+    with ExitStack() as stack:
+        client, _, _, emulator = modbus_cell(tmp_path, stack, MODEL, arm_in_process=True, camera=camera)
+        posted = []
+        stack.callback(client.session.declare_subscriber("poker/t1/camera/frame", posted.append).undeclare)
+        state = play_round(client, seed=12, timeout_s=600)
+        assert state["phase"] == "done", state.get("last_error")
+        report = json.loads(Path(state["report"]).read_text())
+        check_report(report, client.state("sim"))
+        jobs = [name for _, name in emulator.executed].count("VISION_JOB")
+        assert jobs >= 2 and wait_until(lambda: len(emulator.vision_replies) == len(posted) == jobs, 30)
+        first, final = emulator.vision_replies[0]["annotations"], emulator.vision_replies[-1]["annotations"]
+        assert sorted(a["label"] for a in first) == sorted(report["deal"])  # the rack, as the robot's screen shows it
+        assert not report["placement_check"]["left_in_rack"]
+        assert not [a for a in final if a["label"] in report["deal"] and a["score"] >= 0.5]  # the emptied rack
 
 
 def test_an_arm_service_that_dies_pauses_the_round_until_it_is_back(tmp_path):

@@ -19,7 +19,7 @@ def test_shipped_configs_load(name):
 def test_backends_selected_by_config():
     assert load_config(ROOT / "configs/sim.toml").arm.backend is ArmBackend.SIM
     real = load_config(ROOT / "configs/tm5-900.toml")
-    assert real.arm.backend is ArmBackend.MODBUS and real.camera.backend is CameraBackend.OPENCV
+    assert real.arm.backend is ArmBackend.MODBUS and real.camera.backend is CameraBackend.TMVISION
 
 
 def bad(tmp_path, text):
