@@ -357,6 +357,27 @@ class Twin:
         return self._box(pose[:3, 3], (half_mm, half_mm, 0.5), rgba, pose[:3, :3])
 
     @_locked
+    def add_board(self, pose: np.ndarray, image: np.ndarray, size_mm: tuple[float, float]) -> int:
+        """A flat printed sheet (a calibration board) at ``pose``: ``image`` upright seen from +z,
+        its top-left corner at local (-w/2, +h/2), ``size_mm`` (w, h)."""
+        w, h = size_mm[0] / 2000, size_mm[1] / 2000
+        mesh = self.workdir / f"sheet-{len(self._textures)}.obj"
+        mesh.write_text(f"v {-w} {-h} 0\nv {w} {-h} 0\nv {w} {h} 0\nv {-w} {h} 0\n"
+                        "vt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nvn 0 0 1\nf 1/1/1 2/2/1 3/3/1\nf 1/1/1 3/3/1 4/4/1\n")
+        png = mesh.with_suffix(".png")
+        cv2.imwrite(str(png), image)
+        self._textures[("sheet", str(png))] = texture = self.client.loadTexture(str(png))
+        vis = self.client.createVisualShape(pybullet.GEOM_MESH, fileName=str(mesh))
+        body = self.client.createMultiBody(0, -1, vis, (pose[:3, 3] / 1000).tolist(), _quaternion(pose[:3, :3]))
+        self.client.changeVisualShape(body, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1])
+        return body
+
+    @_locked
+    def remove(self, body: int) -> None:
+        """Take away a body added for photos (a mark, a board)."""
+        self.client.removeBody(body)
+
+    @_locked
     def segmentation(self, camera: np.ndarray) -> np.ndarray:
         """Which body each pixel of a photo from ``camera`` shows (for visibility checks)."""
         w, h = self.intrinsics.width, self.intrinsics.height

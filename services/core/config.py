@@ -206,6 +206,11 @@ class GeometryConfig:
     own frame, ``rack_distance_mm`` along the optical axis, so the photo shows them upright and
     nearly rectangular. Slots 0..5 are the lower (near) row, 6..12 the upper (far) row.
     """
+class DealKind(enum.Enum):
+    BOX = "box"  # the dealer stacks the 13 cards in the get-card box (the paper)
+    TABLE = "table"  # the dealer drops them face down anywhere in the marked deal area
+
+
 
     photo_pose: Pose = (100.0, 610.0, 250.0, 125.0, 0.0, 45.0)
     home_pose: Pose = (300.0, 100.0, 450.0, 180.0, 0.0, 90.0)
@@ -232,6 +237,12 @@ class GeometryConfig:
         if sum(self.rack_rows) != 13:
             raise Invalid("rack_rows", f"the rack holds 13 cards, the rows give {sum(self.rack_rows)}")
         if set(self.play_xy) != {"front", "middle", "back"}:
+    deal: DealKind = DealKind.BOX
+    # the marked deal area of deal = "table" (axis-aligned on the table, its centre and size, mm),
+    # and the TCP pose whose photo shows all of it
+    deal_centre: tuple[float, float] = (510.0, -350.0)
+    deal_size: tuple[Positive, Positive] = (380.0, 260.0)
+    overview_pose: Pose = (510.0, -350.0, 330.0, 180.0, 0.0, 0.0)
             raise Invalid("play_xy", "expected the places front, middle and back")
         if any(lo >= hi for lo, hi in zip(self.workspace_min, self.workspace_max)):
             raise Invalid("workspace_min", "every minimum must be below its maximum")
@@ -239,7 +250,10 @@ class GeometryConfig:
 
 @dataclass(frozen=True)
 class CalibrationConfig:
-    """The paper's camera-to-base map for photos at the photo pose: B = T C, pixels to base x, y."""
+    """The paper's camera-to-base map for photos at the photo pose (B = T C, pixels to base x, y),
+    and the camera model measured from photos of a ChArUco board (``poker-arm calibrate --board``):
+    the camera matrix, the lens distortion and the hand-eye transform (the camera frame in the
+    TCP frame, a TM pose), with the residuals it leaves at the deal area and the rack."""
 
     camera_to_base: tuple[tuple[float, float, float], ...] = ()
     residual_mm: float | None = None
@@ -252,10 +266,24 @@ class CalibrationConfig:
 
 @dataclass(frozen=True)
 class SimConfig:
+    camera_matrix: tuple[tuple[float, float, float], ...] = ()
+    distortion: tuple[float, ...] = ()
+    hand_eye: Pose | None = None
+    board_views: int = 0
+    reprojection_px: float | None = None
+    residual_deal_mm: float | None = None
+    residual_rack_mm: float | None = None
     seed: Seed = 0
     render_scale: Annotated[float, Range(0.25, 4)] = 1.0  # render this much larger, then downscale: sharp corner indices
     deck: str = "classic"  # a shipped deck, a drawn style, or a deck folder (services/core/decks.py)
     time_scale: NonNegative = 0.0  # 0: as fast as possible; 1: real time (wall time follows robot time)
+        if self.camera_matrix and len(self.camera_matrix) != 3:
+            raise Invalid("camera_matrix", "expected 3 rows of 3 numbers")
+        if bool(self.camera_matrix) != (self.hand_eye is not None):
+            raise Invalid("hand_eye" if self.camera_matrix else "camera_matrix",
+                          "the camera model needs both camera_matrix and hand_eye (poker-arm calibrate --board)")
+        if len(self.distortion) not in (0, 4, 5, 8, 12, 14):
+            raise Invalid("distortion", f"expected 4, 5, 8, 12 or 14 coefficients (OpenCV's), got {len(self.distortion)}")
     emulator_time_scale: NonNegative = 0.01  # the TM emulator's wall seconds per robot second of motion
     emulator_listen: tuple[str, int] = ("127.0.0.1", 5020)  # where poker-sim serves the TM emulator
     # where the twin hosted by the arm service keeps its world (cards, arm, sucker), so that it

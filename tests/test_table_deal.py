@@ -1,0 +1,65 @@
+"""Cards dealt anywhere (issue 19): the camera model and its ChArUco calibration, the scattered
+deal in the twin, the card backs found in the overview photo, and table-deal rounds with their holds."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.core.camera_model import CameraModel
+from services.core.config import CellConfig, load_config
+from services.core.errors import BadRequest, ConfigError
+from services.core.poses import pose_to_matrix
+
+
+def test_the_camera_model_maps_pixels_to_the_plane_they_came_from():
+    config = CellConfig()
+    model = CameraModel.nominal(config)
+    model = CameraModel(model.K, np.array([0.05, -0.02, 0.001, -0.001, 0.0]), model.hand_eye, model.size, "test")
+    tcp = pose_to_matrix(config.cell.overview_pose)
+    rng = np.random.default_rng(0)
+    points = np.c_[rng.uniform(350, 650, 20), rng.uniform(-450, -250, 20), np.full(20, 1.5)]
+    pixels = model.project(points, tcp)
+    assert np.allclose(model.to_plane(pixels, tcp, (0, 0, 1.5)), points, atol=1e-6)
+    H = model.table_homography(tcp, 1.5, (300.0, -500.0), 0.5)  # undistorted photo -> top-down picture
+    undistorted = model.K @ np.c_[np.linalg.inv(model.camera_frame(tcp))[:3] @ np.c_[points, np.ones(20)].T].T.T
+    undistorted = (undistorted[:2] / undistorted[2]).T
+    mapped = (H @ np.c_[undistorted, np.ones(20)].T).T
+    assert np.allclose(mapped[:, :2] / mapped[:, 2:] * 0.5 + (300.0, -500.0), points[:, :2], atol=1e-6)
+
+
+def test_the_charuco_calibration_on_the_twin_meets_its_residual_targets(tmp_path, capsys):
+    """Photos of the board at many arm poses; the model's residual on marks at the deal area and
+    the rack (both depths) is within 1.5 mm RMS, where the paper's affine map is not."""
+    from services.arm.cli import main
+
+    path = tmp_path / "cell.toml"
+    path.write_text('table = "t1"\n')
+    assert main(["calibrate", "--board", "--config", str(path)]) == 0
+    printed = capsys.readouterr().out
+    assert "ChArUco board" in printed and "at the deal area" in printed
+    c = load_config(path).calibration
+    assert c.board_views >= 12 and c.reprojection_px < 1.0
+    assert c.residual_deal_mm <= 1.5 and c.residual_rack_mm <= 1.5
+    assert c.residual_mm > 3 * c.residual_rack_mm  # the affine map on one plane, for comparison
+    model = CameraModel.from_config(load_config(path))
+    assert model.source == "calibrated"
+    nominal = CameraModel.nominal(CellConfig())
+    assert np.abs(model.hand_eye[:3, 3] - nominal.hand_eye[:3, 3]).max() < 2.0
+
+
+def test_a_board_never_seen_is_refused():
+    from services.arm.calibration import BoardView, calibrate_board
+
+    felt = np.full((960, 1280, 3), (40, 90, 50), np.uint8)
+    with pytest.raises(BadRequest, match="found in 0 of 5 photos"):
+        calibrate_board([BoardView(np.eye(4), felt) for _ in range(5)])
+
+
+def test_a_camera_model_needs_both_its_halves(tmp_path):
+    path = tmp_path / "cell.toml"
+    path.write_text("[calibration]\ncamera_matrix = [[800, 0, 640], [0, 800, 480], [0, 0, 1]]\n")
+    with pytest.raises(ConfigError, match="calibration.hand_eye: the camera model needs both"):
+        load_config(path)
+    path.write_text("[calibration]\ndistortion = [0.1, 0.2, 0.3]\n")
+    with pytest.raises(ConfigError, match="calibration.distortion: expected 4, 5, 8"):
+        load_config(path)
