@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import time
 from contextlib import ExitStack
 from dataclasses import replace
 
@@ -17,7 +18,7 @@ from services.core.config import CellConfig
 from services.core.zservice import Client, wait_until
 from tests.conftest import free_port
 
-PER_VERB = int(os.environ.get("FUZZ_PER_VERB", 300))  # the issue asks 2,000: FUZZ_PER_VERB=2000 (~12 min here)
+PER_VERB = int(os.environ.get("FUZZ_PER_VERB", 300))  # the issue asks 2,000: FUZZ_PER_VERB=2000 (5 min here)
 SERVICES = ("arm", "camera", "detector", "strategy", "conductor")
 NAMED = {"bad_request", "bad_config", "unreachable_pose", "not_ready", "fault", "timeout", "skill_failed",
          "detection_failed", "unknown_command", "bad_dataset", "no_such_service", "transport"}
@@ -88,7 +89,7 @@ def _verbs(client: Client) -> dict[str, list[str]]:
     return out
 
 
-@pytest.mark.timeout(900)
+@pytest.mark.timeout(max(900, PER_VERB))  # 38,000 requests (2,000 a verb) took 289 s here
 def test_every_verb_answers_generated_requests_and_nothing_dies(cell):
     client, config = cell
     verbs = _verbs(client)
@@ -96,13 +97,16 @@ def test_every_verb_answers_generated_requests_and_nothing_dies(cell):
     rng = random.Random(2026)
     session = client.session
     unanswered, unnamed, moved = [], [], []
+    slowest = (0.0, "")  # the longest answer, and to what: a figure for docs/security.md, not a test
     for service, names in verbs.items():
         for verb in names:
             key = f"{config.prefix}/{service}/@cmd/{verb}"
             for k in range(PER_VERB):
                 payload, encoding = SPECIAL[k] if k < len(SPECIAL) else _request(rng)
                 before = client.state("arm")["joints"] if service == "arm" else None
+                asked = time.perf_counter()
                 replies = list(session.get(key, payload=payload, encoding=zenoh.Encoding(encoding), timeout=30))
+                slowest = max(slowest, (time.perf_counter() - asked, key))
                 if not replies:
                     unanswered.append((key, payload[:60]))
                     continue
@@ -119,3 +123,7 @@ def test_every_verb_answers_generated_requests_and_nothing_dies(cell):
     assert not moved, moved[:5]
     for service in SERVICES + ("sim",):
         assert client.alive(service) and isinstance(client.state(service), dict)
+    count = sum(map(len, verbs.values()))
+    print(f"fuzz: {count * PER_VERB} requests, {PER_VERB} to each of {count} verbs of {len(verbs)} services, "
+          f"all answered with a result or a named error; slowest answer {slowest[0]:.2f} s ({slowest[1]}); "
+          f"every service alive and its state answering afterwards")
