@@ -20,8 +20,8 @@ import numpy as np
 
 from services.arm.kinematics import forward
 from services.core.cards import Card, full_deck, parse_card
-from services.core.cell import CARD_H, CARD_T, CARD_W, PLACE_SIZES, Geometry
-from services.core.config import CellConfig, Intrinsics
+from services.core.cell import CARD_H, CARD_T, CARD_W, PLACE_SIZES, Geometry, card_outline, face_down
+from services.core.config import CellConfig, DealKind, Intrinsics
 from services.core.errors import BadRequest, ConfigError
 from services.core.decks import Deck, resolve_deck
 from .quiet import native_output_silenced
@@ -33,15 +33,18 @@ with native_output_silenced():  # pybullet prints its build time on import
 
 CONTACT_MM = 1.5  # the cup "touches" a card within this distance of its surface
 LAND_MM = 40.0  # a released card lands in a slot or place whose pose is this close
+SQUASH_MM = 8.0  # how far the suction ball gives when pressed onto a pile of loose cards
+MISHAPS = {"double_pick": "the next pick of a loose card takes the card under it too",
+           "drop": "the next card carried off the deal area slips off the cup there"}
 
 
 @dataclass
 class CardState:
-    where: str  # box | rack | cup | play | table
+    where: str  # box | deal (loose in the deal area, face down) | rack | cup | play | table
     pose: np.ndarray  # 4x4, mm
     slot: int | None = None
     place: str | None = None
-    index: int | None = None
+    index: int | None = None  # the height in the box; in the deal area, the cards under it (its level)
 
     def to_json(self) -> dict:
         out = {"where": self.where}
@@ -51,7 +54,31 @@ class CardState:
             out["place"], out["index"] = self.place, self.index
         if self.where == "box":
             out["index"] = self.index
+        if self.where in ("deal", "table"):
+            out["x"], out["y"] = round(float(self.pose[0, 3]), 2), round(float(self.pose[1, 3]), 2)
+        if self.where == "deal":
+            out["yaw_deg"] = round(math.degrees(math.atan2(self.pose[1, 0], self.pose[0, 0])), 2)
+            out["level"] = self.index
         return out
+
+
+def scatter(rng: np.random.Generator, centre, size, count: int = 13) -> list[tuple[float, float, float]]:
+    """Where a dealer's ``count`` cards fall in the deal area: (x, y, yaw deg), each card wholly
+    inside, any rotation; later cards fall on earlier ones where they meet."""
+    out = []
+    for _ in range(count):
+        yaw = rng.uniform(0.0, 360.0)
+        c, s = abs(math.cos(math.radians(yaw))), abs(math.sin(math.radians(yaw)))
+        half = np.array([c * CARD_W + s * CARD_H, s * CARD_W + c * CARD_H]) / 2
+        lo, hi = np.asarray(centre) - np.asarray(size) / 2 + half, np.asarray(centre) + np.asarray(size) / 2 - half
+        x, y = rng.uniform(lo, hi)
+        out.append((float(x), float(y), float(yaw)))
+    return out
+
+
+def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    area, _ = cv2.intersectConvexConvex(a.astype(np.float32), b.astype(np.float32))
+    return area > 1.0  # mm^2
 
 
 def _quaternion(R: np.ndarray) -> list[float]:
@@ -76,6 +103,17 @@ def _card_obj(path: Path) -> Path:
         "f 1/1/1 2/2/1 3/3/1\nf 1/1/1 3/3/1 4/4/1\n"
         "f 5/5/2 7/7/2 6/6/2\nf 5/5/2 8/8/2 7/7/2\n")
     return path
+
+
+def _yaw(pose: np.ndarray) -> float:
+    return math.degrees(math.atan2(pose[1, 0], pose[0, 0]))
+
+
+def _pick_error(offset: np.ndarray) -> dict:
+    """How far from its centre (mm) and how turned (deg, a card's back being the same turned half
+    round) the cup took a loose card, from the card's pose in the TCP frame."""
+    turned = math.degrees(math.atan2(offset[1, 0], offset[0, 0]))
+    return {"offset_mm": round(float(np.hypot(*offset[:2, 3])), 3), "yaw_error_deg": round((turned + 90) % 180 - 90, 3)}
 
 
 def world_path(config: CellConfig) -> Path:
@@ -112,10 +150,14 @@ class Twin:
         self.gripper_closed = False
         self.attached: Card | None = None
         self._attach_offset = np.eye(4)
+        self.stuck: Card | None = None  # a second card stuck under the attached one (a double pick)
+        self._stuck_offset = np.eye(4)
+        self.mishaps: set[str] = set()  # armed for tests and benches (MISHAPS)
         self.cards: dict[Card, CardState] = {}
         self._bodies: dict[Card, int] = {}
         self._textures: dict[tuple[Card, str], int] = {}
         self.picks: dict[str, int] = {}  # how often each card was picked up, since its deal
+        self.last_pick: dict | None = None  # how far off the cup took the last loose card (_pick_error)
         self._build_scene()
         self._card_mesh = _card_obj(self.workdir / "card.obj")
         self.restored = world is not None and world.exists()
@@ -147,6 +189,13 @@ class Twin:
             h = CARD_H * cell.rack_board_fraction
             board = mid + R @ np.array([0.0, -CARD_H / 2 + h / 2 - 4, 4.0])
             self._box(board, (half_w, h / 2 + 4, 1.5), [0.75, 0.55, 0.3, 1], R)
+        if cell.deal is DealKind.TABLE:  # the deal area's corners, marked with tape 12-16 mm outside it
+            (cx, cy), (w, h) = cell.deal_centre, cell.deal_size
+            for sx in (-1, 1):
+                for sy in (-1, 1):
+                    x, y = cx + sx * (w / 2 + 14), cy + sy * (h / 2 + 14)
+                    self._box((x - sx * 10, y, z0 + 0.1), (12, 2, 0.1), [0.85, 0.85, 0.8, 1])
+                    self._box((x, y - sy * 10, z0 + 0.1), (2, 12, 0.1), [0.85, 0.85, 0.8, 1])
         urdf = write_urdf(self.workdir / "tm5_900.urdf", cell.tool[2])
         self.robot = self.client.loadURDF(str(urdf), useFixedBase=True)
 
@@ -166,10 +215,11 @@ class Twin:
     @_locked
     def deal(self, cards: list[Card] | None = None, seed: int | None = None, deck: Deck | None = None) -> list[Card]:
         """Reset the cell (arm home, every card off the table) and stack 13 cards face down in the
-        box; the last card of the list is the top one. The faces are ``deck``'s (default: the
-        config's ``sim.deck``)."""
+        box, the last card of the list the top one; with ``cell.deal = "table"``, drop them face
+        down anywhere in the deal area instead, in the list's order (``scatter``). The faces are
+        ``deck``'s (default: the config's ``sim.deck``)."""
+        rng = np.random.default_rng(seed) if seed is not None else self.rng
         if cards is None:
-            rng = np.random.default_rng(seed) if seed is not None else self.rng
             cards = [full_deck()[int(i)] for i in rng.permutation(52)[:13]]
         if len(cards) != 13 or len(set(cards)) != 13:
             raise BadRequest("a deal is 13 distinct cards")
@@ -177,7 +227,8 @@ class Twin:
             self.client.removeBody(body)
         self._bodies.clear()
         self.cards.clear()
-        self.attached = None
+        self.attached = self.stuck = None
+        self.mishaps.clear()
         self.gripper_closed = False
         deck = deck or resolve_deck(self.config.sim.deck)
         vis = self.client.createVisualShape(pybullet.GEOM_MESH, fileName=str(self._card_mesh))
@@ -187,8 +238,23 @@ class Twin:
             self.client.changeVisualShape(body, -1, textureUniqueId=self._texture(card, deck), rgbaColor=[1, 1, 1, 1])
             self._bodies[card] = body
             self._set_card(card, CardState("box", self.geometry.box_card(k), index=k))
+        if self.config.cell.deal is DealKind.TABLE:
+            for card, (x, y, yaw) in zip(cards, scatter(rng, self.config.cell.deal_centre, self.config.cell.deal_size)):
+                self._drop_loose(card, x, y, yaw)
         self._save()
         return list(cards)
+
+    def _drop_loose(self, card: Card, x: float, y: float, yaw: float) -> CardState:
+        """``card`` face down and flat at (x, y, yaw) on the table, on top of the loose cards it
+        meets: in the deal area if it lies wholly inside it, else on the table."""
+        outline = card_outline(x, y, yaw)
+        under = [s.index for c, s in self.cards.items()
+                 if c != card and s.where == "deal" and _overlap(outline, card_outline(*s.pose[:2, 3], _yaw(s.pose)))]
+        level = 1 + max(under) if under else 0
+        pose = face_down(x, y, yaw, self.config.cell.table_z + (level + 0.5) * CARD_T)
+        state = CardState("deal", pose, index=level) if self.geometry.in_deal_area(outline) else CardState("table", pose)
+        self._set_card(card, state)
+        return state
 
     # --- a world that outlives the process ------------------------------------------------------
     def _save(self) -> None:
@@ -198,7 +264,8 @@ class Twin:
                           "index": s.index} for c, s in self.cards.items()}
         world = {"cards": cards, "joints": self.joints.tolist(), "gripper_closed": self.gripper_closed,
                  "attached": str(self.attached) if self.attached else None,
-                 "attach_offset": self._attach_offset.ravel().tolist(), "picks": self.picks}
+                 "attach_offset": self._attach_offset.ravel().tolist(), "picks": self.picks,
+                 "stuck": str(self.stuck) if self.stuck else None, "stuck_offset": self._stuck_offset.ravel().tolist()}
         self.world.parent.mkdir(parents=True, exist_ok=True)
         partial = self.world.with_name(self.world.name + ".partial")
         partial.write_text(json.dumps(world))
@@ -223,6 +290,8 @@ class Twin:
         self.gripper_closed = world["gripper_closed"]
         self.attached = parse_card(world["attached"]) if world["attached"] else None
         self._attach_offset = np.array(world["attach_offset"], float).reshape(4, 4)
+        self.stuck = parse_card(world["stuck"]) if world.get("stuck") else None
+        self._stuck_offset = np.array(world.get("stuck_offset", np.eye(4).ravel().tolist()), float).reshape(4, 4)
         self.picks = dict(world["picks"])
         self.set_joints(self.joints)
 
@@ -246,12 +315,28 @@ class Twin:
             self._set_card(card, CardState("rack", pose, slot=slot))
 
     @_locked
-    def hand(self, card: Card, slot: int) -> None:
-        """A person's hand: ``card`` into rack slot ``slot``, taken off the sucker if it is there."""
+    def hand(self, card: Card, slot: int | None = None, at: tuple[float, float, float] | None = None) -> dict:
+        """A person's hand: ``card`` (taken off the sucker if it is there) into rack slot ``slot``,
+        or laid face down at ``at`` (x, y, yaw deg) on the table. Returns where it lies."""
         if self.attached == card:
-            self.attached = None
-        self._set_card(card, CardState("rack", self.geometry.slot_card(slot), slot=slot))
+            self.attached, self.stuck = self.stuck, None
+            self._attach_offset = self._stuck_offset
+        if self.stuck == card:
+            self.stuck = None
+        if at is not None:
+            state = self._drop_loose(card, *at)
+        else:
+            state = CardState("rack", self.geometry.slot_card(slot), slot=slot)
+            self._set_card(card, state)
         self._save()
+        return state.to_json()
+
+    @_locked
+    def arm_mishap(self, kind: str) -> None:
+        """Make the next pick or carry go wrong as real ones do (tests and benches): MISHAPS."""
+        if kind not in MISHAPS:
+            raise BadRequest(f"mishap {kind!r}: expected one of {', '.join(MISHAPS)}")
+        self.mishaps.add(kind)
 
     def _set_card(self, card: Card, state: CardState) -> None:
         self.cards[card] = state
@@ -270,7 +355,18 @@ class Twin:
             self.client.resetJointState(self.robot, i, q)
         if self.attached is not None:
             self._set_card(self.attached, CardState("cup", self.tcp @ self._attach_offset))
+            if self.stuck is not None:
+                self._set_card(self.stuck, CardState("cup", self.tcp @ self._stuck_offset))
+            if "drop" in self.mishaps and not self._over_deal_area(self.tcp[:3, 3]):
+                self.mishaps.discard("drop")
+                card, self.attached = self.attached, None
+                pose = self.cards[card].pose
+                self._drop_loose(card, pose[0, 3], pose[1, 3], _yaw(pose))
         self._save()
+
+    def _over_deal_area(self, point) -> bool:
+        (cx, cy), (w, h) = self.config.cell.deal_centre, self.config.cell.deal_size
+        return abs(point[0] - cx) <= w / 2 and abs(point[1] - cy) <= h / 2
 
     @_locked
     def grip(self, closed: bool) -> str:
@@ -285,26 +381,60 @@ class Twin:
         was_closed, self.gripper_closed = self.gripper_closed, closed
         if closed and not was_closed and self.attached is not None:
             card, self.attached = self.attached, None
+            if self.stuck is not None:  # the card stuck under it falls off first, where it is
+                stuck, self.stuck = self.stuck, None
+                pose = self.cards[stuck].pose
+                self._drop_loose(stuck, pose[0, 3], pose[1, 3], _yaw(pose))
             state = self._landing(self.cards[card].pose)
             self._set_card(card, state)
             return f"released {card} to {state.where}"
         if not closed and was_closed and self.attached is None:
             card = self._touched_card()
             if card is not None:
+                under = self._stuck_under(card) if "double_pick" in self.mishaps else None
+                was = self.cards[card]
                 self.attached = card
-                self._attach_offset = np.linalg.inv(self.tcp) @ self.cards[card].pose
-                self._set_card(card, CardState("cup", self.cards[card].pose))
+                self._attach_offset = np.linalg.inv(self.tcp) @ was.pose
+                self._set_card(card, CardState("cup", was.pose))
                 self.picks[str(card)] = self.picks.get(str(card), 0) + 1
+                if was.where == "deal":
+                    self.last_pick = {"card": str(card), **_pick_error(self._attach_offset)}
+                if under is not None:
+                    self.mishaps.discard("double_pick")
+                    self.stuck = under
+                    self._stuck_offset = np.linalg.inv(self.tcp) @ self.cards[under].pose
+                    self._set_card(under, CardState("cup", self.cards[under].pose))
+                    return f"picked {card} and {under}"
                 return f"picked {card}"
         return "none"
 
+    def _stuck_under(self, card: Card) -> Card | None:
+        """The highest loose card under ``card`` (the one that sticks to it in a double pick)."""
+        state = self.cards[card]
+        if state.where != "deal":
+            return None
+        outline = card_outline(*state.pose[:2, 3], _yaw(state.pose))
+        under = [(s.index, c) for c, s in self.cards.items() if c != card and s.where == "deal" and s.index < state.index
+                 and _overlap(outline, card_outline(*s.pose[:2, 3], _yaw(s.pose)))]
+        return max(under)[1] if under else None
+
     def _touched_card(self) -> Card | None:
-        """The card under the cup: the nearest surface within CONTACT_MM, only a top card of a stack."""
+        """The card under the cup: the nearest surface within CONTACT_MM, only a top card of a stack;
+        pressed onto loose cards (the ball gives up to SQUASH_MM), the top one of those under it."""
         tip = self.tcp[:3, 3]
+        loose = []
+        for card, state in self.cards.items():
+            if state.where == "deal":
+                local = np.linalg.inv(state.pose) @ np.append(tip, 1.0)
+                top = state.pose[2, 3] + CARD_T / 2
+                if abs(local[0]) <= CARD_W / 2 and abs(local[1]) <= CARD_H / 2 and top - SQUASH_MM <= tip[2] <= top + CONTACT_MM:
+                    loose.append((state.index, card))
+        if loose:
+            return max(loose)[1]
         best, best_dist = None, CONTACT_MM
         box_top = max((s.index for s in self.cards.values() if s.where == "box"), default=-1)
         for card, state in self.cards.items():
-            if state.where == "cup" or (state.where == "box" and state.index != box_top):
+            if state.where in ("cup", "deal") or (state.where == "box" and state.index != box_top):
                 continue
             local = np.linalg.inv(state.pose) @ np.append(tip, 1.0)
             inside = abs(local[0]) <= CARD_W / 2 and abs(local[1]) <= CARD_H / 2
@@ -335,7 +465,9 @@ class Twin:
     def state(self) -> dict:
         return {"cards": {str(c): s.to_json() for c, s in self.cards.items()},
                 "gripper": "closed" if self.gripper_closed else "open",
-                "attached": str(self.attached) if self.attached else None, "picks": dict(self.picks)}
+                "attached": str(self.attached) if self.attached else None, "picks": dict(self.picks),
+                "stuck": str(self.stuck) if self.stuck else None, "last_pick": self.last_pick,
+                "mishaps": sorted(self.mishaps)}
 
     @_locked
     def render(self, camera: np.ndarray | None = None, size: float = 1.0) -> np.ndarray:

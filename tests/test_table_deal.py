@@ -63,3 +63,44 @@ def test_a_camera_model_needs_both_its_halves(tmp_path):
     path.write_text("[calibration]\ndistortion = [0.1, 0.2, 0.3]\n")
     with pytest.raises(ConfigError, match="calibration.distortion: expected 4, 5, 8"):
         load_config(path)
+
+
+def table_config(**cell) -> CellConfig:
+    from dataclasses import replace
+    from services.core.config import DealKind
+
+    config = CellConfig()
+    return replace(config, cell=replace(config.cell, deal=DealKind.TABLE, **cell))
+
+
+@pytest.fixture
+def table_twin():
+    from sim.twin import Twin
+
+    twin = Twin(table_config())
+    yield twin
+    twin.close()
+
+
+def test_the_twin_deals_face_down_anywhere_in_the_area_from_a_seed(table_twin):
+    from services.core.cell import card_outline
+    from sim.twin import _overlap
+
+    assert CellConfig().cell.deal.value == "box"  # the paper's box stays the default
+    cards = table_twin.deal(seed=5)
+    dealt = [str(c) for c in cards]
+    world = table_twin.state()["cards"]
+    assert table_twin.deal(seed=5) == cards and table_twin.state()["cards"] == world
+    assert {w["where"] for w in world.values()} == {"deal"}
+    g = table_twin.geometry
+    outlines = {c: card_outline(w["x"], w["y"], w["yaw_deg"]) for c, w in world.items()}
+    assert all(g.in_deal_area(o) for o in outlines.values())
+    overlaps = 0
+    for k, (card, c) in enumerate(zip(dealt, cards)):  # a card lies on every earlier card it meets, one card higher
+        below = [world[d]["level"] for d in dealt[:k] if _overlap(outlines[card], outlines[d])]
+        assert world[card]["level"] == (1 + max(below) if below else 0)
+        overlaps += bool(below)
+        assert table_twin.cards[c].pose[2, 3] == pytest.approx((world[card]["level"] + 0.5) * 0.3)
+    assert overlaps >= 3
+    yaws = np.array([w["yaw_deg"] for w in world.values()])
+    assert np.ptp(yaws % 180) > 60  # any rotation

@@ -24,6 +24,22 @@ DOWN = np.diag([1.0, -1.0, -1.0])  # tool z pointing down, tool x along base x
 NUDGES = ([0, 0, 0, 0, 0, 0], [6, -6, 0, 0, 0, 0], [-6, 6, 0, 0, 0, 0], [0, 0, 8, 0, 0, 0], [4, 4, -5, 0, 0, 1])
 
 
+def face_down(x: float, y: float, yaw_deg: float, z: float) -> np.ndarray:
+    """Pose (4x4) of a card lying face down, its x axis (the width) at ``yaw_deg`` in the base frame."""
+    yaw = math.radians(yaw_deg)
+    T = np.eye(4)
+    T[:3, :3] = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]]) @ DOWN
+    T[:3, 3] = (x, y, z)
+    return T
+
+
+def card_outline(x: float, y: float, yaw_deg: float) -> np.ndarray:
+    """[4, 2]: the corners (mm, base x, y) of a card lying flat at (x, y) turned ``yaw_deg``."""
+    yaw = math.radians(yaw_deg)
+    u, v = np.array([math.cos(yaw), math.sin(yaw)]) * CARD_W / 2, np.array([-math.sin(yaw), math.cos(yaw)]) * CARD_H / 2
+    return np.array([(x, y) - u - v, (x, y) + u - v, (x, y) + u + v, (x, y) - u + v])
+
+
 @dataclass(frozen=True)
 class Geometry:
     config: GeometryConfig
@@ -73,17 +89,25 @@ class Geometry:
     def box_card(self, height_index: int) -> np.ndarray:
         """Pose of the card ``height_index`` cards up the stack in the get-card box (face down)."""
         x, y = self.config.box_xy
-        T = np.eye(4)
-        yaw = math.radians(self.config.box_yaw_deg)
-        T[:3, :3] = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]]) @ DOWN
-        T[:3, 3] = (x, y, self.config.table_z + (height_index + 0.5) * CARD_T)
-        return T
+        return face_down(x, y, self.config.box_yaw_deg, self.config.table_z + (height_index + 0.5) * CARD_T)
 
     def box_touch(self, cards_in_box: int) -> np.ndarray:
         """TCP pose touching the top card of a stack of ``cards_in_box``."""
         T = self.box_card(cards_in_box - 1).copy()  # a face-down card: its z already points down
         T[2, 3] += CARD_T / 2
         return T
+
+    def loose_touch(self, x: float, y: float, yaw_deg: float) -> np.ndarray:
+        """TCP pose pressing on a loose card at (x, y) in the deal area, the wrist turned to its
+        ``yaw_deg`` (or half a turn from it, whichever is nearer the box's: a card's back is the
+        same either way round); the ball gives on a pile, so it aims at a single card's top."""
+        box = self.config.box_yaw_deg
+        yaw = box + (yaw_deg - box + 90) % 180 - 90
+        return face_down(x, y, yaw, self.config.table_z + CARD_T)
+
+    def in_deal_area(self, outline: np.ndarray) -> bool:
+        (cx, cy), (w, h) = self.config.deal_centre, self.config.deal_size
+        return bool(np.all(np.abs(np.asarray(outline) - (cx, cy)) <= (w / 2, h / 2)))
 
     def place_card(self, place: str, index: int) -> np.ndarray:
         """Pose of card ``index`` of a hand on the table, face up."""
