@@ -82,14 +82,22 @@ def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
 
 
 def _quaternion(R: np.ndarray) -> list[float]:
-    w = math.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    x = math.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2
-    y = math.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2
-    z = math.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2
-    x = math.copysign(x, R[2, 1] - R[1, 2])
-    y = math.copysign(y, R[0, 2] - R[2, 0])
-    z = math.copysign(z, R[1, 0] - R[0, 1])
-    return [x, y, z, w]
+    """[x, y, z, w] of a rotation matrix, from its largest component (exact at half turns too,
+    where the signs of the others cannot come from the antisymmetric part alone)."""
+    m = np.asarray(R, float)
+    w2, x2, y2, z2 = (1 + m[0, 0] + m[1, 1] + m[2, 2], 1 + m[0, 0] - m[1, 1] - m[2, 2],
+                      1 - m[0, 0] + m[1, 1] - m[2, 2], 1 - m[0, 0] - m[1, 1] + m[2, 2])
+    k = int(np.argmax([w2, x2, y2, z2]))
+    r = math.sqrt(max((w2, x2, y2, z2)[k], 0.0)) * 2  # 4 times the largest component
+    if k == 0:
+        q = [(m[2, 1] - m[1, 2]) / r, (m[0, 2] - m[2, 0]) / r, (m[1, 0] - m[0, 1]) / r, r / 4]
+    elif k == 1:
+        q = [r / 4, (m[0, 1] + m[1, 0]) / r, (m[0, 2] + m[2, 0]) / r, (m[2, 1] - m[1, 2]) / r]
+    elif k == 2:
+        q = [(m[0, 1] + m[1, 0]) / r, r / 4, (m[1, 2] + m[2, 1]) / r, (m[0, 2] - m[2, 0]) / r]
+    else:
+        q = [(m[0, 2] + m[2, 0]) / r, (m[1, 2] + m[2, 1]) / r, r / 4, (m[1, 0] - m[0, 1]) / r]
+    return q
 
 
 def _card_obj(path: Path) -> Path:

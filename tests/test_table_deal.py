@@ -104,3 +104,47 @@ def test_the_twin_deals_face_down_anywhere_in_the_area_from_a_seed(table_twin):
     assert overlaps >= 3
     yaws = np.array([w["yaw_deg"] for w in world.values()])
     assert np.ptp(yaws % 180) > 60  # any rotation
+
+
+def inset(card: dict, mm: float) -> np.ndarray:
+    """A loose card's outline shrunk by ``mm`` on every side (its back's pattern, inside the border)."""
+    yaw = np.radians(card["yaw_deg"])
+    u, v = np.array([np.cos(yaw), np.sin(yaw)]), np.array([-np.sin(yaw), np.cos(yaw)])
+    w, h = 63 / 2 - mm, 88 / 2 - mm
+    c = np.array([card["x"], card["y"]])
+    return np.array([c - w * u - h * v, c + w * u - h * v, c + w * u + h * v, c - w * u + h * v])
+
+
+@pytest.mark.parametrize("seed", [1, 4, 9])
+def test_card_backs_are_found_on_overlapping_cards_in_twin_renders(table_twin, seed, tmp_path):
+    """Every card nothing covers is found whole, centre within 1.5 mm and yaw within 0.5 degrees;
+    a card found whole has no card over its pattern; a covered card is seen only in part."""
+    import cv2
+    from services.core.cell import card_outline
+    from services.core.tabletop import EDGE_MM, MISSING_MM2, find_cards
+    from sim.twin import _overlap
+
+    table_twin.deal(seed=seed)
+    world = table_twin.state()["cards"]
+    tcp = pose_to_matrix(table_twin.config.cell.overview_pose)
+    photo = table_twin.render(table_twin.geometry.camera_frame(tcp))
+    view = find_cards(photo, CameraModel.nominal(table_twin.config), tcp, table_twin.geometry)
+    cv2.imwrite(str(tmp_path / "found.png"), view.picture)
+    outlines = {c: card_outline(w["x"], w["y"], w["yaw_deg"]) for c, w in world.items()}
+    above = {c: [d for d in world if world[d]["level"] > world[c]["level"] and _overlap(outlines[c], outlines[d])]
+             for c in world}
+    uncovered = {c for c in world if not above[c]}
+    assert len(uncovered) >= 2 and len(view.tops) >= len(uncovered)
+    matched = set()
+    for found in view.tops:
+        card = min(world, key=lambda c: np.hypot(world[c]["x"] - found.x, world[c]["y"] - found.y))
+        w = world[card]
+        assert np.hypot(w["x"] - found.x, w["y"] - found.y) < 1.5
+        assert abs((found.yaw_deg - w["yaw_deg"] + 90) % 180 - 90) < 0.5
+        # at most a corner or a sliver along an edge under another card (not told apart from a whole back)
+        assert sum(cv2.intersectConvexConvex(inset(w, 3.0 + EDGE_MM).astype(np.float32),
+                                             outlines[d].astype(np.float32))[0] for d in above[card]) <= MISSING_MM2
+        matched.add(card)
+    assert uncovered <= matched
+    parts = [c for c in view.cards if not c.top]  # a card across another may show it in two parts
+    assert parts and all(part.visible_mm2 < 63 * 88 for part in parts)
