@@ -1,86 +1,40 @@
 """A cell no stranger can drive: the router, the arm with its twin, and the other services on three
 hosts of their own (Linux network namespaces joined by veth pairs to a bridge on the router's host,
-addresses inside the namespaces only), TLS with mutual authentication, the router's default-deny
-access control from ``poker-certs``, and a stranger on a fourth host."""
+addresses inside the namespaces only: tests/netns.py), TLS with mutual authentication, the router's
+default-deny access control from ``poker-certs``, a reader with the zenoh CLI and a stranger on a
+fourth host. The faults between these hosts are tests/test_network_faults.py."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
-import time
-from pathlib import Path
+import shutil
 
 import pytest
 
 from services.core.certs import access_control, add_identity, init, write_acl
 from tests.conftest import ROOT
+from tests.netns import HOSTS, PORT, ROUTER, SERVICE_HOST, SecureCell, network_hosts
 
-PORT = 7447
-HOSTS = {"r": "10.99.0.1", "a": "10.99.0.2", "s": "10.99.0.3", "x": "10.99.0.4"}  # router, arm, services, stranger
-SERVICE_HOST = {"arm": "a", "camera": "s", "detector": "s", "strategy": "s", "conductor": "s"}
-LIMIT_S = 90
-
-def sh(*args: str) -> None:
-    subprocess.run(args, check=True, capture_output=True, timeout=20)
+MOVE = {"pose": [100.0, 610.0, 270.0, 125.0, 0.0, 45.0]}  # 20 mm above the photo pose: a move the arm makes
 
 
 @pytest.fixture
 def hosts():
-    """Four namespaces on a bridge in the router's; removed afterwards, whatever happened."""
-    tag = f"pk{os.getpid() % 100000}"
-    names = {h: f"{tag}{h}" for h in HOSTS}
-    try:
-        for name in names.values():
-            sh("ip", "netns", "add", name)
-            sh("ip", "-n", name, "link", "set", "lo", "up")
-        router = names["r"]
-        sh("ip", "-n", router, "link", "add", "br0", "type", "bridge")
-        sh("ip", "-n", router, "addr", "add", f"{HOSTS['r']}/24", "dev", "br0")
-        sh("ip", "-n", router, "link", "set", "br0", "up")
-        for h in ("a", "s", "x"):
-            inner, outer = f"{tag}{h}i", f"{tag}{h}o"
-            sh("ip", "link", "add", inner, "type", "veth", "peer", "name", outer)
-            sh("ip", "link", "set", inner, "netns", names[h])
-            sh("ip", "link", "set", outer, "netns", router)
-            sh("ip", "-n", router, "link", "set", outer, "master", "br0", "up")
-            sh("ip", "-n", names[h], "addr", "add", f"{HOSTS[h]}/24", "dev", inner)
-            sh("ip", "-n", names[h], "link", "set", inner, "up")
-        yield names
-    finally:
-        for name in names.values():
-            subprocess.run(["ip", "netns", "del", name], capture_output=True, timeout=20)
+    with network_hosts() as made:
+        yield made
 
 
-def identity_config(tmp: Path, certs: Path, name: str, extra: str = "") -> Path:
-    endpoint = f"tls/{HOSTS['r']}:{PORT}"
-    text = (f'[zenoh]\nmode = "client"\nconnect = ["{endpoint}"]\n'
-            f'[zenoh.tls]\nca = "{certs / "ca.pem"}"\ncertificate = "{certs / f"{name}.pem"}"\nkey = "{certs / f"{name}.key"}"\n'
-            f'[conductor]\njournal = "{tmp / "journal.sqlite"}"\nout_dir = "{tmp / "round"}"\n'
-            f'[detector]\nannotated_dir = "{tmp / "det"}"\n' + extra)
-    path = tmp / f"{name}.toml"
-    path.write_text(text)
-    return path
-
-
-def in_host(ns: str, *args: str, **kwargs) -> subprocess.Popen:
-    return subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, *args], cwd=ROOT, start_new_session=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kwargs)
-
-
-def run_in_host(ns: str, script: str) -> dict:
-    done = subprocess.run(["ip", "netns", "exec", ns, sys.executable, "-c", script], cwd=ROOT, capture_output=True,
-                          text=True, timeout=LIMIT_S)
-    assert done.returncode == 0, done.stderr[-2000:]
-    return json.loads(done.stdout.strip().splitlines()[-1])
-
-
-CLIENT = """
-import json, time
-from services.core.config import load_config
-from services.core.zservice import open_session
-config = load_config({config!r})
-"""
+def zenoh_cli(cell: SecureCell, identity: str, *command: str) -> list[str]:
+    """The zenoh CLI (zenoh-cli) on the stranger's host with ``identity``'s pair, as docs/security.md
+    gives it; the lines it printed. Its errors go to stderr with exit code 0, so any is a failure."""
+    tls = "transport/link/tls"
+    done = cell.hosts.run("x", shutil.which("zenoh"), "--mode", "client", "--connect", ROUTER,
+                          "--cfg", "scouting/multicast/enabled:false", "--cfg", "queries_default_timeout:3000",
+                          "--cfg", f"{tls}/root_ca_certificate:{cell.certs / 'ca.pem'}",
+                          "--cfg", f"{tls}/connect_certificate:{cell.certs / f'{identity}.pem'}",
+                          "--cfg", f"{tls}/connect_private_key:{cell.certs / f'{identity}.key'}",
+                          "--cfg", f"{tls}/enable_mtls:true", *command)
+    assert done.returncode == 0 and "rror" not in done.stderr, (done.stdout, done.stderr[-2000:])
+    return done.stdout.splitlines()
 
 
 def test_roles_give_each_identity_only_what_it_needs(tmp_path):
@@ -98,49 +52,51 @@ def test_roles_give_each_identity_only_what_it_needs(tmp_path):
     assert {"id": "tablet", "cert_common_names": ["tablet"]} in subjects
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(300)
 def test_a_round_across_hosts_and_a_stranger_who_cannot_steer(hosts, tmp_path):
-    certs = tmp_path / "certs"
-    init(certs, (HOSTS["r"],))
-    acl = write_acl(certs)
-    router_cfg = identity_config(tmp_path, certs, "router", f'[router]\nlisten = ["tls/{HOSTS["r"]}:{PORT}"]\nacl = "{acl}"\n')
-    procs = [in_host(hosts["r"], "-m", "services.core.router", "--config", str(router_cfg))]
-    try:
-        time.sleep(1.0)
-        for service, host in SERVICE_HOST.items():
-            module = f"services.{service}.cli" if service != "conductor" else "services.conductor.cli"
-            procs.append(in_host(hosts[host], "-m", module, "--config", str(identity_config(tmp_path, certs, service))))
-        operator = identity_config(tmp_path, certs, "operator")
-        result = run_in_host(hosts["s"], CLIENT.format(config=str(operator)) + """
-from services.core.zservice import Client, wait_until
-with open_session(config.zenoh) as s:
-    c = Client(s, config.prefix)
-    assert wait_until(lambda: all(c.alive(n) for n in ("arm", "camera", "detector", "strategy", "conductor")), 60, 0.3)
-    c.call("conductor", "start", {"seed": 7}, timeout=10)
-    deadline = time.time() + 120
-    while time.time() < deadline and c.state("conductor")["phase"] not in ("done", "failed", "aborted"):
-        time.sleep(0.3)
-    state = c.state("conductor")
-    print(json.dumps({"phase": state["phase"], "error": state.get("last_error")}))
-""")
-        assert result["phase"] == "done", result
-        reader = identity_config(tmp_path, certs, "reader")
-        seen = run_in_host(hosts["x"], CLIENT.format(config=str(reader)) + """
+    cell = SecureCell(hosts, tmp_path)
+    operator = cell.console("s", "operator")
+    assert operator.alive(*SERVICE_HOST)
+    operator.call("conductor", "start", {"seed": 7})
+    end = operator.wait("conductor", 150, match={"phase": "done"}, has=("report",), ends={"phase": ["failed", "aborted"]})
+    assert end["matched"], end["state"]
+
+    # the reader reads every service's state with the zenoh CLI ...
+    states = dict(line.split(" ", 1) for line in zenoh_cli(cell, "reader", "get", "-s", "poker/t1/*/state",
+                                                            "--decoder", "text", "--line", "{key} {value}"))
+    assert set(states) == {f"poker/t1/{s}/state" for s in (*SERVICE_HOST, "sim")}
+    assert json.loads(states["poker/t1/conductor/state"])["phase"] == "done"
+    world = tmp_path / "journal.sqlite.twin.json"  # the twin's world, kept by the arm's host
+    joints = json.loads(world.read_text())["joints"]
+    # ... but its move, and every other command of every service, gets no reply, and nothing moves
+    assert zenoh_cli(cell, "reader", "get", "-s", "poker/t1/arm/@cmd/move", "-v", json.dumps(MOVE),
+                     "--encoder", "text", "--decoder", "text") == []
+    verbs = {service: operator.verbs(service) for service in (*SERVICE_HOST, "sim")}
+    assert "move" in verbs["arm"] and "start" in verbs["conductor"] and "deal" in verbs["sim"], verbs
+    seen = cell.hosts.python("x", f"""
+import json, time
+from services.core.config import load_config
+from services.core.zservice import open_session
+config = load_config({str(cell.config("reader"))!r})
 with open_session(config.zenoh) as s, open_session(config.zenoh) as impostor:
-    def keys(selector):
-        return [str(r.ok.key_expr) for r in s.get(selector, timeout=3) if r.ok is not None]
-    fake = impostor.declare_queryable("poker/t1/arm/state", lambda q: q.reply(q.key_expr, b'{"fake": 1}'))
+    def keys(selector, payload=None):
+        return [str(r.ok.key_expr if r.ok is not None else r.err) for r in s.get(selector, payload=payload, timeout=3)]
+    fake = impostor.declare_queryable("poker/t1/arm/state", lambda q: q.reply(q.key_expr, b'{{"fake": 1}}'))
     time.sleep(0.5)
     arm_states = [r.ok.payload.to_bytes().decode() for r in s.get("poker/t1/arm/state", timeout=3) if r.ok]
-    print(json.dumps({"state": keys("poker/t1/conductor/state"), "move": keys("poker/t1/arm/@cmd/move"),
-                      "any_cmd": keys("poker/t1/*/@cmd/*"), "everything": keys("poker/**"),
-                      "fake_answered": any("fake" in a for a in arm_states)}))
+    answered = {{f"{{service}}/{{verb}}": keys(f"poker/t1/{{service}}/@cmd/{{verb}}", b"{{}}")
+                for service, names in {verbs!r}.items() for verb in names}}
+    print(json.dumps({{"answered": {{k: v for k, v in answered.items() if v}}, "any_cmd": keys("poker/t1/*/@cmd/*"),
+                      "everything": keys("poker/**"), "fake_answered": any("fake" in a for a in arm_states)}}))
 """)
-        assert seen["state"] == ["poker/t1/conductor/state"]
-        assert seen["move"] == seen["any_cmd"] == seen["everything"] == [] and not seen["fake_answered"]
-        other = tmp_path / "other-ca"
-        init(other)  # a stranger's own authority, with an "operator" of its own
-        stranger = run_in_host(hosts["x"], f"""
+    assert seen == {"answered": {}, "any_cmd": [], "everything": [], "fake_answered": False}
+    assert json.loads(world.read_text())["joints"] == joints  # the twin: the arm has not moved
+    operator.call("arm", "move", MOVE, timeout=30)  # the same request from one who may steer does move it
+    assert json.loads(world.read_text())["joints"] != joints
+
+    other = tmp_path / "other-ca"
+    init(other)  # a stranger's own authority, with an "operator" of its own
+    stranger = cell.hosts.python("x", f"""
 import json
 from services.core.config import TlsConfig, ZenohConfig, ZenohMode
 from services.core.zservice import open_session
@@ -151,21 +107,10 @@ def attempt(endpoint, tls=None):
     except Exception as exc:
         return "refused: " + str(exc)[:80]
 forged = TlsConfig("{other / 'ca.pem'}", "{other / 'operator.pem'}", "{other / 'operator.key'}")
-print(json.dumps({{"plain": attempt("tcp/{HOSTS['r']}:{PORT}"), "no_certificate": attempt("tls/{HOSTS['r']}:{PORT}"),
-                  "other_ca": attempt("tls/{HOSTS['r']}:{PORT}", forged)}}))
+print(json.dumps({{"plain": attempt("tcp/{HOSTS['r']}:{PORT}"), "no_certificate": attempt("{ROUTER}"),
+                  "other_ca": attempt("{ROUTER}", forged)}}))
 """)
-        assert all(str(v).startswith("refused") for v in stranger.values()), stranger
-    finally:
-        for proc in reversed(procs):
-            try:
-                os.killpg(proc.pid, 15)
-            except ProcessLookupError:
-                pass
-        for proc in procs:
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, 9)
+    assert all(str(v).startswith("refused") for v in stranger.values()), stranger
 
 
 def test_the_shipped_secure_config_loads_with_real_identities(tmp_path):
@@ -178,4 +123,5 @@ def test_the_shipped_secure_config_loads_with_real_identities(tmp_path):
     (tmp_path / "secure.toml").write_text(text)
     config = load_config(tmp_path / "secure.toml")
     assert config.zenoh.tls.certificate.endswith("arm.pem") and config.router.acl.endswith("acl.json5")
+    assert config.zenoh.lease_s < 5  # a cable pulled for 5 s is noticed: the round holds, saying why
     zenoh_config(config.zenoh)  # Zenoh accepts the TLS settings

@@ -146,8 +146,10 @@ def _own(p: str, name: str, spaces=()) -> list[dict]:
     # ``**`` never matches the verbatim chunk ``@cmd``: the verbs are named on their own
     space = [f"{p}/{s}/{tail}" for s in (name, *spaces) for tail in ("**", "@cmd/*")]
     mine = space + [f"{p}/@alive/{s}" for s in (name, *spaces)]
+    # a query reaches a service only where its key lies inside one of these, and ``*/state`` (every
+    # service's state at once, as a reader asks it) lies inside no service's own space
     return [_rule(f"own-{name}", ["ingress"], ["declare_queryable", "put", "delete", "liveliness_token", "reply"], mine),
-            _rule(f"own-asked-{name}", ["egress"], ["query"], space)]
+            _rule(f"own-asked-{name}", ["egress"], ["query"], space + [f"{p}/*/state"])]
 
 
 def _calls(p: str, who: str, keys) -> list[dict]:

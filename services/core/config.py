@@ -55,6 +55,9 @@ class ZenohConfig:
     multicast_scouting: bool = False
     config_file: str | None = None
     tls: TlsConfig | None = None  # plain TCP when absent (the one-machine default)
+    # a link that carries nothing this long is taken as lost (its services' liveliness goes, pending
+    # calls end at once): Zenoh's 10 s, shorter where a cut cable must stop a round sooner
+    lease_s: Annotated[float, Range(0.5, 60)] = 10.0
 
     def check(self) -> None:
         for key in ("listen", "connect"):
@@ -198,6 +201,11 @@ class ConductorConfig:
     out_dir: str = "runs/latest"
 
 
+class DealKind(enum.Enum):
+    BOX = "box"  # the dealer stacks the 13 cards in the get-card box (the paper)
+    TABLE = "table"  # the dealer drops them face down anywhere in the marked deal area
+
+
 @dataclass(frozen=True)
 class GeometryConfig:
     """Where things are in the cell, base frame, mm / deg. Poses are TCP (suction cup tip) poses.
@@ -206,11 +214,6 @@ class GeometryConfig:
     own frame, ``rack_distance_mm`` along the optical axis, so the photo shows them upright and
     nearly rectangular. Slots 0..5 are the lower (near) row, 6..12 the upper (far) row.
     """
-class DealKind(enum.Enum):
-    BOX = "box"  # the dealer stacks the 13 cards in the get-card box (the paper)
-    TABLE = "table"  # the dealer drops them face down anywhere in the marked deal area
-
-
 
     photo_pose: Pose = (100.0, 610.0, 250.0, 125.0, 0.0, 45.0)
     home_pose: Pose = (300.0, 100.0, 450.0, 180.0, 0.0, 90.0)
@@ -229,6 +232,12 @@ class DealKind(enum.Enum):
     play_xy: dict[str, tuple[float, float]] = field(default_factory=lambda: {
         "front": (600.0, 140.0), "middle": (505.0, 175.0), "back": (410.0, 175.0)})
     play_pitch_mm: Positive = 70.0
+    deal: DealKind = DealKind.BOX
+    # the marked deal area of deal = "table" (axis-aligned on the table, its centre and size, mm),
+    # and the TCP pose whose photo shows all of it
+    deal_centre: tuple[float, float] = (510.0, -350.0)
+    deal_size: tuple[Positive, Positive] = (380.0, 260.0)
+    overview_pose: Pose = (510.0, -350.0, 330.0, 180.0, 0.0, 0.0)
     approach_mm: Annotated[float, Range(5, 300)] = 50.0
     workspace_min: Vec3 = (-300.0, -700.0, -2.0)
     workspace_max: Vec3 = (900.0, 900.0, 1000.0)
@@ -237,12 +246,6 @@ class DealKind(enum.Enum):
         if sum(self.rack_rows) != 13:
             raise Invalid("rack_rows", f"the rack holds 13 cards, the rows give {sum(self.rack_rows)}")
         if set(self.play_xy) != {"front", "middle", "back"}:
-    deal: DealKind = DealKind.BOX
-    # the marked deal area of deal = "table" (axis-aligned on the table, its centre and size, mm),
-    # and the TCP pose whose photo shows all of it
-    deal_centre: tuple[float, float] = (510.0, -350.0)
-    deal_size: tuple[Positive, Positive] = (380.0, 260.0)
-    overview_pose: Pose = (510.0, -350.0, 330.0, 180.0, 0.0, 0.0)
             raise Invalid("play_xy", "expected the places front, middle and back")
         if any(lo >= hi for lo, hi in zip(self.workspace_min, self.workspace_max)):
             raise Invalid("workspace_min", "every minimum must be below its maximum")
@@ -258,14 +261,6 @@ class CalibrationConfig:
     camera_to_base: tuple[tuple[float, float, float], ...] = ()
     residual_mm: float | None = None
     points: int = 0
-
-    def check(self) -> None:
-        if self.camera_to_base and len(self.camera_to_base) != 3:
-            raise Invalid("camera_to_base", "expected 3 rows of 3 numbers")
-
-
-@dataclass(frozen=True)
-class SimConfig:
     camera_matrix: tuple[tuple[float, float, float], ...] = ()
     distortion: tuple[float, ...] = ()
     hand_eye: Pose | None = None
@@ -273,10 +268,10 @@ class SimConfig:
     reprojection_px: float | None = None
     residual_deal_mm: float | None = None
     residual_rack_mm: float | None = None
-    seed: Seed = 0
-    render_scale: Annotated[float, Range(0.25, 4)] = 1.0  # render this much larger, then downscale: sharp corner indices
-    deck: str = "classic"  # a shipped deck, a drawn style, or a deck folder (services/core/decks.py)
-    time_scale: NonNegative = 0.0  # 0: as fast as possible; 1: real time (wall time follows robot time)
+
+    def check(self) -> None:
+        if self.camera_to_base and len(self.camera_to_base) != 3:
+            raise Invalid("camera_to_base", "expected 3 rows of 3 numbers")
         if self.camera_matrix and len(self.camera_matrix) != 3:
             raise Invalid("camera_matrix", "expected 3 rows of 3 numbers")
         if bool(self.camera_matrix) != (self.hand_eye is not None):
@@ -284,6 +279,14 @@ class SimConfig:
                           "the camera model needs both camera_matrix and hand_eye (poker-arm calibrate --board)")
         if len(self.distortion) not in (0, 4, 5, 8, 12, 14):
             raise Invalid("distortion", f"expected 4, 5, 8, 12 or 14 coefficients (OpenCV's), got {len(self.distortion)}")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    seed: Seed = 0
+    render_scale: Annotated[float, Range(0.25, 4)] = 1.0  # render this much larger, then downscale: sharp corner indices
+    deck: str = "classic"  # a shipped deck, a drawn style, or a deck folder (services/core/decks.py)
+    time_scale: NonNegative = 0.0  # 0: as fast as possible; 1: real time (wall time follows robot time)
     emulator_time_scale: NonNegative = 0.01  # the TM emulator's wall seconds per robot second of motion
     emulator_listen: tuple[str, int] = ("127.0.0.1", 5020)  # where poker-sim serves the TM emulator
     # where the twin hosted by the arm service keeps its world (cards, arm, sucker), so that it

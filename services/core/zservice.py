@@ -32,6 +32,7 @@ def zenoh_config(settings: ZenohConfig, sections: dict[str, str] | None = None) 
     conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    conf.insert_json5("transport/link/tx/lease", json.dumps(round(settings.lease_s * 1000)))
     if settings.tls:
         tls = settings.tls
         conf.insert_json5("transport/link/tls", json.dumps({
@@ -195,8 +196,6 @@ class Service:
             raise Invalid("", f"request is not valid JSON: {exc}") from None
         except RecursionError:
             raise Invalid("", "request nests too deep to be read") from None
-        except RecursionError:
-            raise Invalid("", "request is nested too deeply to be a command") from None
         if not isinstance(body, dict):
             raise Invalid("", f"request must be a JSON object, got {type(body).__name__}")
         if request is None:
