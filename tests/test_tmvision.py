@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from services.core.config import CameraBackend, CellConfig, TmVisionConfig, load_config
-from services.core.errors import RemoteError
+from services.core.errors import NotReady, RemoteError
 from services.core.zservice import Binary, Client, wait_until
 from tests.conftest import ROOT, free_port
 
@@ -72,9 +72,11 @@ def test_tmflow_checks_and_malformed_posts_are_answered_and_the_server_stays_up(
     assert "are not an image" in request(f"{base}/api/DET?model_id=m", garbage, kind3)["result"]
     assert request(f"{base}/api/DET?model_id=m", b"plain bytes")["message"] == "fail"
     assert cam.latest is None  # nothing malformed became a frame
+    with pytest.raises(NotReady, match="no picture from the robot's camera yet"):
+        cam.preview()
     reply = request(f"{base}/api/DET?model_id=m", body, kind)
     assert reply["message"] == "success" and reply["annotations"] == []  # no detector on this bus: an empty read
-    assert cam.latest.shape == (48, 64, 3)
+    assert cam.latest.shape == (48, 64, 3) and cam.preview() is cam.latest  # the stream shows it, asks for nothing
 
 
 def test_each_post_is_answered_with_the_detectors_read(sessions, tmp_path):

@@ -168,3 +168,22 @@ def test_play_says_its_seed_and_at_once_how_to_answer_a_waiting_round(up_cell, t
     assert done.returncode == 0 and 'abort: {"aborting": true}' in done.stdout, done.stderr
     assert play.proc.wait(timeout=60) == 1
     play.wait_for("round ended aborted")
+
+
+def test_the_cameras_tmvision_port_in_use_is_named_before_anything_starts():
+    from dataclasses import replace
+
+    from services.conductor.supervise import Supervisor, check_free
+    from services.core.config import CameraBackend, CellConfig, TmVisionConfig
+    from services.core.errors import PokerError
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        config = CellConfig()
+        config = replace(config, camera=replace(config.camera, backend=CameraBackend.TMVISION,
+                                                tmvision=TmVisionConfig(port=port)))
+        supervisor = Supervisor(config, None, "tcp/127.0.0.1:0", ("camera",))
+        with pytest.raises(PokerError, match=f"port {port} on 127.0.0.1 \\(the camera's TMvision server\\) is in use"):
+            check_free(supervisor.ports())

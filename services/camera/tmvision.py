@@ -24,7 +24,7 @@ from starlette.responses import JSONResponse
 from starlette.routing import Route
 
 from services.core.config import CellConfig
-from services.core.errors import PokerError, Timeout
+from services.core.errors import NotReady, PokerError, Timeout
 from services.core.web import WebServer
 from services.core.zservice import Binary, Client
 
@@ -132,6 +132,14 @@ class TmVisionCamera:
                                   f"Vision node must post to {self.url}")
                 self._posted.wait(left)
             return self._latest
+
+    def preview(self) -> np.ndarray:
+        """The stream's frame: the robot's latest posted picture. Asking the robot for a picture per
+        frame would run a vision job per frame between the round's own."""
+        image = self.latest
+        if image is None:
+            raise NotReady(f"no picture from the robot's camera yet (TMflow's Vision node posts to {self.url})")
+        return image
 
     def _vision_job(self) -> None:
         if self.client is not None:

@@ -17,7 +17,7 @@ import subprocess
 import time
 from dataclasses import dataclass, field
 
-from services.core.config import ArmBackend, CellConfig
+from services.core.config import ArmBackend, CameraBackend, CellConfig
 from services.core.errors import PokerError
 
 RESTARTS = 5  # a child dying this often within RESTART_WINDOW_S stops the cell
@@ -84,6 +84,8 @@ class Supervisor:
             ports["the page"] = (self.config.view.host, self.config.view.port)
         if "sim" in names and emulated(self.config):
             ports["the TM emulator"] = tuple(self.config.sim.emulator_listen)
+        if "camera" in names and self.config.camera.backend is CameraBackend.TMVISION:
+            ports["the camera's TMvision server"] = (self.config.camera.tmvision.host, self.config.camera.tmvision.port)
         return ports
 
     def start(self) -> None:
