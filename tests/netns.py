@@ -12,6 +12,7 @@ has a time limit.
 """
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import selectors
@@ -30,6 +31,7 @@ SERVICE_HOST = {"arm": "a", "camera": "s", "detector": "s", "strategy": "s", "co
 PORT = 7447
 ROUTER = f"tls/{HOSTS['r']}:{PORT}"
 LIMIT_S = 90  # one command run on a host, one answer of a console
+_made = itertools.count()  # several sets of hosts in one test run never share a name
 
 
 def sh(*args: str) -> None:
@@ -101,7 +103,7 @@ class Hosts:
 @contextmanager
 def network_hosts() -> Iterator[Hosts]:
     """Four hosts on a bridge in the router's namespace; removed afterwards, whatever happened."""
-    hosts = Hosts(f"pk{os.getpid() % 100000}")
+    hosts = Hosts(f"pk{os.getpid() % 100000}{next(_made) % 100}")
     try:
         for name in hosts.names.values():
             sh("ip", "netns", "add", name)
@@ -176,7 +178,7 @@ class SecureCell:
 
 class Console:
     """A person's Zenoh session on a host, asked one JSON line at a time, answered one JSON line
-    at a time in the console's log (``call``, ``alive``, ``wait``)."""
+    at a time in the console's log (``call``, ``state``, ``verbs``, ``alive``, ``wait``)."""
 
     def __init__(self, proc: subprocess.Popen, log: Path):
         self.proc, self.log, self._read = proc, log, 0

@@ -8,10 +8,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from services.core.zservice import Binary, Client, Service
+from services.core.zservice import Binary, Client, Service, wait_until
 from .pictures import hands_picture
 
 SKILL_TIMEOUT_S = 120.0
+LINK_SETTLE_S = 1.0  # how long a link is looked at before it is taken as still there
 
 
 class ZenohCell:
@@ -57,6 +58,13 @@ class ZenohCell:
 
     def alive(self, service):
         return self.client.alive(service)
+
+    def linked(self) -> bool:
+        """Whether this session is still connected to a router or a peer, asked when a call got no
+        answer: a call cut by the loss of the conductor's own link ends a few milliseconds before
+        the lost link leaves the session's list, so a link still listed is looked at a while."""
+        info = self.client.session.info
+        return not wait_until(lambda: not (list(info.routers_zid()) or list(info.peers_zid())), LINK_SETTLE_S, 0.02)
 
     def world(self) -> dict:
         """The twin's state; only a round the twin dealt asks, so its absence is an error."""

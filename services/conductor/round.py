@@ -36,6 +36,7 @@ class Cell(Protocol):
     def carry(self, to: dict, op: str) -> dict: ...
     def arm_state(self) -> dict: ...
     def alive(self, service: str) -> bool: ...
+    def linked(self) -> bool: ...  # whether the conductor itself reaches the cell (its router)
     def world(self) -> dict: ...
     def show(self, round_state: dict) -> dict: ...
 
@@ -53,6 +54,7 @@ class Hold:
     reason: str
     service: str | None = None  # resume by itself when this service is back
     fault: bool = False  # resume by itself when the arm's fault is cleared
+    name: str | None = None  # what kind of hold, for those who answer it: "link_lost", "card_unknown"
 
 
 CHECKED_AGAINST = {
@@ -110,6 +112,7 @@ class Round:
         self._asking = threading.Lock()
         self._awaiting: str | None = None  # what a person's confirm answers now: "read" or "approval"
         self.round_id: int | None = None
+        self.holds: list[dict] = []  # every hold of the round, journaled: what it waited for, how long
         self.state: dict = {"phase": "idle", "step": None, "cards": [], "arrangement": None, "last_error": None,
                             "timings": {}, "round": None, "hold": None}
 
@@ -164,6 +167,7 @@ class Round:
         request, facts = record["request"], record["facts"]
         self._token = request.get("token", "")
         self.state["timings"] = facts.get("timings", {})
+        self.holds = facts.get("holds", [])
         cards = self.journal.last_cards(round_id) or [{"card": None, "where": "box", "slot": None} for _ in range(13)]
         self._publish(round=round_id, cards=cards, arrangement=facts.get("arrangement"), last_error=None)
         try:
@@ -267,6 +271,20 @@ class Round:
             result = self._call(skill.name, action, settle=lambda exc: None)
             if result is not None:
                 return result
+
+    def _card_unknown(self, skill: Skill, exc: PokerError) -> dict | None:
+        """The arm went out of reach while it moved a card, and the conductor still reaches the
+        cell: where the card is now, nobody here knows, so the round waits for a person and does
+        not guess. Once the arm answers again it is asked what the same op did (its record
+        answers: done, still running, or cut), or a person says the card is in its place."""
+        card, target = skill.card or "its card", describe(skill.target)
+        self._settled = False
+        self._wait(Hold(f"{skill.name}: the arm went out of reach in the middle of it ({exc}): where {card} is now "
+                        f"(on the sucker, dropped, or {target}) is unknown, and the round does not guess. Once the "
+                        f"arm answers again the round asks it what this op did; or put {card} {target} by hand and "
+                        f"confirm; or abort. {ANSWERS}", service="arm", name="card_unknown"),
+                   "waiting_for_person", awaiting="settle")
+        return {"done": skill.name, "settled": f"a person put {card} {target}"} if self._settled else None
 
     def _settle_by_person(self, skill: Skill, why: str) -> dict:
         card, target, source = skill.card or "its card", describe(skill.target), describe(skill.source)
@@ -379,7 +397,8 @@ class Round:
         if done and done["status"] == "done":
             return done["detail"]
         self.journal.start_step(self.round_id, name, {})
-        result = self._call(name, action, settle=(lambda exc: self._settle(skill, exc)) if skill else None)
+        result = self._call(name, action, settle=(lambda exc: self._settle(skill, exc)) if skill else None,
+                            lost=(lambda exc: self._card_unknown(skill, exc)) if skill else None)
         if moved is not None:
             moved()
         self.journal.finish_step(self.round_id, name, result, self.state["cards"])
@@ -387,17 +406,28 @@ class Round:
         return result
 
     def _call(self, name: str, action: Callable[[], dict],
-              settle: Callable[[RemoteError], dict | None] | None = None) -> dict | None:
+              settle: Callable[[RemoteError], dict | None] | None = None,
+              lost: Callable[[PokerError], dict | None] | None = None) -> dict | None:
         """``action``, retried after every hold until it succeeds or the round is aborted; an
-        ``interrupted`` skill goes to ``settle``, whose answer is returned."""
+        ``interrupted`` skill goes to ``settle``, a card move whose arm was there when asked and
+        then went out of reach to ``lost``; an answer of theirs is returned (None: run ``action``
+        again, as it was)."""
+        service = SERVICE_OF_STEP.get(name.split()[0])
         while True:
             self._checkpoint()
             self._publish(step=name)
+            asked = lost is not None and self.cell.alive(service)  # a card move sent to an arm that is there
             try:
                 return action()
             except (NoSuchService, Timeout) as exc:
-                service = SERVICE_OF_STEP.get(name.split()[0])
-                self._wait(Hold(f"{name}: {exc}", service=service))
+                if not self.cell.linked():
+                    self._wait(Hold(f"{name}: the conductor lost its link to the cell ({exc}); the round goes on "
+                                    f"by itself once the link is back and the {service} answers again",
+                                    service=service, name="link_lost"))
+                elif not asked:
+                    self._wait(Hold(f"{name}: {exc}", service=service))
+                elif (result := lost(exc)) is not None:
+                    return result
             except RemoteError as exc:
                 if exc.code == "interrupted" and settle is not None:
                     return settle(exc)
@@ -424,7 +454,11 @@ class Round:
         previous = self.state["phase"]
         self._resume.clear()
         self._ask(awaiting)
-        self._publish(phase=phase, hold={"reason": hold.reason}, last_error=hold.reason)
+        record = {"step": self.state["step"], "phase": phase, "name": hold.name, "reason": hold.reason,
+                  "since": time.time(), "until": None}
+        self.holds.append(record)
+        self.journal.set_fact(self.round_id, "holds", self.holds)
+        self._publish(phase=phase, hold={"reason": hold.reason, "name": hold.name}, last_error=hold.reason)
         try:
             while not self._resume.wait(0.2):
                 self._halt_if_asked()
@@ -435,6 +469,8 @@ class Round:
                     break
         finally:
             self._ask(None)
+            record["until"] = time.time()
+            self.journal.set_fact(self.round_id, "holds", self.holds)
         self._halt_if_asked()
         self._publish(phase=previous, hold=None)
 

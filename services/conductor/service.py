@@ -87,6 +87,7 @@ class ConductorService:
                                 self.config.detector.accept_confidence)
         report = {"round": round_id, "deal": facts.get("deal"), "read": facts.get("read"),
                   "arrangement": facts["arrangement"], "final": final, "timings": facts.get("timings", {}),
+                  "holds": facts.get("holds", []),
                   "every_card_placed": check["every_card_placed"], "placement_check": check}
         self.out_dir.mkdir(parents=True, exist_ok=True)
         (self.out_dir / "round.json").write_text(json.dumps(report, indent=2))
