@@ -14,7 +14,7 @@ import numpy as np
 
 from services.core.cell import PLACE_SIZES, Geometry
 from services.core.config import CellConfig
-from services.core.errors import BadRequest, Fault, Interrupted, NotReady, SkillFailed, UnreachablePose
+from services.core.errors import BadRequest, DoublePick, Fault, Interrupted, NotReady, SkillFailed, UnreachablePose
 from . import skills
 from .backend import ArmBackend, ArmReading
 from .ops import OpsRecord
@@ -152,6 +152,8 @@ class ArmController:
             seen = self.backend.grip(step.closed)
             if seen not in ("none", "unknown"):
                 events.append(seen)
+            if step.single and " and " in seen:
+                raise DoublePick(f"{step.label}: the sucker took more than one card ({seen.removeprefix('picked ')})")
             if step.expect and seen != "unknown" and not step.satisfied_by(seen):
                 wanted = step.expect + (f" to {step.to}" if step.to else "")
                 raise SkillFailed(f"{step.label}: expected the sucker to have {wanted} a card, "
@@ -175,6 +177,14 @@ class ArmController:
         if not 1 <= stack <= 13:
             raise BadRequest(f"stack {stack}: the get-card box holds 1..13 cards")
         return self._run(f"get_card {slot}", skills.get_card(self.geometry, slot, stack), op)
+
+    def take_card(self, slot: int, x: float, y: float, yaw_deg: float, op: str | None = None) -> dict:
+        """A loose card at (x, y), turned ``yaw_deg``, from the deal area into rack slot ``slot``."""
+        _check_slot(slot)
+        return self._run(f"take_card ({x:.0f}, {y:.0f}) -> {slot}", skills.take_loose(self.geometry, slot, x, y, yaw_deg), op)
+
+    def overview_pose(self, op: str | None = None) -> dict:
+        return self._run("overview_pose", skills.overview(self.geometry), op)
 
     def play_card(self, slot: int, place: str, index: int, op: str | None = None) -> dict:
         _check_slot(slot)

@@ -78,6 +78,25 @@ class PhotoRequest:
 
 
 @dataclass(frozen=True)
+class TakeCardRequest:
+    """A loose card of the deal area (cell.deal = "table") at (x, y) mm, turned yaw_deg, into ``slot``."""
+
+    slot: int
+    x: float
+    y: float
+    yaw_deg: float
+    op: str | None = None
+
+    def check(self) -> None:
+        _check_rotations((0, 0, 0, 0, 0, self.yaw_deg), "yaw_deg")
+
+
+@dataclass(frozen=True)
+class OpRequest:
+    op: str | None = None
+
+
+@dataclass(frozen=True)
 class PlayCardRequest:
     slot: int
     place: str
@@ -106,6 +125,8 @@ class ArmService:
         self.service.command("play_card", lambda r: c.play_card(r.slot, r.place, r.index, r.op), PlayCardRequest)
         self.service.command("carry", lambda r: c.carry(r.slot, r.place, r.index, r.op), CarryRequest)
         self.service.command("photo_pose", lambda r: c.photo_pose(r.offset, r.op), PhotoRequest)
+        self.service.command("take_card", lambda r: c.take_card(r.slot, r.x, r.y, r.yaw_deg, r.op), TakeCardRequest)
+        self.service.command("overview_pose", lambda r: c.overview_pose(r.op), OpRequest)
         self.service.command("vision_job", c.vision_job)
         self.service.command("clear_fault", c.clear_fault)
         self._stop = threading.Event()

@@ -25,6 +25,7 @@ class Grip:
     expect: str | None = None  # "picked" or "released": what the sucker must report
     label: str = ""
     to: str | None = None  # where a released card must land: "rack" or "play"
+    single: bool = False  # a pick that must take one card only ("picked A and B" is a double pick)
 
     def satisfied_by(self, seen: str) -> bool:
         return seen.startswith(self.expect or "") and (self.to is None or seen.endswith(f" to {self.to}"))
@@ -80,6 +81,27 @@ def get_card(g: Geometry, slot: int, stack: int) -> list[Step]:
         Move(_shifted(shake_at, dx), "shake"),
         Move(_shifted(shake_at, -dx), "shake"),
         Move(above, "above the get-card box"),
+        *carry_to_rack(g, slot),
+    ]
+
+
+def overview(g: Geometry) -> list[Step]:
+    """To the pose whose photo shows the whole deal area (cell.deal = "table")."""
+    return [_via(g.config.overview_pose, "overview pose")]
+
+
+def take_loose(g: Geometry, slot: int, x: float, y: float, yaw_deg: float) -> list[Step]:
+    """Squeeze, come down over the loose card at (x, y) with the wrist turned to its yaw, press
+    on it and release to suck it (one card only), lift it straight up, carry it to rack slot
+    ``slot`` through the middle position as get-card does."""
+    touch = g.loose_touch(x, y, yaw_deg)
+    above = raised(touch, g.config.approach_mm)
+    return [
+        Grip(True, label="squeeze the suction ball"),
+        Move(above, "above the loose card"),
+        Move(touch, "press on the loose card"),
+        Grip(False, expect="picked", single=True, label="release the ball: suck the card"),
+        Move(above, "lift the card"),
         *carry_to_rack(g, slot),
     ]
 

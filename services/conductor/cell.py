@@ -8,6 +8,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from services.core.camera_model import CameraModel
+from services.core.cell import Geometry
+from services.core.config import CellConfig
+from services.core.images import decode_image
+from services.core.poses import pose_to_matrix
+from services.core.tabletop import find_cards
 from services.core.zservice import Binary, Client, Service, wait_until
 from .pictures import hands_picture
 
@@ -16,10 +22,14 @@ LINK_SETTLE_S = 1.0  # how long a link is looked at before it is taken as still 
 
 
 class ZenohCell:
-    def __init__(self, client: Client, service: Service, out_dir: Path):
+    def __init__(self, client: Client, service: Service, out_dir: Path, config: CellConfig = CellConfig()):
         self.client = client
         self.service = service
         self.out_dir = Path(out_dir)
+        self.geometry = Geometry(config.cell)
+        self.camera_model = CameraModel.from_config(config)  # measured by poker-arm calibrate --board, else nominal
+        self._max_pixels = 4 * config.camera.intrinsics.width * config.camera.intrinsics.height
+        self._looks = 0
         self._annotated: bytes | None = None
         self._lock = threading.Lock()
         self._sub = client.session.declare_subscriber(f"{client.prefix}/detector/annotated", self._on_annotated)
@@ -36,6 +46,23 @@ class ZenohCell:
 
     def get_card(self, slot, op):
         return self.client.call("arm", "get_card", {"slot": slot, "op": op}, timeout=SKILL_TIMEOUT_S)
+
+    def look_at_table(self, op: str) -> dict:
+        """The overview pose, a photo, the card backs found in it (mapped to the base frame through
+        the camera model at the pose the arm reports); the outlines written as a picture."""
+        self.client.call("arm", "overview_pose", {"op": op}, timeout=SKILL_TIMEOUT_S)
+        tcp = pose_to_matrix(self.client.state("arm")["pose"])
+        frame = self.client.call("camera", "capture", timeout=30)
+        view = find_cards(decode_image(frame.data, self._max_pixels), self.camera_model, tcp, self.geometry)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self._looks += 1
+        picture = self.out_dir / f"table-{self._looks:02d}.jpg"
+        cv2.imwrite(str(picture), view.picture)
+        return {"cards": [c.to_json() for c in view.cards], "picture": str(picture)}
+
+    def take_card(self, slot: int, card: dict, op: str) -> dict:
+        request = {"slot": slot, "x": card["x"], "y": card["y"], "yaw_deg": card["yaw_deg"], "op": op}
+        return self.client.call("arm", "take_card", request, timeout=SKILL_TIMEOUT_S)
 
     def photo_pose(self, offset, op):
         return self.client.call("arm", "photo_pose", {"offset": offset, "op": op}, timeout=SKILL_TIMEOUT_S)

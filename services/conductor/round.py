@@ -34,6 +34,8 @@ class Cell(Protocol):
     def arrange(self, cards: list[str], slots: dict[str, int]) -> dict: ...
     def play_card(self, slot: int, place: str, index: int, op: str) -> dict: ...
     def carry(self, to: dict, op: str) -> dict: ...
+    def look_at_table(self, op: str) -> dict: ...  # cell.deal = "table": the cards seen in the deal area
+    def take_card(self, slot: int, card: dict, op: str) -> dict: ...  # a loose card seen there into ``slot``
     def arm_state(self) -> dict: ...
     def alive(self, service: str) -> bool: ...
     def linked(self) -> bool: ...  # whether the conductor itself reaches the cell (its router)
@@ -187,15 +189,19 @@ class Round:
         deal = self._phase("dealing", "deal", lambda: self._step("deal", lambda: {
             "dealt": self.cell.deal(request.get("seed"), request.get("cards"))}))
         dealt = deal.get("dealt")
+        table = request.get("deal") == "table"
         if dealt:
             self.journal.set_fact(rid, "deal", dealt)
-            for k, entry in enumerate(self.state["cards"]):
-                if entry["where"] == "box":
-                    entry["card"] = dealt[12 - k]  # the last card dealt lies on top
+        for k, entry in enumerate(self.state["cards"]):
+            if entry["where"] == "box" and table:
+                entry["where"] = "deal"  # loose in the deal area: which card is which, nobody knows yet
+            elif entry["where"] == "box" and dealt:
+                entry["card"] = dealt[12 - k]  # the last card dealt lies on top
+        get = self._take_from_table if table else self.cell.get_card
         for slot in range(13):
             self._phase("getting", "get_cards", lambda s=slot: self._step(
-                f"get {s}", lambda: self.cell.get_card(s, self._op(f"get {s}")),
-                moved=lambda s=s: self._card_to(s, {"where": "rack", "slot": s}), skill=self._get_skill(s)))
+                f"get {s}", lambda: get(s, self._op(f"get {s}")),
+                moved=lambda s=s: self._card_to(s, {"where": "rack", "slot": s}), skill=self._get_skill(s, get)))
         read = self._read_cards()
         arrangement = self._phase("arranging", "arrange", lambda: self._step(
             "arrange", lambda: self.cell.arrange([read[s] for s in range(13)], {read[s]: s for s in range(13)})))
@@ -215,9 +221,56 @@ class Round:
         self.journal.set_fact(rid, "shown", shown)
         self._final_look()
 
-    def _get_skill(self, slot: int) -> Skill:
-        return Skill(f"get {slot}", self.state["cards"][slot]["card"], {"where": "box"},
-                     {"where": "rack", "slot": slot}, lambda op: self.cell.get_card(slot, op), {"slot": slot})
+    def _get_skill(self, slot: int, get: Callable[[int, str], dict]) -> Skill:
+        source = {"where": "deal" if get == self._take_from_table else "box"}
+        return Skill(f"get {slot}", self.state["cards"][slot]["card"], source,
+                     {"where": "rack", "slot": slot}, lambda op: get(slot, op), {"slot": slot})
+
+    def _take_from_table(self, slot: int, op: str) -> dict:
+        """cell.deal = "table": a new photo of the deal area (cards shift), the first card found
+        whole (nothing on it) taken into ``slot``. A card that cannot be found, a double pick, or a
+        card that left the sucker on its way: a named hold for a person, never a guess."""
+        while True:
+            look = self._call(f"get {slot} look", lambda: self.cell.look_at_table(self._op(f"look {slot} {time.time():.3f}")))
+            tops = [c for c in look["cards"] if c["top"]]
+            self._publish(table={"picture": look["picture"], "whole": len(tops), "in_part": len(look["cards"]) - len(tops)})
+            if not tops:
+                self._wait(Hold(f"get {slot}: {13 - slot} cards are still to be racked, but none lies whole in the deal "
+                                f"area ({len(look['cards'])} seen in part; {look['picture']}): lay them face down in the "
+                                f"area, not all under one another, and resume", name="card_not_found"), "waiting_for_person")
+                continue
+            try:
+                result = self.cell.take_card(slot, tops[0], op)
+            except RemoteError as exc:
+                if exc.code == "double_pick":
+                    self._wait(Hold(f"get {slot}: double pick: {exc.message}. Take the cards off the sucker, lay them face "
+                                    "down in the deal area and resume", name="double_pick"), "waiting_for_person")
+                elif exc.code == "skill_failed" and "released" in exc.message:
+                    self._card_left_the_sucker(slot)
+                else:
+                    raise
+                continue
+            picked = [e.split()[1] for e in result.get("events", []) if e.startswith("picked ")]
+            self.state["cards"][slot]["card"] = picked[0] if picked else None
+            return result
+
+    def _card_left_the_sucker(self, slot: int) -> None:
+        """The card was not on the sucker at the rack. Fallen back into the deal area, it is just
+        looked for again; anywhere else (or where there is no world to ask) a person is asked."""
+        try:
+            world = self.cell.world() if self.cell.alive("sim") else None
+        except PokerError:
+            world = None
+        if world is not None:
+            off = {c: w for c, w in world["cards"].items() if w["where"] == "table"}
+            if not off:
+                return
+            where = "; ".join(f"{c} at ({w['x']:.0f}, {w['y']:.0f}) mm" for c, w in off.items())
+            why = f"it fell off the sucker outside the deal area: {where}"
+        else:
+            why = "it left the sucker on the way"
+        self._wait(Hold(f"get {slot}: the card is not in rack slot {slot}: {why}. Lay it face down in the deal area "
+                        "and resume", name="card_dropped"), "waiting_for_person")
 
     def _play_skill(self, name: str, slot: int, place: str, index: int) -> Skill:
         return Skill(name, self.state["cards"][slot]["card"], {"where": "rack", "slot": slot},

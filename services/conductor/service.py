@@ -42,7 +42,7 @@ class ConductorService:
         self.out_dir = Path(out_dir or config.conductor.out_dir)
         self.journal = Journal(config.conductor.journal)
         self.service = Service(session, config.prefix, "conductor", {"phase": "idle", "round": None})
-        self.cell = ZenohCell(Client(session, config.prefix), self.service, self.out_dir)
+        self.cell = ZenohCell(Client(session, config.prefix), self.service, self.out_dir, config)
         self.round: Round | None = None
         self._thread: threading.Thread | None = None
         self._last_phase = None
@@ -101,7 +101,8 @@ class ConductorService:
         if self._thread is not None and self._thread.is_alive():
             raise NotReady(self._running())
         cards = [str(c) for c in parse_cards(request.cards, count=13)] if request.cards is not None else None
-        round_id = self.journal.new_round({"seed": request.seed, "cards": cards, "token": secrets.token_hex(4)})
+        round_id = self.journal.new_round({"seed": request.seed, "cards": cards, "token": secrets.token_hex(4),
+                                           "deal": self.config.cell.deal.value})
         self._launch(round_id)
         return {"round": round_id}
 

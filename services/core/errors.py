@@ -52,6 +52,12 @@ class SkillFailed(PokerError):
     code = "skill_failed"
 
 
+class DoublePick(SkillFailed):
+    """The sucker took two cards at once (the twin's sucker knows; a real cell sees it in the next photo)."""
+
+    code = "double_pick"
+
+
 class Interrupted(PokerError):
     """A skill was cut in the middle (its process died): where its card is now is not known to
     the one who ran it, so it is never run again blindly."""

@@ -84,6 +84,7 @@ def find_cards(photo: np.ndarray, model: CameraModel, tcp: np.ndarray, g: Geomet
     light = (lab[..., 0] > 175) & (np.abs(lab[..., 1] - 128) < 18) & (np.abs(lab[..., 2] - 128) < 18)
     pattern = (card & ~light).astype(np.uint8)
     pattern = cv2.morphologyEx(pattern, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    pattern = cv2.morphologyEx(pattern, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))  # notches of a compressed photo
     count, labels, stats, _ = cv2.connectedComponentsWithStats(pattern, connectivity=4)
     found = []
     for k in range(1, count):
