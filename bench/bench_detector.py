@@ -26,8 +26,8 @@ import numpy as np
 from services.core.config import CellConfig
 from services.core.decks import resolve_deck
 from services.detector.dataset import load_dataset
-from services.detector.evaluation import evaluate_dataset, rack_read_rate
-from services.detector.inference import RUNTIMES, SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_MODEL, Model
+from services.detector.evaluation import evaluate_dataset, rack_read_rates
+from services.detector.inference import RUNTIMES, SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_MODEL, SHIPPED_RACK_MODEL, Model
 from services.detector.service import RackReader
 from services.detector.synthetic import write_yolo_dataset
 
@@ -68,7 +68,7 @@ def sample_photo(deck: str) -> np.ndarray:
 
     twin = Twin(CellConfig())
     try:
-        return rack_photo(twin, np.random.default_rng(0), (resolve_deck(deck),))[0]
+        return rack_photo(twin, np.random.default_rng(0), (resolve_deck(deck),)).photo
     finally:
         twin.close()
 
@@ -129,6 +129,8 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=100, help="fresh scenes per deck")
     parser.add_argument("--photos", type=int, default=1000, help="twin rack photos, shared among the held-out decks")
     parser.add_argument("--seed", type=int, default=2026)
+    parser.add_argument("--table-photos", type=int, default=200, help="twin photos of the default table")
+    parser.add_argument("--corners", default="", help="the corner classifier (default: the shipped one)")
     parser.add_argument("--skip-map", action="store_true", help="only the rack reads and the times")
     parser.add_argument("--skip-times", action="store_true", help="leave the runtime and service timings out")
     args = parser.parse_args()
@@ -149,8 +151,10 @@ def main() -> None:
         print_table("drawn styles (trained)", map_per_deck(model, TRAINED_STYLES, decks_dir, args.scenes))
         print_table("drawn style never trained on", map_per_deck(model, HELD_OUT_STYLES, decks_dir, args.scenes))
 
+    if args.table_photos:
+        default_table(args.table_photos, args.seed)
     if args.photos:
-        rack_reads(rack_model, args.photos, args.seed, decks_dir)
+        rack_reads(rack_model, args.photos, args.seed, decks_dir, args.corners)
     meta = model.meta
     if "train_wall_s" in meta:
         total = float(meta.get("train_wall_s_total", meta["train_wall_s"]))
@@ -158,20 +162,38 @@ def main() -> None:
               f"{float(meta['train_wall_s']) / 60:.1f} min ({meta.get('command', '')})")
 
 
-def rack_reads(rack_model: Model, photos: int, seed: int, decks_dir: Path) -> None:
+def default_table(photos: int, seed: int) -> None:
+    """The README's main command's reads: the default config's deck and reader on the twin as it
+    renders in a round (no added light), the detector alone and with the corner check."""
+    config = CellConfig()
+    alone = replace(config, detector=replace(config.detector, corners="off"))
+    rates = rack_read_rates({"detector alone": RackReader(alone), "with the corner check": RackReader(config)},
+                            photos, seed, config=config, light=False, progress=False)
+    for reader, r in rates.items():
+        print(f"default table ({config.sim.deck}, {Path(config.detector.model or SHIPPED_RACK_MODEL).name}), {photos} twin "
+              f"photos, {reader}: first photo {r['first_photo_rate']:.1%}, within 3 {r['within_3_rate']:.1%}, "
+              f"wrong accepted {r['wrong_accepted']}")
+
+
+def rack_reads(rack_model: Model, photos: int, seed: int, decks_dir: Path, corners: str = "") -> None:
+    """The held-out decks' rack reads by the detector alone and with the corner check, same photos."""
+    config = CellConfig()
+    alone = replace(config, detector=replace(config.detector, corners="off"))
+    checked = replace(config, detector=replace(config.detector, corners=corners))
+    readers = {"detector alone": RackReader(alone, rack_model), "with the corner check": RackReader(checked, rack_model)}
     per_deck = max(1, photos // len(HELD_OUT_DECKS))
-    first = within = wrong = 0
+    totals = {name: np.zeros(3) for name in readers}
     for k, name in enumerate(HELD_OUT_DECKS):
-        r = rack_read_rate(rack_model, per_deck, seed + k, deck=deck_spec(name, decks_dir), progress=False)
-        print(f"  twin rack photos of {name} ({per_deck}, random light): first photo {r['first_photo_rate']:.1%}, "
-              f"within 3 {r['within_3_rate']:.1%}, wrong accepted {r['wrong_accepted']}"
-              + (f"; e.g. {r['failures'][0]}" if r["failures"] else ""))
-        first += r["first_photo_rate"] * per_deck
-        within += r["within_3_rate"] * per_deck
-        wrong += r["wrong_accepted"]
+        rates = rack_read_rates(readers, per_deck, seed + k, deck=deck_spec(name, decks_dir), progress=False)
+        for reader, r in rates.items():
+            print(f"  twin rack photos of {name} ({per_deck}, random light), {reader}: first photo "
+                  f"{r['first_photo_rate']:.1%}, within 3 {r['within_3_rate']:.1%}, wrong accepted {r['wrong_accepted']}"
+                  + (f"; e.g. {r['failures'][0]}" if r["failures"] else ""))
+            totals[reader] += [r["first_photo_rate"] * per_deck, r["within_3_rate"] * per_deck, r["wrong_accepted"]]
     n = per_deck * len(HELD_OUT_DECKS)
-    print(f"twin rack photos of the held-out decks ({n}): 13 cards right from the first photo {first / n:.1%}, "
-          f"within 3 photos {within / n:.1%}, wrong reads accepted {wrong}")
+    for reader, (first, within, wrong) in totals.items():
+        print(f"twin rack photos of the held-out decks ({n}), {reader}: 13 cards right from the first photo "
+              f"{first / n:.1%}, within 3 photos {within / n:.1%}, wrong reads accepted {int(wrong)}")
 
 
 if __name__ == "__main__":

@@ -1,8 +1,9 @@
 """Teaching the robot a deck it has never seen, per held-out deck: enrol it from 52 twin-rendered
-phone photos (one card a photo, random light and pose), fine-tune the shipped model on it within
-a wall-time budget, then print mAP@0.5 before and after on fresh scenes of that deck and of the
-known decks, the enrolment's accuracy (face corners, index boxes), and the rack reads of that
-deck after the swap.
+phone photos (one card a photo, random light and pose), fine-tune the shipped real-deck detector
+and the corner classifier on it within a wall-time budget, then print mAP@0.5 and the corner
+classifier's accuracy before and after on fresh data of that deck and of the known decks, the
+enrolment's accuracy (face corners, index boxes), and the rack reads of that deck before and
+after the swap (the same photos).
 
     python bench/bench_enrol.py [--decks bellot nicu ...] [--minutes 20] [--photos 1000]
 """
@@ -12,15 +13,18 @@ import argparse
 import json
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from services.core.decks import FACE_PX, resolve_deck
 from services.detector.enrol import enrol_photos, extract_faces
-from services.detector.evaluation import rack_read_rate
+from services.core.config import CellConfig
+from services.detector.evaluation import rack_read_rates
 from services.detector.finetune import finetune_on_deck
-from services.detector.inference import SHIPPED_MODEL, Model
+from services.detector.inference import SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_MODEL, Model
+from services.detector.service import RackReader
 from sim.photos import write_card_photos
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -58,15 +62,22 @@ def main() -> None:
             corners, boxes = enrolment_errors(tmp / "photos", truth, deck_dir, source)
             print(f"{name}: enrolled from 52 twin photos in {time.time() - t:.0f} s; face corners within "
                   f"{corners:.2f} px (worst), index boxes {boxes:.1f} px from index.json (median edge)", flush=True)
-            r = finetune_on_deck(str(SHIPPED_MODEL), str(deck_dir), args.minutes, str(tmp / "ft"), args.seed + k,
+            r = finetune_on_deck(str(SHIPPED_DECKS_MODEL), str(deck_dir), args.minutes, str(tmp / "ft"), args.seed + k,
                                  log=lambda *_: None)
-            print(f"  fine-tune: {r['wall_s'] / 60:.1f} min in all, {r['steps']} steps")
+            print(f"  fine-tune: {r['wall_s'] / 60:.1f} min in all, {r['steps']} detector steps")
             for row in r["before"]:
-                print(f"  mAP@0.5 {row}: {r['before'][row]:.4f} -> {r['after'][row]:.4f}")
-            rack = rack_read_rate(Model(r["rack_onnx"]), args.photos, args.seed + 100 + k, deck=str(source),
-                                  progress=False)
-            print(f"  rack photos of {name} after the swap ({args.photos}): first photo {rack['first_photo_rate']:.1%}, "
-                  f"within 3 {rack['within_3_rate']:.1%}, wrong accepted {rack['wrong_accepted']}", flush=True)
+                print(f"  {row}: mAP@0.5 {r['before'][row]:.4f} -> {r['after'][row]:.4f}, corner classifier's accuracy "
+                      f"{r['corners_before'][row]:.4f} -> {r['corners_after'][row]:.4f}")
+            config = CellConfig()
+            swapped = replace(config, detector=replace(config.detector, corners=r["corners_onnx"]))
+            readers = {"before, with the corner check": RackReader(config, Model(SHIPPED_DECKS_RACK_MODEL)),
+                       "after, detector alone": RackReader(replace(config, detector=replace(config.detector, corners="off")),
+                                                           Model(r["rack_onnx"])),
+                       "after, with the corner check": RackReader(swapped, Model(r["rack_onnx"]))}
+            rates = rack_read_rates(readers, args.photos, args.seed + 100 + k, deck=str(source), progress=False)
+            for reader, rack in rates.items():
+                print(f"  rack photos of {name} ({args.photos}), {reader}: first photo {rack['first_photo_rate']:.1%}, "
+                      f"within 3 {rack['within_3_rate']:.1%}, wrong accepted {rack['wrong_accepted']}", flush=True)
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ visible upper corner index. For the detector's fine-tuning and for its read-rate
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -42,9 +43,18 @@ def index_boxes(twin: Twin, cards, camera: np.ndarray, deck: Deck, scale: float)
     return boxes
 
 
-def rack_photo(twin: Twin, rng: np.random.Generator, decks: tuple[Deck, ...], light: bool = True):
+@dataclass
+class RackPhoto:
+    photo: np.ndarray
+    cards: list  # by slot
+    boxes: list[tuple[int, list[float]]]  # (class, x1 y1 x2 y2 pixels) of each card's upper-left index
+    deck: Deck
+    camera: np.ndarray  # the camera frame the photo was taken from
+
+
+def rack_photo(twin: Twin, rng: np.random.Generator, decks: tuple[Deck, ...], light: bool = True) -> RackPhoto:
     """Deal from one of ``decks``, fill the rack, take a nudged photo (under random light and
-    optics with ``light``); returns (photo, cards by slot, boxes, deck)."""
+    optics with ``light``)."""
     deck = decks[int(rng.integers(len(decks)))]
     deck_cards = full_deck()
     cards = [deck_cards[int(i)] for i in rng.permutation(52)[:13]]
@@ -55,7 +65,7 @@ def rack_photo(twin: Twin, rng: np.random.Generator, decks: tuple[Deck, ...], li
     photo = twin.render(camera)
     if light:
         photo = optics.realistic(rng, photo)
-    return photo, cards, index_boxes(twin, cards, camera, deck, 1.0), deck
+    return RackPhoto(photo, cards, index_boxes(twin, cards, camera, deck, 1.0), deck, camera)
 
 
 PHONE_SPOT = (650.0, 250.0)  # where on the table the card lies for its portrait, clear of the box and rack
@@ -147,7 +157,8 @@ def write_twin_dataset(out: Path, count: int, seed: int, decks: tuple[Deck, ...]
     sheet, deck_of = [], []
     try:
         for i in range(count):
-            photo, _, boxes, deck = rack_photo(twin, rng, decks)
+            shot = rack_photo(twin, rng, decks)
+            photo, boxes, deck = shot.photo, shot.boxes, shot.deck
             s = np.array([w / photo.shape[1], h / photo.shape[0]] * 2, np.float32)
             small = cv2.resize(photo, (w, h), interpolation=cv2.INTER_AREA)
             xyxy = np.array([b for _, b in boxes], np.float32) * s

@@ -104,16 +104,20 @@ def test_enrolment_errors_name_the_card_or_photo_and_write_nothing(photos, tmp_p
 def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path):
     import time
 
+    from services.detector.corners import CornerClassifier
     from services.detector.finetune import DeckData, finetune_on_deck
     from services.detector.inference import SHIPPED_MODEL, Model
 
     started = time.time()
     report = finetune_on_deck(str(SHIPPED_MODEL), str(resolve_deck("sylly").source), 0.75, str(tmp_path / "ft"),
-                              data=DeckData(scenes=6, twin_photos=2, replay=6, held_out=3), reserve_s=15,
+                              data=DeckData(scenes=6, twin_photos=2, replay=6, held_out=3, face_crops=64,
+                                                                 replay_crops=64, held_out_photos=1), reserve_s=15,
                               log=lambda *_: None)
     assert time.time() - started < 0.75 * 60 + 30  # stopped on its budget (a generous margin for a busy machine)
     assert report["steps"] >= 1 and set(report["before"]) == set(report["after"]) == {"sylly", "known decks"}
     assert Model(report["onnx"]).input_hw == (480, 640) and Model(report["rack_onnx"]).input_hw == (192, 640)
+    assert set(report["corners_before"]) == set(report["corners_after"]) == {"sylly", "known decks"}
+    CornerClassifier(report["corners_onnx"])  # loads as a corner classifier
 
 
 @pytest.fixture
@@ -163,25 +167,55 @@ def test_a_model_is_swapped_only_after_it_reads_the_check_photo(detector, tmp_pa
     assert client.state("detector")["model"] == str(copy)
 
 
-def test_the_cell_enrols_its_own_deck_from_rack_photos(tmp_path):
+def test_a_corner_classifier_is_swapped_only_when_it_is_one(detector, tmp_path):
+    from services.core.errors import RemoteError
+    from services.core.zservice import Binary
+    from services.detector.corners import SHIPPED_CORNERS
+    from services.detector.inference import SHIPPED_RACK_MODEL
+
+    service, client = detector
+    jpeg, cards = _rack_jpeg()
+    assert client.call("detector", "detect", Binary(jpeg), timeout=30)["ok"]
+    broken = tmp_path / "broken.onnx"
+    broken.write_bytes(SHIPPED_CORNERS.read_bytes()[:3000])
+    for request, code in (({"corners": str(broken)}, "bad_config"), ({"corners": str(SHIPPED_RACK_MODEL)}, "bad_config"),
+                          ({}, "bad_request")):
+        with pytest.raises(RemoteError) as err:
+            client.call("detector", "load", request, timeout=30)
+        assert err.value.code == code
+        assert client.state("detector")["corners"] == str(SHIPPED_CORNERS)
+    copy = tmp_path / "corners.onnx"
+    copy.write_bytes(SHIPPED_CORNERS.read_bytes())
+    reply = client.call("detector", "load", {"corners": str(copy)}, timeout=30)
+    assert reply["checked"] and reply["cards"] == cards and client.state("detector")["corners"] == str(copy)
+    assert client.state("detector")["model"] == str(SHIPPED_RACK_MODEL)  # the detector stays
+
+
+def test_the_cell_enrols_its_own_deck_fine_tunes_on_it_and_loads_the_new_models(tmp_path):
     from contextlib import ExitStack
     from dataclasses import replace
 
-    from services.conductor.enrol import SETS, enrol_cell
-    from services.conductor.robot import start_cell
+    from services.conductor.enrol import SETS, rack_photo_path
+    from services.conductor.robot import enrol_deck, start_cell
     from services.core.config import SimConfig
+    from services.detector.finetune import DeckData
     from tests.conftest import free_port
 
     config = replace(CellConfig(), sim=SimConfig(deck="sylly"))
+    config = replace(config, detector=replace(config.detector, annotated_dir=str(tmp_path / "det")))
     said = []
+    small = DeckData(scenes=6, twin_photos=2, replay=6, held_out=3, face_crops=64, replay_crops=64, held_out_photos=1)
     with ExitStack() as stack:
         client = start_cell(config, f"tcp/127.0.0.1:{free_port()}", stack,
                             ("arm", "camera", "detector", "strategy", "conductor"))
-        out = enrol_cell(client, config, tmp_path / "cell-deck", on_twin=True, log=said.append)
+        report = enrol_deck(client, config, tmp_path / "cell-deck", 0.75, log=said.append, data=small, reserve_s=15)
         world = client.state("sim")["cards"]
+        detector = client.state("detector")
     assert said[0].startswith("set 1 of 4:") and " ".join(map(str, SETS[0])) in said[0]
     assert all(state["where"] == "play" for state in world.values())  # the last set was played out of the rack
-    deck, truth = load_deck_folder(out), resolve_deck("sylly")
+    assert detector["model"] == report["rack_onnx"] and detector["corners"] == report["corners_onnx"]
+    assert report["loaded"]["checked"] == 4 and rack_photo_path(tmp_path / "cell-deck", 3).exists()
+    deck, truth = load_deck_folder(tmp_path / "cell-deck"), resolve_deck("sylly")
     for card in full_deck():
         mine = cv2.cvtColor(deck.face(card).image, cv2.COLOR_BGR2GRAY)[:FACE_PX[1] // 3]
         true = cv2.cvtColor(cv2.resize(truth.face(card).image, FACE_PX), cv2.COLOR_BGR2GRAY)[:FACE_PX[1] // 3]

@@ -3,7 +3,9 @@ known sets of 13 cards into the get-card box, one set at a time; the robot racks
 photographs it from the photo pose, plays the cards out of the rack, and each card's face is cut
 from the rack photo with the cell geometry. The board hides the lower part of every card, so a
 face is its visible upper half and that half turned round (the lower index is the upper one
-turned round). The faces become a deck folder (:func:`services.core.decks.write_deck`).
+turned round). The faces become a deck folder (:func:`services.core.decks.write_deck`), the four
+rack photos beside them (``rack-photos/set-K.jpg``: what the faces came from, and the check photo
+a model fine-tuned on the deck must read before the detector takes it).
 """
 from __future__ import annotations
 
@@ -59,6 +61,7 @@ def enrol_cell(client: Client, config: CellConfig, out: Path, on_twin: bool,
     """Rack, photograph and cut the four sets; write the deck folder ``out``."""
     geometry = Geometry(config.cell)
     faces: dict[str, tuple[np.ndarray, dict]] = {}
+    photos: list[np.ndarray] = []
     for k, cards in enumerate(SETS):
         log(set_instructions(k))
         if on_twin:
@@ -72,9 +75,18 @@ def enrol_cell(client: Client, config: CellConfig, out: Path, on_twin: bool,
         if not isinstance(frame, Binary):
             raise NotReady("the camera did not answer with a photo")
         photo = decode_image(frame.data, 16 * config.camera.intrinsics.width * config.camera.intrinsics.height)
+        photos.append(photo)
         for slot in range(13):
             card: Card = cards[12 - slot]  # the top card of the box goes to slot 0
             faces[str(card)] = (face_from_rack(photo, geometry, config, slot), {"set": k + 1, "slot": slot})
         _play_out(client)
         log(f"set {k + 1}: racked, photographed and played out; take the cards off the table")
-    return write_deck(faces, out, "the cell's own rack photos (poker-robot enrol)")
+    deck = write_deck(faces, out, "the cell's own rack photos (poker-robot enrol)")
+    for k, photo in enumerate(photos):  # the photos the faces came from, and a check photo for a new model
+        rack_photo_path(deck, k).parent.mkdir(exist_ok=True)
+        cv2.imwrite(str(rack_photo_path(deck, k)), photo, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    return deck
+
+
+def rack_photo_path(deck: Path, k: int) -> Path:
+    return deck / "rack-photos" / f"set-{k + 1}.jpg"

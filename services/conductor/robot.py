@@ -13,6 +13,12 @@
         again (the round goes on from the journal), SIGTERM or Ctrl-C stops every child.
     poker-robot confirm [--read C1 ... C13] | resume | abort | abandon [--config FILE] [--connect ENDPOINT]
         a person's answer to the running round; abandon ends an unfinished one (services/conductor/answer.py).
+    poker-robot enrol --out DECK_DIR [--minutes M] [--config FILE] [--connect ENDPOINT]
+        teach the cell its deck: four sets of 13 cards racked and photographed (the command says
+        which cards, in which order; on the twin it deals them itself), the faces cut from the rack
+        photos into a deck folder, the detector and the corner classifier fine-tuned on it within
+        M minutes, and the new models loaded into the running detector once they read a rack photo.
+        Without --connect it runs its own cell in this process (the config's twin or emulator).
 """
 from __future__ import annotations
 
@@ -124,6 +130,44 @@ def play(args) -> int:
         return code
 
 
+def enrol(args) -> int:
+    """``poker-robot enrol``: in a cell of its own (the config's twin or emulator) or a running one."""
+    config = _config(args.config)
+    with ExitStack() as stack:
+        if args.connect:
+            session = stack.enter_context(open_session(ZenohConfig(mode=ZenohMode.CLIENT, connect=(args.connect,))))
+            client = Client(session, config.prefix)
+        else:
+            client = start_cell(config, args.listen or config.router.listen[0], stack)
+        enrol_deck(client, config, Path(args.out), args.minutes, args.model)
+        return 0
+
+
+def enrol_deck(client: Client, config: CellConfig, out: Path, minutes: float, model: str | None = None,
+               log=print, **finetune) -> dict:
+    """Enrol the cell's deck into ``out``, fine-tune the detector and the corner classifier on it
+    (into ``out``-models), and load both into the running detector; returns the fine-tune's report."""
+    from services.detector.finetune import finetune_on_deck
+    from services.detector.inference import SHIPPED_DECKS_MODEL
+    from .enrol import SETS, enrol_cell, rack_photo_path
+
+    if not wait_until(lambda: all(client.alive(s) for s in ("arm", "camera", "detector")), 60, 0.2):
+        raise PokerError("the arm, camera and detector services are not all up")
+    deck = enrol_cell(client, config, out, on_twin=client.alive("sim"), log=log)
+    log(f"enrolled the cell's deck into {deck} (check {deck / 'contact-sheet.png'}); fine-tuning within {minutes:g} min")
+    report = finetune_on_deck(model or str(SHIPPED_DECKS_MODEL), str(deck), minutes,
+                              str(out.with_name(out.name + "-models")), log=log, **finetune)
+    for name in report["before"]:
+        log(f"  {name}: mAP@0.5 {report['before'][name]:.4f} -> {report['after'][name]:.4f}, corner accuracy "
+            f"{report['corners_before'][name]:.4f} -> {report['corners_after'][name]:.4f}")
+    loaded = client.call("detector", "load", {"model": report["rack_onnx"], "corners": report["corners_onnx"],
+                                              "check_photos": [str(rack_photo_path(deck, k)) for k in range(len(SETS))]},
+                         timeout=120)
+    log(f"the detector now reads with {loaded['model']} and {loaded['corners']} (checked on the "
+        f"{loaded['checked']} rack photos)")
+    return {**report, "loaded": loaded}
+
+
 def start_cell(config: CellConfig, endpoint: str, stack: ExitStack, services=SERVICES) -> Client:
     """A router on ``endpoint`` and the services, each on its own session, in this process;
     everything is closed by ``stack``. Returns a client on a session of its own."""
@@ -213,6 +257,13 @@ def main(argv=None) -> int:
         p.add_argument("--connect", help="the cell's router (default: router.listen of the config)")
         if name == "confirm":
             p.add_argument("--read", nargs=13, metavar="CARD", help="the 13 cards in slot order, when asked for them")
+    p = sub.add_parser("enrol", help="teach the cell its deck from its own rack photos, fine-tune and load the models")
+    p.add_argument("--out", required=True, help="the deck folder to write (the models go beside it, in OUT-models)")
+    p.add_argument("--minutes", type=float, default=20.0, help="the fine-tuning's wall-time budget")
+    p.add_argument("--model", help="the detector to fine-tune (default: the shipped cards-decks model)")
+    p.add_argument("--config", help="cell config (default: configs/sim.toml)")
+    p.add_argument("--connect", help="a running cell's router (default: run a cell in this process)")
+    p.add_argument("--listen", help="router endpoint of the cell run in this process")
     sub.choices["play"].add_argument("--out", default="runs/latest", help="run folder")
     sub.choices["play"].add_argument("--view", action="store_true", help="serve the operator's page too")
     sub.choices["up"].add_argument("--play", action="store_true", help="play one round, then stop")
@@ -227,7 +278,7 @@ def main(argv=None) -> int:
         if args.cmd in ANSWERS:
             config = _config(args.config)
             return answer(config, args.connect or config.router.listen[0], args.cmd, getattr(args, "read", None))
-        return play(args) if args.cmd == "play" else up(args)
+        return {"play": play, "up": up, "enrol": enrol}[args.cmd](args)
     except PokerError as exc:
         print(f"poker-robot {args.cmd}: {exc}", file=sys.stderr)
         return 2

@@ -170,6 +170,11 @@ class DetectorConfig:
     # a read is accepted only when every one of its 13 cards is at least this confident: an
     # unsure card costs another photo, never a wrong card played
     accept_confidence: Fraction = 0.5
+    # The second look (services/detector/corners.py): each slot's corner crop read by the corner
+    # classifier must be the detector's card, at least ``corner_sure`` probable; "" = the shipped
+    # classifier, "off" = the detector alone (the paper's rule)
+    corners: str = ""
+    corner_sure: Fraction = 0.5
     # The rows of the rack's visible corner indices in the photo, as [y_min, y_max] pixel bands.
     y_bands: tuple[tuple[float, float], ...] = ()
     annotated_dir: str = "runs/detector"

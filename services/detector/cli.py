@@ -8,6 +8,8 @@
     poker-detector train --from M --decks DECK_DIR --minutes N  fine-tune on a user's deck within N minutes
     poker-detector eval [--data DIR] [--model M]       mAP on a YOLO-format dataset (per deck where it has decks.txt)
     poker-detector export CHECKPOINT [--out M] [--hw H W]  export a training checkpoint to ONNX
+    poker-detector corners synth --decks DIR ... --out DIR --photos N --seed S  corner crops from twin rack photos
+    poker-detector corners train --data DIR ... [--val DIR ...] [--out DIR]   train the corner classifier
 """
 from __future__ import annotations
 
@@ -99,7 +101,9 @@ def _finetune(args) -> int:
     r = finetune_on_deck(args.init, args.deck, args.minutes, args.out, args.seed)
     print(f"fine-tuned on {r['deck']} in {r['wall_s'] / 60:.1f} min ({r['steps']} steps): {r['onnx']}, {r['rack_onnx']}")
     for name in r["before"]:
-        print(f"  mAP@0.5 on fresh scenes of {name}: {r['before'][name]:.4f} -> {r['after'][name]:.4f}")
+        print(f"  mAP@0.5 on fresh scenes of {name}: {r['before'][name]:.4f} -> {r['after'][name]:.4f}; corner "
+              f"classifier's accuracy on its rack photos {r['corners_before'][name]:.4f} -> {r['corners_after'][name]:.4f}")
+    print(f"  corner classifier: {r['corners_onnx']}")
     return 0
 
 
@@ -116,6 +120,26 @@ def _export(args) -> int:
     return 0
 
 
+def _corners(args) -> int:
+    if args.action == "synth":
+        from .cornerdata import write_corner_crops
+
+        out = write_corner_crops(args.out, args.photos, args.seed, deck_list(args.decks, args.styles))
+        print(f"wrote the corner crops of {args.photos} rack photos to {out} (samples: {out / 'samples.png'})")
+        return 0
+    from .cornertrain import CornerSettings, resume_corner_settings, train_corners
+
+    if args.resume:
+        settings = resume_corner_settings(args.resume)
+    elif not args.data:
+        raise PokerError("corners train needs --data DIR (corner crops from 'poker-detector corners synth')")
+    else:
+        settings = CornerSettings(train=args.data, val=args.val or [], out=args.out, epochs=args.epochs, lr=args.lr,
+                                  seed=args.seed, width=args.width, init=args.init, minutes=args.minutes or 0.0,
+                                  extra={"command": " ".join(sys.argv)})
+    return _report(train_corners(settings))
+
+
 def _eval(args) -> int:
     from .evaluation import evaluate_command
 
@@ -129,7 +153,7 @@ def _serve(argv) -> int:
 
 
 def main(argv=None) -> int:
-    return service_or_command(argv, ("synth", "enrol", "train", "eval", "export"), _serve, _command, __doc__)
+    return service_or_command(argv, ("synth", "enrol", "train", "eval", "export", "corners"), _serve, _command, __doc__)
 
 
 def _command(argv: list) -> int:
@@ -180,9 +204,25 @@ def _command(argv: list) -> int:
     p.add_argument("--holdout", type=int, default=300, help="held-out synthetic scenes (without --data)")
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--json", action="store_true")
+    p = sub.add_parser("corners", help="the corner classifier: its data and its training")
+    p.add_argument("action", choices=("synth", "train"))
+    p.add_argument("--decks", nargs="+", metavar="DECK", help="synth: deck folders or shipped deck names")
+    p.add_argument("--styles", help="synth: comma-separated drawn card styles")
+    p.add_argument("--photos", type=int, default=400, help="synth: twin rack photos (13 crops each)")
+    p.add_argument("--out", default="runs/train-corners", help="synth: the crops' folder; train: the run's folder")
+    p.add_argument("--data", nargs="+", help="train: crop folders to train on")
+    p.add_argument("--val", nargs="+", help="train: crop folders scored after every epoch, each on its own")
+    p.add_argument("--epochs", type=int, default=12)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--width", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--from", dest="init", help="train: fine-tune from this classifier (.onnx with its .pt, or .pt)")
+    p.add_argument("--resume", metavar="LAST_PT", help="train: go on with a stopped run")
+    p.add_argument("--minutes", type=float, help="train: wall-time budget of the steps")
     args = parser.parse_args(argv)
     try:
-        return {"synth": _synth, "enrol": _enrol, "train": _train, "eval": _eval, "export": _export}[args.cmd](args)
+        return {"synth": _synth, "enrol": _enrol, "train": _train, "eval": _eval, "export": _export,
+                "corners": _corners}[args.cmd](args)
     except (PokerError, FileNotFoundError) as exc:  # a DeckError is a PokerError
         print(f"poker-detector {args.cmd}: {exc}", file=sys.stderr)
         return 2

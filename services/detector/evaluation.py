@@ -49,57 +49,78 @@ def items_by_deck(folder: str | Path, items) -> dict[str, list]:
 
 def rack_read_rate(model: Model, photos: int, seed: int, attempts: int = 3, config: CellConfig | None = None,
                    deck: str | None = None, light: bool = True, progress: bool = True) -> dict:
+    """:func:`rack_read_rates` of one reader: ``model`` with ``config``'s corner check."""
+    from .service import RackReader
+
+    config = config or CellConfig()
+    return rack_read_rates({"reader": RackReader(config, model)}, photos, seed, attempts, config, deck, light,
+                           progress)["reader"]
+
+
+def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, config: CellConfig | None = None,
+                    deck: str | None = None, light: bool = True, progress: bool = True) -> dict[str, dict]:
     """On ``photos`` seeded random deals in the twin's rack (faces of ``deck``, default the
     config's; cards sitting as real ones do; random light and optics with ``light``): how often
-    the 13 cards are read exactly right from the first photo, and within ``attempts`` photos
-    (nudging the camera as the conductor does), and how often a wrong read was accepted."""
+    each of ``readers`` (name -> RackReader) reads the 13 cards exactly right from the first
+    photo, and within ``attempts`` photos (nudging the camera as the conductor does), and how often
+    it accepted a wrong read. Every reader sees the same photos."""
     from services.core.cell import NUDGES
     from sim.photos import nudged_camera
     from services.core import optics
     from services.core.decks import resolve_deck
     from sim.twin import Twin
-    from .service import RackReader
 
     config = config or CellConfig()
     faces = resolve_deck(deck or config.sim.deck)
-    reader = RackReader(config, model)
     twin = Twin(config)
     rng = np.random.default_rng(seed)
-    first = within = wrong = 0
-    times, failures = [], []
+    tallies = {name: {"first": 0, "within": 0, "wrong": 0, "times": [], "failures": []} for name in readers}
     try:
         for k in range(photos):
             cards = twin.deal(seed=int(rng.integers(1 << 31)), deck=faces)
             twin.fill_rack(cards, rng)
             truth = {slot: str(card) for slot, card in enumerate(cards)}
-            for attempt in range(attempts):
-                photo = twin.render(nudged_camera(twin.geometry, NUDGES[attempt % len(NUDGES)]))
-                photo = optics.realistic(rng, photo) if light else photo
-                t = time.perf_counter()
-                reply, _ = reader.read(photo)
-                times.append(time.perf_counter() - t)
-                if not reply["ok"]:
-                    if attempt == attempts - 1:
-                        failures.append(reply["problem"])
-                    continue
-                read = {c["slot"]: c["card"] for c in reply["cards"]}
-                if read != truth:
-                    wrong += 1
-                    failures.append(f"accepted a wrong read: {sorted(set(read.values()) - set(truth.values()))}")
-                    break
-                first += attempt == 0
-                within += 1
-                break
+            shots: list[np.ndarray] = []
+
+            def shot(attempt: int) -> np.ndarray:  # each attempt's photo, taken once for every reader
+                while len(shots) <= attempt:
+                    photo = twin.render(nudged_camera(twin.geometry, NUDGES[len(shots) % len(NUDGES)]))
+                    shots.append(optics.realistic(rng, photo) if light else photo)
+                return shots[attempt]
+
+            for name, reader in readers.items():
+                _score_deal(reader, shot, truth, attempts, tallies[name])
             if progress:
-                print(f"\rrack photos {k + 1}/{photos}: first {first}, within {attempts} {within}, wrong {wrong}",
-                      end="", file=sys.stderr, flush=True)
+                print(f"\rrack photos {k + 1}/{photos}: " + "; ".join(
+                    f"{n} first {t['first']}, within {attempts} {t['within']}, wrong {t['wrong']}"
+                    for n, t in tallies.items()), end="", file=sys.stderr, flush=True)
     finally:
         twin.close()
     if progress:
         print(file=sys.stderr)
-    return {"photos": photos, "deck": faces.name, "first_photo_rate": first / photos, f"within_{attempts}_rate": within / photos,
-            "wrong_accepted": wrong, "read_ms_median": round(float(np.median(times)) * 1e3, 1),
-            "failures": failures[:10]}
+    return {name: {"photos": photos, "deck": faces.name, "first_photo_rate": t["first"] / photos,
+                   f"within_{attempts}_rate": t["within"] / photos, "wrong_accepted": t["wrong"],
+                   "read_ms_median": round(float(np.median(t["times"])) * 1e3, 1), "failures": t["failures"][:10]}
+            for name, t in tallies.items()}
+
+
+def _score_deal(reader, shot, truth: dict, attempts: int, tally: dict) -> None:
+    for attempt in range(attempts):
+        t = time.perf_counter()
+        reply, _ = reader.read(shot(attempt))
+        tally["times"].append(time.perf_counter() - t)
+        if not reply["ok"]:
+            if attempt == attempts - 1:
+                tally["failures"].append(reply["problem"])
+            continue
+        read = {c["slot"]: c["card"] for c in reply["cards"]}
+        if read != truth:
+            tally["wrong"] += 1
+            tally["failures"].append(f"accepted a wrong read: {sorted(set(read.values()) - set(truth.values()))}")
+            return
+        tally["first"] += attempt == 0
+        tally["within"] += 1
+        return
 
 
 def evaluate_command(args) -> int:

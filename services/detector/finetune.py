@@ -18,6 +18,7 @@ from services.core.decks import drawn_deck, load_deck_folder, resolve_deck, ship
 from services.core.errors import ConfigError
 from .dataset import load_dataset
 from .evaluation import evaluate_dataset
+from .corners import SHIPPED_CORNERS
 from .inference import Model
 from .synthetic import write_yolo_dataset
 
@@ -28,9 +29,16 @@ RESERVE_S = 75.0  # of the budget, kept for the export and the figures after tra
 @dataclass(frozen=True)
 class DeckData:
     scenes: int = 320  # of the new deck, to train on
-    twin_photos: int = 40  # of the new deck in the rack
+    twin_photos: int = 40  # of the new deck in the rack (their corner crops train the corner classifier too)
     replay: int = 320  # of the known decks, so nothing is forgotten
     held_out: int = 80  # fresh scenes each of the new deck and of the known decks, for the figures
+    face_crops: int = 2600  # corner crops straight from the new deck's faces
+    replay_crops: int = 2600  # of the known decks' faces
+    held_out_photos: int = 10  # fresh twin rack photos each of the new deck and the known decks: corner accuracy
+
+
+CORNER_SHARE = 0.3  # of the training time, for the corner classifier
+TRAINING_CROPS = ("faces", "rack", "replay")
 
 
 def known_decks() -> tuple:
@@ -42,11 +50,40 @@ def _scores(model: Model, sets: dict[str, Path]) -> dict[str, float]:
             for name, path in sets.items()}
 
 
+def _corner_data(work: Path, deck, known: tuple, data: DeckData, seed: int) -> dict[str, Path]:
+    """Corner crops: to train on (the new deck's faces and rack photos), to replay (the known
+    decks' faces), and fresh held-out rack photos of each for the figures."""
+    from .cornerdata import write_corner_crops, write_face_crops
+
+    return {"faces": write_face_crops(work / "corners-deck-faces", data.face_crops, seed + 5, (deck,), progress=False),
+            "rack": write_corner_crops(work / "corners-deck-rack", data.twin_photos, seed + 6, (deck,), progress=False),
+            "replay": write_face_crops(work / "corners-replay", data.replay_crops, seed + 7, known, progress=False),
+            deck.name: write_corner_crops(work / "corners-held-out-deck", data.held_out_photos, seed + 8, (deck,), progress=False),
+            "known decks": write_corner_crops(work / "corners-held-out-known", data.held_out_photos, seed + 9, known,
+                                              progress=False)}
+
+
+def _corner_scores(classifier: str | Path, crops: dict[str, Path]) -> dict[str, float]:
+    """The corner classifier's accuracy on the held-out crops of the new deck and of the known decks."""
+    from .cornerdata import load_corner_crops
+    from .corners import CornerClassifier
+
+    net = CornerClassifier(classifier)
+    scores = {}
+    for name in [k for k in crops if k not in TRAINING_CROPS]:
+        images, classes, _ = load_corner_crops([crops[name]])
+        scores[name] = round(float((net.probabilities(images).argmax(1) == classes).mean()), 4)
+    return scores
+
+
 def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: int = 0,
-                     data: DeckData = DeckData(), reserve_s: float = RESERVE_S, log=print) -> dict:
-    """Fine-tune ``model`` on the deck in ``deck_dir``; the new model (full frame and rack input)
-    and its figures land in ``out``."""
+                     data: DeckData = DeckData(), reserve_s: float = RESERVE_S, log=print,
+                     corners: str | Path = SHIPPED_CORNERS) -> dict:
+    """Fine-tune ``model`` and the corner classifier ``corners`` on the deck in ``deck_dir``; the
+    new models (detector at full frame and rack input, corner classifier) and their figures land
+    in ``out``."""
     from sim.photos import write_twin_dataset
+    from .cornertrain import CornerSettings, train_corners
     from .train import TrainSettings, export_checkpoint, train
 
     started = time.time()
@@ -64,18 +101,27 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     held_out = {deck.name: work / "held-out-deck", "known decks": work / "held-out-known"}
     write_yolo_dataset(held_out[deck.name], data.held_out, seed + 3, (deck,), progress=False)
     write_yolo_dataset(held_out["known decks"], data.held_out, seed + 4, known, progress=False)
+    crops = _corner_data(work, deck, known, data, seed)
     before = _scores(Model(model), held_out)
-    log(f"before: {json.dumps(before)}")
+    corners_before = _corner_scores(corners, crops)
+    log(f"before: {json.dumps(before)}, corner accuracy {json.dumps(corners_before)}")
     left_min = (minutes * 60 - (time.time() - started) - reserve_s) / 60
+    corner_min = CORNER_SHARE * left_min
+    left_min -= corner_min
     settings = TrainSettings(train=[str(work / "deck"), str(work / "replay")], val=None, out=str(out),
                              epochs=1, steps_per_epoch=1_000_000, lr=1e-3, seed=seed, init=model,
                              synthetic=str(work / "twin"), synthetic_ratio=0.25, minutes=left_min,
-                             model_name="cards-detector", extra={"finetuned_on": deck.name})
+                             model_name="cards-detector", freeze_norm=True, extra={"finetuned_on": deck.name})
     result = train(settings, log=lambda *_: None)
     rack = export_checkpoint(Path(out) / "last.pt", Path(out) / "cards-detector-rack.onnx", RACK_HW)
+    corner_run = train_corners(CornerSettings(train=[str(crops[k]) for k in TRAINING_CROPS], val=[], out=str(Path(out) / "corners"),
+                                              epochs=1000, lr=1e-3, seed=seed, init=corners, minutes=corner_min,
+                                              extra={"finetuned_on": deck.name}), log=lambda *_: None)
     after = _scores(Model(result["onnx"]), held_out)
-    report = {"onnx": result["onnx"], "rack_onnx": str(rack), "deck": deck.name, "before": before, "after": after,
-              "steps": result["history"][-1]["steps"], "train_wall_s": result["train_wall_s"],
+    report = {"onnx": result["onnx"], "rack_onnx": str(rack), "corners_onnx": corner_run["onnx"], "deck": deck.name,
+              "before": before, "after": after, "corners_before": corners_before,
+              "corners_after": _corner_scores(corner_run["onnx"], crops),
+              "steps": result["history"][-1]["steps"], "train_wall_s": result["train_wall_s"] + corner_run["train_wall_s"],
               "wall_s": round(time.time() - started, 1)}
     (Path(out) / "finetune.json").write_text(json.dumps(report, indent=1))
     return report

@@ -132,13 +132,16 @@ def ltrb_to_boxes(ltrb: torch.Tensor, points: torch.Tensor, strides: torch.Tenso
     return torch.cat([points[None] - d[..., :2], points[None] + d[..., 2:]], -1)
 
 
+def card_probabilities(rank_logits: torch.Tensor, suit_logits: torch.Tensor) -> torch.Tensor:
+    """[..., 52] P(rank) x P(suit) in the detector's class order (DETECTOR_CLASSES)."""
+    rank, suit = rank_logits.softmax(-1), suit_logits.softmax(-1)
+    by_index = (rank.unsqueeze(-1) * suit.unsqueeze(-2)).flatten(-2)  # rank-major: Card.index order
+    return by_index.index_select(-1, _CLASS_TO_INDEX)
+
+
 def class_scores(logits: torch.Tensor) -> torch.Tensor:
     """[B, N, 52] scores in the detector's class order (DETECTOR_CLASSES) from factorised logits."""
-    obj = logits[..., :1].sigmoid()
-    rank = logits[..., 1:1 + RANKS].softmax(-1)
-    suit = logits[..., 1 + RANKS:].softmax(-1)
-    by_index = (rank.unsqueeze(-1) * suit.unsqueeze(-2)).flatten(-2)  # rank-major: Card.index order
-    return obj * by_index.index_select(-1, _CLASS_TO_INDEX)
+    return logits[..., :1].sigmoid() * card_probabilities(logits[..., 1:1 + RANKS], logits[..., 1 + RANKS:])
 
 
 def _class_to_index() -> torch.Tensor:

@@ -21,6 +21,7 @@ from services.core.config import CellConfig
 from services.core.errors import BadRequest, DetectionFailed
 from services.core.zservice import Binary, Client, Service
 from .annotate import annotate
+from .corners import SHIPPED_CORNERS, CornerClassifier, RackCorners, disagreement, registration
 from .decode import Detections
 from .filters import read_rack
 from .inference import SHIPPED_RACK_MODEL, Model
@@ -46,12 +47,15 @@ class RackReader:
     Only the rows' strips of the photo go to the model, stacked into one image: the rest of
     the photo holds no index the filters would keep."""
 
-    def __init__(self, config: CellConfig, model: Model | None = None):
+    def __init__(self, config: CellConfig, model: Model | None = None, corners: CornerClassifier | None = None):
         self.config = config
         settings = config.detector
         self.model = model or Model(settings.model or SHIPPED_RACK_MODEL, runtime=settings.runtime)
+        self.corner_classifier = corners or (None if settings.corners == "off" else
+                                             CornerClassifier(settings.corners or SHIPPED_CORNERS, settings.runtime))
         geometry = Geometry(config.cell)
         intrinsics = config.camera.intrinsics
+        self.corners = RackCorners(geometry, intrinsics)
         self.slot_pixels = geometry.slot_index_pixels(intrinsics)
         self.bands = list(settings.y_bands) or geometry.index_bands(intrinsics)
         rows = config.calibration.camera_to_base
@@ -72,6 +76,13 @@ class RackReader:
         dets.boxes = dets.boxes + np.stack([np.zeros_like(shift), shift] * 2, 1).astype(np.float32)
         return dets
 
+    def _second_look(self, image: np.ndarray, result) -> np.ndarray:
+        """[13, 52] the corner classifier's card probabilities by slot, the crops placed by the
+        geometry registered on the detector's boxes (camera pixels)."""
+        centres = (result.dets.boxes[:, :2] + result.dets.boxes[:, 2:]) / 2
+        offset = registration(centres, result.slots, self.slot_pixels)
+        return self.corner_classifier.probabilities(self.corners.crops(image, offset))
+
     def read(self, image: np.ndarray) -> tuple[dict, np.ndarray]:
         started = time.perf_counter()
         sx = self.intrinsics.width / image.shape[1]
@@ -79,10 +90,17 @@ class RackReader:
         dets = self._detect_strips(image)
         dets.boxes = dets.boxes * np.array([sx, sy, sx, sy], np.float32)
         result = read_rack(dets, self.bands, self.slot_pixels, self.config.detector.accept_confidence)
+        corner_probs = self._second_look(image, result) if result.ok and self.corner_classifier else None
+        if corner_probs is not None:
+            result.problem = disagreement(result.dets.classes, result.slots, corner_probs, self.config.detector.corner_sure)
+            result.ok = result.problem is None
         cards = []
         for box, score, cls, slot in zip(result.dets.boxes, result.dets.scores, result.dets.classes, result.slots):
             entry = {"card": DETECTOR_CLASSES[cls], "box": [round(float(v), 1) for v in box],
                      "confidence": round(float(score), 4), "slot": int(slot)}
+            if corner_probs is not None:
+                best = int(corner_probs[slot].argmax())
+                entry["corner"] = {"card": DETECTOR_CLASSES[best], "p": round(float(corner_probs[slot, best]), 4)}
             if self.camera_to_base is not None:
                 cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
                 bx, by, _ = self.camera_to_base @ np.array([cx, cy, 1.0])
@@ -98,8 +116,11 @@ class RackReader:
 
 @dataclass(frozen=True)
 class LoadRequest:
-    model: str  # an ONNX file the service can read
-    check_photo: str | None = None  # an image to read with it first (default: the last rack photo)
+    model: str = ""  # an ONNX detector the service can read ("": keep the one in use)
+    corners: str = ""  # an ONNX corner classifier ("": keep the one in use)
+    check_photo: str | None = None  # an image to read with them first (default: the last rack photo)
+    # or several (an enrolment's rack photos): the new models must read every one the models in use read
+    check_photos: tuple[str, ...] = ()
 
 
 class DetectorService:
@@ -108,32 +129,51 @@ class DetectorService:
         self.reader = reader or RackReader(config)
         self.client = Client(session, config.prefix)
         self.service = Service(session, config.prefix, "detector", {
-            "model": str(self.reader.model.path), "input": list(self.reader.model.input_hw),
-            "confidence": config.detector.confidence, "bands": self.reader.bands, "detections": 0, "last": None})
+            **self._models(), "confidence": config.detector.confidence, "bands": self.reader.bands,
+            "detections": 0, "last": None})
         self.out = Path(config.detector.annotated_dir)
         self.count = 0
         self.last_photo: np.ndarray | None = None
         self.service.command("detect", self.detect, binary=True)
         self.service.command("load", self.load, LoadRequest)
 
-    def load(self, request: LoadRequest) -> dict:
-        """Load ``request.model``, read the check photo with it, and only then use it."""
-        photo = self.last_photo
-        if request.check_photo:
-            photo = cv2.imread(request.check_photo, cv2.IMREAD_COLOR)
+    def _models(self) -> dict:
+        classifier = self.reader.corner_classifier
+        return {"model": str(self.reader.model.path), "input": list(self.reader.model.input_hw),
+                "corners": str(classifier.path) if classifier else "off"}
+
+    def _check_photos(self, request: LoadRequest) -> list[np.ndarray]:
+        photos = []
+        for path in ([request.check_photo] if request.check_photo else []) + list(request.check_photos):
+            photo = cv2.imread(path, cv2.IMREAD_COLOR)
             if photo is None:
-                raise BadRequest(f"check_photo {request.check_photo}: not a readable image")
-        model = Model(request.model, runtime=self.config.detector.runtime)  # a bad file: bad_config, nothing changed
-        reader = RackReader(self.config, model)
-        check = reader.read(photo if photo is not None else np.zeros((self.config.camera.intrinsics.height,
-                                                                     self.config.camera.intrinsics.width, 3), np.uint8))[0]
-        if photo is not None and not check["ok"]:
-            raise DetectionFailed(f"{request.model} could not read the check photo ({check['problem']}); "
-                                  f"the model {self.reader.model.path} stays in use")
+                raise BadRequest(f"check photo {path}: not a readable image")
+            photos.append(photo)
+        return photos or ([self.last_photo] if self.last_photo is not None else [])
+
+    def load(self, request: LoadRequest) -> dict:
+        """Load the new detector and/or corner classifier, read the check photos with them, and
+        only then use them: one check photo must be read; of several, every one the models in use
+        read (and at least one)."""
+        if not request.model and not request.corners:
+            raise BadRequest("load needs a model (a detector ONNX file) or corners (a corner classifier ONNX file)")
+        photos = self._check_photos(request)
+        runtime = self.config.detector.runtime  # a bad file below: bad_config, nothing changed
+        model = Model(request.model, runtime=runtime) if request.model else self.reader.model
+        corners = CornerClassifier(request.corners, runtime) if request.corners else self.reader.corner_classifier
+        reader = RackReader(self.config, model, corners)
+        blank = np.zeros((self.config.camera.intrinsics.height, self.config.camera.intrinsics.width, 3), np.uint8)
+        checks = [reader.read(photo)[0] for photo in photos] or [reader.read(blank)[0]]
+        needed = [True] * len(photos) if len(photos) == 1 else [self.reader.read(photo)[0]["ok"] for photo in photos]
+        failed = [k for k, (check, need) in enumerate(zip(checks, needed)) if need and not check["ok"]]
+        if photos and (failed or not any(c["ok"] for c in checks)):
+            k = failed[0] if failed else 0
+            raise DetectionFailed(f"{request.model or request.corners} could not read check photo {k + 1} of "
+                                  f"{len(photos)} ({checks[k]['problem']}); the models in use stay")
         self.reader = reader
-        self.service.update_state(model=str(model.path), input=list(model.input_hw))
-        return {"model": str(model.path), "checked": photo is not None, "cards": [c["card"] for c in check["cards"]],
-                "ms": check["ms"]}
+        self.service.update_state(**self._models())
+        read = next((c for c in checks if c["ok"]), checks[0])
+        return {**self._models(), "checked": len(photos), "cards": [c["card"] for c in read["cards"]], "ms": read["ms"]}
 
     def detect(self, payload: Binary) -> dict:
         if not payload.data:

@@ -53,6 +53,7 @@ class TrainSettings:
     minutes: float = 0.0  # a wall-time budget for the steps: the schedule follows the clock, the run stops on time
     export_hw: tuple[int, int] = EXPORT_HW
     model_name: str = "cards-detector"
+    freeze_norm: bool = False  # keep the --from model's normalisation statistics (short fine-tunes on little data)
     extra: dict = field(default_factory=dict)
 
 
@@ -302,6 +303,10 @@ def train(settings: TrainSettings, log=print) -> dict:
 
     for epoch in range(first_epoch, s.epochs):
         net.train()
+        if s.freeze_norm:
+            for module in net.modules():
+                if isinstance(module, torch.nn.BatchNorm2d):
+                    module.eval()  # a few hundred images of one deck would drag the statistics off the others
         sums = np.zeros(3)
         i = -1
         for i, (x, targets) in enumerate(batches.epoch(epoch)):
@@ -335,7 +340,7 @@ def train(settings: TrainSettings, log=print) -> dict:
                     "epoch": epoch + 1, "history": history, "elapsed_s": time.time() - started,
                     "prior_wall_s": prior_wall_s,
                     "settings": {**asdict(s), "resume": None}}, out / "last.pt")
-        _write_logs(out, history)
+        write_logs(out, history)
         log(json.dumps(record))
         if budget_s and time.time() - started >= budget_s:
             break
@@ -358,24 +363,28 @@ def _progress(epoch, epochs, i, steps, means, done, left, elapsed) -> None:
           f"eta {int(eta // 60)}m{int(eta % 60):02d}s", end="", file=sys.stderr, flush=True)
 
 
-def _write_logs(out: Path, history: list[dict]) -> None:
+DETECTOR_SERIES = (("loss", (200, 0, 0), True), ("cls_loss", (200, 150, 0), True), ("box_loss", (0, 150, 200), True),
+                   ("map50", (0, 160, 0), False), ("map50_95", (0, 0, 200), False))
+
+
+def write_logs(out: Path, history: list[dict], series=DETECTOR_SERIES, scores: str = "mAP") -> None:
+    """``log.jsonl``, ``log.csv`` and ``training.png`` of a run's per-epoch records."""
     (out / "log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in history))
     keys = list(dict.fromkeys(k for r in history for k in r))
     (out / "log.csv").write_text(",".join(keys) + "\n" + "".join(
         ",".join(str(r.get(k, "")) for k in keys) + "\n" for r in history))
-    cv2.imwrite(str(out / "training.png"), plot_history(history))
+    cv2.imwrite(str(out / "training.png"), plot_history(history, series, scores))
 
 
-def plot_history(history: list[dict], size=(900, 420)) -> np.ndarray:
-    """Losses (left axis, log scale) and mAP (right axis) per epoch, drawn with OpenCV."""
+def plot_history(history: list[dict], series=DETECTOR_SERIES, scores: str = "mAP", size=(900, 420)) -> np.ndarray:
+    """Losses (left axis, log scale) and scores in 0..1 (right axis) per epoch, drawn with OpenCV;
+    ``series``: (key, BGR colour, is a loss)."""
     w, h = size
     img = np.full((h, w, 3), 255, np.uint8)
     m = 50
     cv2.rectangle(img, (m, m // 2), (w - m, h - m), (0, 0, 0), 1)
     epochs = [r["epoch"] for r in history]
     x_of = lambda e: m + (w - 2 * m) * (e - 1) / max(1, max(epochs) - 1)  # noqa: E731
-    series = [("loss", (200, 0, 0), True), ("cls_loss", (200, 150, 0), True), ("box_loss", (0, 150, 200), True),
-              ("map50", (0, 160, 0), False), ("map50_95", (0, 0, 200), False)]
     losses = [r[k] for r in history for k, _, is_loss in series if is_loss and k in r]
     lo, hi = math.log10(max(1e-4, min(losses))), math.log10(max(losses) + 1e-9)
     labels = []
@@ -397,5 +406,5 @@ def plot_history(history: list[dict], size=(900, 420)) -> np.ndarray:
         label_y = max(y, label_y + 15)
         cv2.putText(img, text, (w - m - 160, int(label_y)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
     cv2.putText(img, "epoch", (w // 2 - 20, h - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
-    cv2.putText(img, "losses (log)  /  mAP (0..1)", (m, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    cv2.putText(img, f"losses (log)  /  {scores} (0..1)", (m, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
     return img

@@ -1,0 +1,165 @@
+"""Training data of the corner classifier: each rack card's corner crop from twin rack photos of
+given decks (cards sitting as real ones do, the photo pose nudged, random light and optics), cut
+exactly as the service cuts it (the nominal slot's crop moved by the photo's offset, here the card's
+own index offset plus an error as large as the registration's), with its card.
+
+Written in parts of ``PART_PHOTOS`` photos (``part-0000.npz`` ...: ``crops`` uint8 [N, h, w, 3],
+``classes`` in DETECTOR_CLASSES order, ``decks`` names), so a stopped run keeps what it wrote and
+goes on after it; ``samples.png`` shows the first crops with their cards.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from services.core import optics
+from services.core.cards import DETECTOR_CLASSES
+from services.core.cell import CARD_W, CARD_H
+from services.core.config import CellConfig
+from services.core.decks import Deck, Face
+from .corners import CROP_MM, CROP_PX, RackCorners
+
+PART_PHOTOS = 50
+REGISTRATION_ERROR_PX = 6.0  # the crop placed up to this far off the index centre (about 2.5 mm)
+FACE_OVERSAMPLE = 2  # face crops are drawn at twice the crop's scale, then area-averaged down
+
+
+def photo_crops(shot, corners: RackCorners, slot_pixels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """[13, h, w, 3] crops of a :class:`sim.photos.RackPhoto`, slot by slot."""
+    crops = []
+    for slot, (_, box) in enumerate(shot.boxes):
+        centre = np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])
+        offset = centre - slot_pixels[slot] + rng.uniform(-REGISTRATION_ERROR_PX, REGISTRATION_ERROR_PX, 2)
+        crops.append(corners.crop(shot.photo, slot, offset))
+    return np.stack(crops)
+
+
+def face_crop(face: Face, rng: np.random.Generator) -> np.ndarray:
+    """A corner crop made straight from a face image, as the rack photo would show it: placed up to
+    the registration error off the index, turned and scaled a little, seen a little askew, on the
+    rack's dark back, resampled at the photo's scale, lit and noised."""
+    w, h = CROP_PX
+    fine = FACE_OVERSAMPLE * np.array([w, h])
+    px_per_mm = FACE_OVERSAMPLE * w / CROP_MM[0]
+    image, alpha = _face_at(face, px_per_mm)
+    x1, y1, x2, y2 = np.array(face.boxes[0]) * px_per_mm * CARD_W / face.size[0]
+    centre = np.array([(x1 + x2) / 2, (y1 + y2) / 2]) + rng.uniform(-1, 1, 2) * REGISTRATION_ERROR_PX * FACE_OVERSAMPLE
+    half = fine / 2 * rng.uniform(0.93, 1.07)
+    a = np.radians(rng.uniform(-2.5, 2.5))
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    src = centre + (np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half) @ rot.T
+    dst = np.array([[0, 0], [fine[0], 0], fine, [0, fine[1]]]) + rng.normal(0, 0.015, (4, 2)) * fine
+    matrix = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
+    size = tuple(int(v) for v in fine)
+    card = cv2.warpPerspective(image, matrix, size, flags=cv2.INTER_LINEAR)
+    mask = cv2.warpPerspective(alpha, matrix, size, flags=cv2.INTER_LINEAR)[..., None] / 255.0
+    back = np.full((*size[::-1], 3), rng.uniform(15, 90), np.float32) * rng.uniform(0.85, 1.15, 3)
+    crop = cv2.resize((card * mask + back * (1 - mask)).astype(np.uint8), (w, h), interpolation=cv2.INTER_AREA)
+    if rng.random() < 0.5:
+        crop = cv2.GaussianBlur(crop, (0, 0), rng.uniform(0.4, 0.9))
+    return optics.realistic(rng, crop, skip=("vignette", "glare", "shadow"))
+
+
+def _face_at(face: Face, px_per_mm: float, cache: dict = {}) -> tuple[np.ndarray, np.ndarray]:  # noqa: B006 (a cache)
+    """``face`` resampled to ``px_per_mm`` (area-averaged, as a camera sees it)."""
+    key = (id(face), px_per_mm)
+    if key not in cache:
+        size = (int(round(CARD_W * px_per_mm)), int(round(CARD_H * px_per_mm)))
+        cache[key] = (cv2.resize(face.image, size, interpolation=cv2.INTER_AREA),
+                      cv2.resize(face.alpha, size, interpolation=cv2.INTER_AREA))
+    return cache[key]
+
+
+def write_face_crops(out: str | Path, count: int, seed: int, decks: tuple[Deck, ...], progress: bool = True) -> Path:
+    """``count`` crops made straight from the faces of ``decks`` (:func:`face_crop`), in the parts
+    layout of the twin's crops."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    crops, classes, names = [], [], []
+    for k in range(count):
+        deck = decks[int(rng.integers(len(decks)))]
+        card = list(deck.faces)[int(rng.integers(len(deck.faces)))]
+        crops.append(face_crop(deck.faces[card], rng))
+        classes.append(DETECTOR_CLASSES.index(str(card)))
+        names.append(deck.name)
+        if progress and (k + 1) % 500 == 0:
+            print(f"\rface crops {k + 1}/{count}", end="", file=sys.stderr, flush=True)
+    _write_part(out, 0, crops, classes, names)
+    if progress:
+        print(file=sys.stderr)
+    return out
+
+
+def _write_part(out: Path, part: int, crops: list, classes: list, names: list) -> None:
+    tmp = out / f"part-{part:04d}.tmp.npz"
+    np.savez_compressed(tmp, crops=np.stack(crops) if crops[0].ndim == 3 else np.concatenate(crops),
+                        classes=np.array(classes, np.int16), decks=np.array(names))
+    tmp.replace(out / f"part-{part:04d}.npz")  # a part is there whole or not at all
+    if part == 0:
+        first = np.stack(crops[:64]) if crops[0].ndim == 3 else np.concatenate(crops)[:64]
+        cv2.imwrite(str(out / "samples.png"), crop_sheet(first, classes[:64]))
+
+
+def _parts(out: Path) -> list[Path]:
+    return sorted(out.glob("part-*.npz"))
+
+
+def write_corner_crops(out: str | Path, photos: int, seed: int, decks: tuple[Deck, ...],
+                       config: CellConfig | None = None, progress: bool = True) -> Path:
+    """``photos`` twin rack photos' crops (13 each) into ``out``; parts already there are kept."""
+    from services.core.cell import Geometry
+    from sim.photos import rack_photo
+    from sim.twin import Twin
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    config = config or CellConfig()
+    geometry, intrinsics = Geometry(config.cell), config.camera.intrinsics
+    corners, slot_pixels = RackCorners(geometry, intrinsics), geometry.slot_index_pixels(intrinsics)
+    twin = Twin(config)
+    try:
+        for part in range(len(_parts(out)), -(-photos // PART_PHOTOS)):
+            rng = np.random.default_rng([seed, part])
+            crops, classes, names = [], [], []
+            for k in range(min(PART_PHOTOS, photos - part * PART_PHOTOS)):
+                shot = rack_photo(twin, rng, decks)
+                crops.append(photo_crops(shot, corners, slot_pixels, rng))
+                classes += [c for c, _ in shot.boxes]
+                names += [shot.deck.name] * 13
+                if progress:
+                    print(f"\rcorner crops: photo {part * PART_PHOTOS + k + 1}/{photos}", end="", file=sys.stderr, flush=True)
+            _write_part(out, part, crops, classes, names)
+    finally:
+        twin.close()
+    if progress:
+        print(file=sys.stderr)
+    return out
+
+
+def load_corner_crops(folders) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(crops, classes, deck names) of every part in ``folders``."""
+    parts = [np.load(p) for folder in folders for p in _parts(Path(folder))]
+    if not parts:
+        raise FileNotFoundError(f"no corner crops (part-*.npz) in {', '.join(map(str, folders))}")
+    return tuple(np.concatenate([p[k] for p in parts]) for k in ("crops", "classes", "decks"))
+
+
+def crop_sheet(crops: np.ndarray, classes, reads=None, columns: int = 16) -> np.ndarray:
+    """The crops in a grid, each with its card (and the classifier's read, red where it differs)."""
+    h, w = crops.shape[1:3]
+    scale = 2
+    rows = -(-len(crops) // columns)
+    sheet = np.full((rows * (h * scale + 16), columns * w * scale, 3), 255, np.uint8)
+    for k, crop in enumerate(crops):
+        y, x = (k // columns) * (h * scale + 16), (k % columns) * w * scale
+        sheet[y:y + h * scale, x:x + w * scale] = cv2.resize(crop, (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
+        text = DETECTOR_CLASSES[classes[k]]
+        colour = (0, 0, 0)
+        if reads is not None and reads[k] != classes[k]:
+            text, colour = f"{text}>{DETECTOR_CLASSES[reads[k]]}", (0, 0, 220)
+        cv2.putText(sheet, text, (x + 2, y + h * scale + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.38, colour, 1, cv2.LINE_AA)
+    return sheet

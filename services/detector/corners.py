@@ -1,0 +1,107 @@
+"""The second look at a rack photo: each slot's upper-left corner, cut out with the cell geometry
+and read by a small classifier (``cards-corners.onnx``), independently of the detector.
+
+The detector is confidently wrong on glyphs it has never seen (MODEL_CARD.md): a read of a printed
+deck is accepted only when, slot by slot, the corner classifier reads the same card. The cut is
+placed by the geometry, registered on the photo by the detector's own boxes (their median offset
+from where the slots' indices should appear), so a nudged photo pose or a deck whose index sits a
+little off the nominal place still gives the classifier the index in the middle of its crop.
+"""
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from services.core.cards import DETECTOR_CLASSES
+from services.core.cell import INDEX_CENTRE, Geometry
+from services.core.config import Intrinsics
+from services.core.errors import ConfigError
+
+CROP_MM = (22.0, 33.0)  # (w, h) around the index centre: a large index (rank and suit) fits with room
+CROP_PX = (48, 72)  # (w, h) the classifier's input: about 2.2 px/mm, the rack photo's own scale
+SHIPPED_CORNERS = Path(__file__).with_name("weights") / "cards-corners.onnx"
+
+
+def corner_quad(card_pose: np.ndarray, centre_mm, geometry: Geometry, intrinsics: Intrinsics,
+                camera: np.ndarray | None = None) -> np.ndarray:
+    """[4, 2] photo pixels (top-left, top-right, bottom-right, bottom-left) of the crop rectangle
+    centred at ``centre_mm`` (card coordinates) on a card at ``card_pose``."""
+    (cx, cy), (w, h) = centre_mm, CROP_MM
+    rect = np.array([[cx - w / 2, cy + h / 2, 0], [cx + w / 2, cy + h / 2, 0], [cx + w / 2, cy - h / 2, 0],
+                     [cx - w / 2, cy - h / 2, 0]])
+    return geometry.project(rect @ card_pose[:3, :3].T + card_pose[:3, 3], intrinsics, camera)
+
+
+def cut(photo: np.ndarray, quad: np.ndarray) -> np.ndarray:
+    """The crop (CROP_PX, BGR) under ``quad`` (pixels of ``photo``)."""
+    w, h = CROP_PX
+    target = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
+    matrix = cv2.getPerspectiveTransform(quad.astype(np.float32) - 0.5, target - 0.5)
+    return cv2.warpPerspective(photo, matrix, (w, h), flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REPLICATE)
+
+
+def registration(centres: np.ndarray, slots: np.ndarray, slot_pixels: np.ndarray) -> np.ndarray:
+    """The photo's offset (dx, dy pixels) from the geometry: the median of the detected boxes'
+    centres less the pixels where their slots' indices should be; (0, 0) without boxes."""
+    if not len(centres):
+        return np.zeros(2)
+    return np.median(centres - slot_pixels[slots], axis=0)
+
+
+class RackCorners:
+    """Where each slot's corner crop lies in a photo taken at the photo pose."""
+
+    def __init__(self, geometry: Geometry, intrinsics: Intrinsics):
+        self.intrinsics = intrinsics
+        self.quads = np.stack([corner_quad(geometry.slot_card(s), INDEX_CENTRE, geometry, intrinsics)
+                               for s in range(13)])
+
+    def crop(self, photo: np.ndarray, slot: int, offset_px) -> np.ndarray:
+        """``slot``'s crop of ``photo`` (any size of the camera's aspect), shifted by ``offset_px``
+        (camera pixels)."""
+        scale = np.array([photo.shape[1] / self.intrinsics.width, photo.shape[0] / self.intrinsics.height])
+        return cut(photo, (self.quads[slot] + offset_px) * scale)
+
+    def crops(self, photo: np.ndarray, offset_px) -> np.ndarray:
+        """[13, h, w, 3]: every slot's crop."""
+        return np.stack([self.crop(photo, slot, offset_px) for slot in range(13)])
+
+
+class CornerClassifier:
+    """``cards-corners.onnx``: [N, 3, h, w] RGB in [0, 1] in, [N, 52] card probabilities out
+    (DETECTOR_CLASSES order)."""
+
+    def __init__(self, path: str | Path = SHIPPED_CORNERS, runtime: str = "opencv"):
+        from .inference import open_net, read_metadata
+
+        self.path = Path(path)
+        if not self.path.exists():
+            raise ConfigError(f"corner classifier {self.path} not found")
+        meta, hw = read_metadata(self.path)
+        if hw != CROP_PX[::-1] or meta.get("task") != "card-corners":
+            raise ConfigError(f"{self.path}: not a card-corner classifier ({CROP_PX[1]} x {CROP_PX[0]} input, "
+                              f"task card-corners)")
+        self.net = open_net(self.path, runtime)
+        self._lock = threading.Lock()
+
+    def probabilities(self, crops: np.ndarray) -> np.ndarray:
+        blob = cv2.dnn.blobFromImages(list(crops), 1 / 255.0, swapRB=True)
+        with self._lock:
+            return np.asarray(self.net.run(blob), np.float32).reshape(len(crops), len(DETECTOR_CLASSES))
+
+
+def disagreement(classes: np.ndarray, slots: np.ndarray, probs: np.ndarray, sure: float) -> str | None:
+    """Why the corner classifier's reads (``probs`` by slot) do not confirm the detector's
+    (``classes`` in ``slots``), or None when every slot's best card is the detector's, at least
+    ``sure`` probable."""
+    for cls, slot in sorted(zip(classes.tolist(), slots.tolist()), key=lambda p: p[1]):
+        best = int(probs[slot].argmax())
+        if best != cls:
+            return (f"slot {slot}: the detector read {DETECTOR_CLASSES[cls]}, the corner check reads "
+                    f"{DETECTOR_CLASSES[best]} ({probs[slot, best]:.2f})")
+        if probs[slot, best] < sure:
+            return f"slot {slot}: the corner check is unsure of {DETECTOR_CLASSES[cls]} ({probs[slot, best]:.2f} < {sure:.2f})"
+    return None

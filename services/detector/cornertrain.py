@@ -1,0 +1,228 @@
+"""Training the corner classifier on the CPU (``poker-detector corners train``), and its export
+to ONNX (``cards-corners.onnx``: [N, 3, 72, 48] in, [N, 52] card probabilities out).
+
+A small plain CNN predicting rank and suit apart (P(card) = P(rank) x P(suit), as the detector's
+head does), trained on the crops of :mod:`.cornerdata` with shifts, light and noise added on the
+fly. Writes ``last.pt`` after every epoch (``--resume`` goes on from it), ``log.csv``,
+``log.jsonl``, ``training.png`` (loss, accuracy on the validation folders) and the model.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from services.core.cards import DETECTOR_CLASSES, parse_card
+from services.core.errors import ConfigError
+from .cornerdata import load_corner_crops
+from .corners import CROP_PX
+from .model import card_probabilities, conv
+from .train import _ema_decay, _lr_at, write_logs
+
+SERIES = (("loss", (200, 0, 0), True), ("accuracy", (0, 160, 0), False), ("confident_wrong", (0, 0, 200), False))
+FINETUNE_WARMUP = 20  # steps: a trained classifier needs only a short warm-up
+_RANK_OF = np.array([parse_card(n).rank for n in DETECTOR_CLASSES])
+_SUIT_OF = np.array([parse_card(n).suit for n in DETECTOR_CLASSES])
+
+
+@dataclass
+class CornerSettings:
+    train: list[str]
+    val: list[str]  # crop folders, each scored on its own (e.g. one held-out deck a folder)
+    out: str
+    epochs: int = 12
+    batch: int = 128
+    lr: float = 2e-3
+    width: int = 16
+    seed: int = 0
+    threads: int = 2
+    init: str | None = None  # fine-tune from this classifier (.pt, or .onnx with a .pt beside it)
+    resume: str | None = None
+    minutes: float = 0.0  # wall-time budget of the steps
+    extra: dict = field(default_factory=dict)
+
+
+class CornerNet(nn.Module):
+    """Six 3x3 conv layers (three of stride 2, the first at once: the crop is at the photo's own,
+    soft scale), global average pool, rank and suit logits."""
+
+    def __init__(self, width: int = 16):
+        super().__init__()
+        w = width
+        self.width = width
+        self.features = nn.Sequential(conv(3, w, s=2), conv(w, 2 * w), conv(2 * w, 3 * w, s=2), conv(3 * w, 3 * w),
+                                      conv(3 * w, 6 * w, s=2), conv(6 * w, 6 * w))
+        self.head = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Dropout(0.2), nn.Linear(6 * w, 13 + 4))
+
+    def forward(self, x):
+        logits = self.head(self.features(x))
+        return logits[:, :13], logits[:, 13:]
+
+
+class _Exported(nn.Module):
+    def __init__(self, net: CornerNet):
+        super().__init__()
+        self.net = net
+
+    def forward(self, x):
+        return card_probabilities(*self.net(x))
+
+
+def export_corners(net: CornerNet, path: Path, extra: dict | None = None) -> Path:
+    import onnx
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    w, h = CROP_PX
+    torch.onnx.export(_Exported(copy.deepcopy(net).eval()), torch.zeros(13, 3, h, w), str(path), dynamo=False,
+                      opset_version=17, input_names=["crops"], output_names=["cards"],
+                      dynamic_axes={"crops": {0: "n"}, "cards": {0: "n"}})
+    proto = onnx.load(str(path))
+    meta = {"task": "card-corners", "names": str({i: n for i, n in enumerate(DETECTOR_CLASSES)}),
+            "imgsz": str([h, w]), "author": "poker-robot",
+            "description": "rack slot corner crop -> 52 card probabilities (DETECTOR_CLASSES order)",
+            **{k: str(v) for k, v in (extra or {}).items()}}
+    del proto.metadata_props[:]
+    for key, value in meta.items():
+        proto.metadata_props.add(key=key, value=value)
+    onnx.save(proto, str(path))
+    return path
+
+
+# --- data ------------------------------------------------------------------------------------
+def augment(crops: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
+    """A batch of uint8 BGR crops as RGB tensors in [0, 1], each shifted, scaled, lit and noised."""
+    h, w = crops.shape[1:3]
+    out = np.empty((len(crops), h, w, 3), np.float32)
+    for k, crop in enumerate(crops):
+        scale = rng.uniform(0.9, 1.1)
+        matrix = cv2.getRotationMatrix2D((w / 2, h / 2), rng.uniform(-3, 3), scale)
+        matrix[:, 2] += rng.uniform(-3, 3, 2)
+        img = cv2.warpAffine(crop, matrix, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if rng.random() < 0.3:
+            img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 1.0))
+        x = img.astype(np.float32) / 255.0
+        x = (x - x.mean()) * rng.uniform(0.7, 1.3) + x.mean() * rng.uniform(0.7, 1.3)  # contrast, brightness
+        x *= rng.uniform(0.9, 1.1, 3)  # white balance
+        out[k] = x + rng.normal(0, rng.uniform(0, 0.04), x.shape)
+    return torch.from_numpy(np.ascontiguousarray(out[..., ::-1].clip(0, 1).transpose(0, 3, 1, 2)))
+
+
+def as_input(crops: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(crops[..., ::-1].transpose(0, 3, 1, 2))).float() / 255.0
+
+
+def predict(net: nn.Module, crops: np.ndarray, batch: int = 512) -> np.ndarray:
+    """[N, 52] card probabilities."""
+    net.eval()
+    with torch.no_grad():
+        return torch.cat([card_probabilities(*net(as_input(crops[i:i + batch])))
+                          for i in range(0, len(crops), batch)]).numpy()
+
+
+def score(net: nn.Module, crops: np.ndarray, classes: np.ndarray, sure: float = 0.5) -> dict:
+    """Accuracy, and the share of crops read wrongly at least ``sure`` probable."""
+    probs = predict(net, crops)
+    best = probs.argmax(1)
+    wrong = best != classes
+    return {"accuracy": round(float(1 - wrong.mean()), 4),
+            "confident_wrong": round(float((wrong & (probs.max(1) >= sure)).mean()), 4)}
+
+
+# --- the loop --------------------------------------------------------------------------------
+def _init_weights(init: str) -> dict:
+    path = Path(init)
+    path = path.with_suffix(".pt") if path.suffix == ".onnx" else path
+    if not path.exists():
+        raise FileNotFoundError(f"{init}: no classifier checkpoint to start from (expected {path})")
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    return state["ema"]
+
+
+def train_corners(s: CornerSettings, log=print) -> dict:
+    torch.manual_seed(s.seed)
+    torch.set_num_threads(s.threads)
+    out = Path(s.out)
+    out.mkdir(parents=True, exist_ok=True)
+    crops, classes, _ = load_corner_crops(s.train)
+    vals = {Path(v).name: load_corner_crops([v])[:2] for v in s.val}
+    net = CornerNet(s.width)
+    if s.init:
+        weights = _init_weights(s.init)
+        if weights["head.3.weight"].shape[1] != 6 * s.width:
+            raise ConfigError(f"{s.init}: a classifier of another width than --width {s.width}")
+        net.load_state_dict(weights)
+    ema = copy.deepcopy(net).eval()
+    opt = torch.optim.AdamW(net.parameters(), lr=s.lr, weight_decay=5e-4)
+    steps = max(1, len(crops) // s.batch)
+    history, first, elapsed = [], 0, 0.0
+    if s.resume:
+        state = torch.load(s.resume, map_location="cpu", weights_only=False)
+        net.load_state_dict(state["model"]), ema.load_state_dict(state["ema"]), opt.load_state_dict(state["optimizer"])
+        history, first, elapsed = state["history"], state["epoch"], state["elapsed_s"]
+    log(f"training the corner classifier on {len(crops)} crops, {sum(p.numel() for p in net.parameters()) / 1e6:.2f} M "
+        f"parameters, {s.epochs} epochs x {steps} steps" + (f", resuming after epoch {first}" if s.resume else ""))
+    started, budget_s, step = time.time() - elapsed, s.minutes * 60, first * steps
+    total = steps * s.epochs
+    labels = torch.from_numpy(np.stack([_RANK_OF[classes], _SUIT_OF[classes]], 1))
+    for epoch in range(first, s.epochs):
+        rng = np.random.default_rng([s.seed, epoch])
+        order = rng.permutation(len(crops))
+        net.train()
+        loss_sum, i = 0.0, 0
+        for i in range(steps):
+            if budget_s and time.time() - started >= budget_s:
+                break
+            idx = order[i * s.batch:(i + 1) * s.batch]
+            progress = max(step / total, (time.time() - started) / budget_s if budget_s else 0.0)
+            for g in opt.param_groups:
+                g["lr"] = _lr_at(step, progress, s.lr, warmup=FINETUNE_WARMUP if s.init else min(200, total // 10))
+            rank, suit = net(augment(crops[idx], rng))
+            y = labels[idx]
+            loss = F.cross_entropy(rank, y[:, 0], label_smoothing=0.05) + F.cross_entropy(suit, y[:, 1], label_smoothing=0.05)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            step += 1
+            d = _ema_decay(step)
+            with torch.no_grad():
+                for e, p in zip(ema.state_dict().values(), net.state_dict().values()):
+                    e.copy_(e * d + p.detach() * (1 - d)) if e.dtype.is_floating_point else e.copy_(p)
+            loss_sum += loss.item()
+            print(f"\rcorners epoch {epoch + 1}/{s.epochs} step {i + 1}/{steps} loss {loss_sum / (i + 1):.3f}",
+                  end="", file=sys.stderr, flush=True)
+        print(file=sys.stderr)
+        record = {"epoch": epoch + 1, "loss": round(loss_sum / max(1, i + 1), 4), "steps": step,
+                  "elapsed_s": round(time.time() - started, 1)}
+        scores = {name: score(ema, *data) for name, data in vals.items()}
+        if scores:
+            record.update(accuracy=min(v["accuracy"] for v in scores.values()),
+                          confident_wrong=max(v["confident_wrong"] for v in scores.values()), val=scores)
+        history.append(record)
+        torch.save({"ema": ema.state_dict(), "model": net.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
+                    "history": history, "elapsed_s": time.time() - started, "settings": {**asdict(s), "resume": None}},
+                   out / "last.pt")
+        write_logs(out, history, SERIES, "worst accuracy, confident wrong")
+        log(json.dumps(record))
+        if budget_s and time.time() - started >= budget_s:
+            break
+    wall_s = round(time.time() - started, 1)
+    onnx_path = export_corners(ema, out / "cards-corners.onnx", {"train_wall_s": wall_s, "epochs": len(history), **s.extra})
+    torch.save({"ema": ema.state_dict(), "width": s.width, "train_wall_s": wall_s}, out / "cards-corners.pt")
+    return {"onnx": str(onnx_path), "history": history, "train_wall_s": wall_s}
+
+
+def resume_corner_settings(checkpoint: str | Path) -> CornerSettings:
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    if "settings" not in state:
+        raise ConfigError(f"{checkpoint}: not a resumable corner-classifier checkpoint")
+    return CornerSettings(**{**state["settings"], "resume": str(checkpoint)})

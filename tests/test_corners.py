@@ -1,0 +1,108 @@
+"""The second look: each rack slot's corner crop, read by the corner classifier, must confirm the
+detector's card before a read is accepted."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from services.core.cards import DETECTOR_CLASSES
+from services.core.cell import Geometry
+from services.core.config import CellConfig
+from services.core.decks import resolve_deck
+from services.core.errors import ConfigError
+from services.detector.corners import CROP_PX, SHIPPED_CORNERS, CornerClassifier, RackCorners, disagreement
+from services.detector.service import RackReader
+from tests.conftest import twin_rack_photo
+
+
+def test_the_corner_crops_of_a_twin_rack_photo_read_its_13_cards():
+    config = CellConfig()
+    photo, cards = twin_rack_photo(21, nudge=(4, -4, 0, 0, 0, 0))
+    cards = [str(c) for c in cards]
+    reply, _ = RackReader(config).read(photo)
+    assert reply["ok"], reply["problem"]
+    assert [c["corner"]["card"] for c in reply["cards"]] == cards == [c["card"] for c in reply["cards"]]
+
+
+def test_a_read_the_corner_check_does_not_confirm_is_refused_naming_the_slot_and_both_cards():
+    config = CellConfig()
+    geometry = Geometry(config.cell)
+    photo, cards = twin_rack_photo(22)
+    cards = [str(c) for c in cards]
+    crops = RackCorners(geometry, config.camera.intrinsics).crops(photo, _offset(config, photo))
+    probs = CornerClassifier().probabilities(crops)
+    classes = np.array([DETECTOR_CLASSES.index(c) for c in cards])
+    slots = np.arange(13)
+    assert disagreement(classes, slots, probs, 0.5) is None
+    wrong = classes.copy()
+    wrong[7] = DETECTOR_CLASSES.index(next(c for c in DETECTOR_CLASSES if c not in cards))
+    problem = disagreement(wrong, slots, probs, 0.5)
+    assert problem.startswith("slot 7:") and DETECTOR_CLASSES[wrong[7]] in problem and cards[7] in problem
+    assert "unsure" in disagreement(classes, slots, probs, 1.01)
+
+
+def _offset(config: CellConfig, photo) -> np.ndarray:
+    """The registration the reader uses: its boxes' median offset from the slots' index pixels."""
+    from services.detector.corners import registration
+
+    reader = RackReader(config)
+    reply, _ = reader.read(photo)
+    boxes = np.array([c["box"] for c in reply["cards"]])
+    return registration((boxes[:, :2] + boxes[:, 2:]) / 2, np.array([c["slot"] for c in reply["cards"]]),
+                        reader.slot_pixels)
+
+
+def test_the_check_can_be_turned_off_and_a_wrong_file_is_refused_by_name(tmp_path):
+    config = CellConfig()
+    photo, cards = twin_rack_photo(23)
+    off = RackReader(replace(config, detector=replace(config.detector, corners="off")))
+    reply, _ = off.read(photo)
+    assert reply["ok"] and all("corner" not in c for c in reply["cards"])
+    from services.detector.inference import SHIPPED_RACK_MODEL
+
+    with pytest.raises(ConfigError, match="not a card-corner classifier"):
+        CornerClassifier(SHIPPED_RACK_MODEL)  # a detector is not a classifier
+    with pytest.raises(ConfigError, match="not found"):
+        CornerClassifier(tmp_path / "none.onnx")
+
+
+def test_the_shipped_classifier_reads_any_number_of_crops_in_both_runtimes():
+    crops = np.random.default_rng(0).integers(0, 255, (5, CROP_PX[1], CROP_PX[0], 3), dtype=np.uint8)
+    a = CornerClassifier(SHIPPED_CORNERS, "opencv").probabilities(crops)
+    b = CornerClassifier(SHIPPED_CORNERS, "onnxruntime").probabilities(crops)
+    assert a.shape == (5, 52) and np.allclose(a.sum(1), 1, atol=1e-4) and np.allclose(a, b, atol=1e-4)
+
+
+def test_crops_are_written_in_whole_parts_and_a_stopped_run_goes_on_after_them(tmp_path):
+    from services.detector.cornerdata import PART_PHOTOS, load_corner_crops, write_corner_crops, write_face_crops
+
+    deck = (resolve_deck("knoll"),)
+    out = write_corner_crops(tmp_path / "crops", 2, 5, deck, progress=False)
+    first = (out / "part-0000.npz").read_bytes()
+    write_corner_crops(out, PART_PHOTOS + 1, 5, deck, progress=False)  # part 0 kept, part 1 added
+    assert (out / "part-0000.npz").read_bytes() == first and (out / "part-0001.npz").exists()
+    crops, classes, decks = load_corner_crops([out])
+    assert crops.shape == (26 + 13, CROP_PX[1], CROP_PX[0], 3) and set(decks) == {"knoll"}
+    assert (out / "samples.png").exists() and not list(out.glob("*.tmp.npz"))
+    faces = write_face_crops(tmp_path / "faces", 40, 1, deck, progress=False)
+    crops, classes, _ = load_corner_crops([faces])
+    assert crops.shape[0] == 40 and classes.max() < 52
+
+
+def test_a_short_training_run_learns_writes_its_curves_and_resumes(tmp_path):
+    from services.detector.cornerdata import write_face_crops
+    from services.detector.cornertrain import CornerSettings, resume_corner_settings, train_corners
+
+    data = write_face_crops(tmp_path / "faces", 256, 3, (resolve_deck("classic"),), progress=False)
+    settings = CornerSettings(train=[str(data)], val=[str(data)], out=str(tmp_path / "run"), epochs=3, batch=32, lr=3e-3)
+    first = train_corners(settings, log=lambda *_: None)
+    assert first["history"][-1]["loss"] < first["history"][0]["loss"]
+    for name in ("last.pt", "training.png", "log.csv", "cards-corners.onnx"):
+        assert (tmp_path / "run" / name).exists()
+    assert CornerClassifier(first["onnx"]).probabilities(np.zeros((1, CROP_PX[1], CROP_PX[0], 3), np.uint8)).shape == (1, 52)
+    longer = replace(resume_corner_settings(tmp_path / "run" / "last.pt"), epochs=4)
+    resumed = train_corners(longer, log=lambda *_: None)
+    assert [r["epoch"] for r in resumed["history"]] == [1, 2, 3, 4]
+    assert resumed["history"][:3] == first["history"]
