@@ -124,6 +124,8 @@ def test_every_verb_answers_generated_requests_and_nothing_dies(cell):
     for service in SERVICES + ("sim",):
         assert client.alive(service) and isinstance(client.state(service), dict)
     count = sum(map(len, verbs.values()))
-    print(f"fuzz: {count * PER_VERB} requests, {PER_VERB} to each of {count} verbs of {len(verbs)} services, "
+    each = ", ".join(f"{service} {len(names) * PER_VERB} to {len(names)} verb{'s' * (len(names) > 1)}"
+                     for service, names in verbs.items())
+    print(f"fuzz: {count * PER_VERB} requests, {PER_VERB} to each of {count} verbs of {len(verbs)} services ({each}), "
           f"all answered with a result or a named error; slowest answer {slowest[0]:.2f} s ({slowest[1]}); "
           f"every service alive and its state answering afterwards")
