@@ -12,7 +12,7 @@ from services.core.cell import Geometry
 from services.core.config import CellConfig
 from services.core.decks import resolve_deck
 from services.core.errors import ConfigError
-from services.detector.corners import CROP_PX, SHIPPED_CORNERS, CornerClassifier, RackCorners, disagreement
+from services.detector.corners import CROP_PX, SHIPPED_CORNERS, CornerClassifier, RackCorners
 from services.detector.service import RackReader
 from tests.conftest import twin_rack_photo
 
@@ -26,32 +26,37 @@ def test_the_corner_crops_of_a_twin_rack_photo_read_its_13_cards():
     assert [c["corner"]["card"] for c in reply["cards"]] == cards == [c["card"] for c in reply["cards"]]
 
 
-def test_a_read_the_corner_check_does_not_confirm_is_refused_naming_the_slot_and_both_cards():
+def test_the_corner_check_picks_among_the_detectors_candidates_and_names_what_is_wrong():
+    from services.detector.corners import arbitrate, registration
+    from services.detector.decode import Detections
+    from services.detector.filters import assign_slots, in_bands, one_per_corner
+
     config = CellConfig()
-    geometry = Geometry(config.cell)
-    photo, cards = twin_rack_photo(22)
-    cards = [str(c) for c in cards]
-    crops = RackCorners(geometry, config.camera.intrinsics).crops(photo, _offset(config, photo))
-    probs = CornerClassifier().probabilities(crops)
-    classes = np.array([DETECTOR_CLASSES.index(c) for c in cards])
-    slots = np.arange(13)
-    assert disagreement(classes, slots, probs, 0.5) is None
-    wrong = classes.copy()
-    wrong[7] = DETECTOR_CLASSES.index(next(c for c in DETECTOR_CLASSES if c not in cards))
-    problem = disagreement(wrong, slots, probs, 0.5)
-    assert problem.startswith("slot 7:") and DETECTOR_CLASSES[wrong[7]] in problem and cards[7] in problem
-    assert "unsure" in disagreement(classes, slots, probs, 1.01)
-
-
-def _offset(config: CellConfig, photo) -> np.ndarray:
-    """The registration the reader uses: its boxes' median offset from the slots' index pixels."""
-    from services.detector.corners import registration
-
     reader = RackReader(config)
-    reply, _ = reader.read(photo)
-    boxes = np.array([c["box"] for c in reply["cards"]])
-    return registration((boxes[:, :2] + boxes[:, 2:]) / 2, np.array([c["slot"] for c in reply["cards"]]),
-                        reader.slot_pixels)
+    photo, cards = twin_rack_photo(22)
+    truth = np.array([DETECTOR_CLASSES.index(str(c)) for c in cards])
+    candidates = in_bands(reader.detect(photo), reader.bands)
+    slots = assign_slots(candidates, reader.slot_pixels)
+    corners = one_per_corner(candidates)
+    offset = registration((corners.boxes[:, :2] + corners.boxes[:, 2:]) / 2, assign_slots(corners, reader.slot_pixels),
+                          reader.slot_pixels)
+    probs = CornerClassifier().probabilities(RackCorners(Geometry(config.cell), config.camera.intrinsics).crops(photo, offset))
+    chosen, problem = arbitrate(candidates, slots, probs, 0.5)
+    assert problem is None and candidates.classes[chosen].tolist() == truth.tolist()
+
+    misread = candidates.classes.copy()
+    other = next(c for c in range(52) if c not in truth)
+    misread[(slots == 7) & (misread == truth[7])] = other  # the detector saw another card at slot 7
+    problem = arbitrate(Detections(candidates.boxes, candidates.scores, misread), slots, probs, 0.5)[1]
+    assert problem.startswith(f"slot 7: the detector read {DETECTOR_CLASSES[other]}, the corner check reads {cards[7]}")
+    empty = np.flatnonzero(slots != 3)
+    assert arbitrate(candidates.take(empty), slots[empty], probs, 0.5)[1] == "slot 3: no corner index found"
+    assert arbitrate(candidates, slots, probs, 1.01)[1].startswith("slot 0: the corner check is unsure")
+    twice = probs.copy()
+    twice[2] = probs[5]
+    both = candidates.take(np.concatenate([np.arange(len(candidates)), np.flatnonzero(slots == 5)]))
+    problem = arbitrate(both, np.concatenate([slots, np.full((slots == 5).sum(), 2)]), twice, 0.5)[1]
+    assert problem == f"{cards[5]} read in slots 2 and 5"
 
 
 def test_the_check_can_be_turned_off_and_a_wrong_file_is_refused_by_name(tmp_path):

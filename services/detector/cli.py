@@ -8,7 +8,7 @@
     poker-detector train --from M --decks DECK_DIR --minutes N  fine-tune on a user's deck within N minutes
     poker-detector eval [--data DIR] [--model M]       mAP on a YOLO-format dataset (per deck where it has decks.txt)
     poker-detector export CHECKPOINT [--out M] [--hw H W]  export a training checkpoint to ONNX
-    poker-detector corners synth --decks DIR ... --out DIR --photos N --seed S  corner crops from twin rack photos
+    poker-detector corners synth --decks DIR ... --out DIR --photos N [--faces N] --seed S  corner crops (twin rack photos, or faces)
     poker-detector corners train --data DIR ... [--val DIR ...] [--out DIR]   train the corner classifier
 """
 from __future__ import annotations
@@ -122,10 +122,15 @@ def _export(args) -> int:
 
 def _corners(args) -> int:
     if args.action == "synth":
-        from .cornerdata import write_corner_crops
+        from .cornerdata import write_corner_crops, write_face_crops
 
-        out = write_corner_crops(args.out, args.photos, args.seed, deck_list(args.decks, args.styles))
-        print(f"wrote the corner crops of {args.photos} rack photos to {out} (samples: {out / 'samples.png'})")
+        decks = deck_list(args.decks, args.styles)
+        if args.faces:
+            out = write_face_crops(args.out, args.faces, args.seed, decks)
+            print(f"wrote {args.faces} corner crops made from the faces to {out} (samples: {out / 'samples.png'})")
+        else:
+            out = write_corner_crops(args.out, args.photos, args.seed, decks)
+            print(f"wrote the corner crops of {args.photos} rack photos to {out} (samples: {out / 'samples.png'})")
         return 0
     from .cornertrain import CornerSettings, resume_corner_settings, train_corners
 
@@ -209,6 +214,7 @@ def _command(argv: list) -> int:
     p.add_argument("--decks", nargs="+", metavar="DECK", help="synth: deck folders or shipped deck names")
     p.add_argument("--styles", help="synth: comma-separated drawn card styles")
     p.add_argument("--photos", type=int, default=400, help="synth: twin rack photos (13 crops each)")
+    p.add_argument("--faces", type=int, default=0, help="synth: this many crops made straight from the faces instead")
     p.add_argument("--out", default="runs/train-corners", help="synth: the crops' folder; train: the run's folder")
     p.add_argument("--data", nargs="+", help="train: crop folders to train on")
     p.add_argument("--val", nargs="+", help="train: crop folders scored after every epoch, each on its own")

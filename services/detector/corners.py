@@ -2,7 +2,8 @@
 and read by a small classifier (``cards-corners.onnx``), independently of the detector.
 
 The detector is confidently wrong on glyphs it has never seen (MODEL_CARD.md): a read of a printed
-deck is accepted only when, slot by slot, the corner classifier reads the same card. The cut is
+deck is accepted only when, slot by slot, the corner classifier's card is one the detector found
+at that corner too (:func:`arbitrate`). The cut is
 placed by the geometry, registered on the photo by the detector's own boxes (their median offset
 from where the slots' indices should appear), so a nudged photo pose or a deck whose index sits a
 little off the nominal place still gives the classifier the index in the middle of its crop.
@@ -19,6 +20,7 @@ from services.core.cards import DETECTOR_CLASSES
 from services.core.cell import INDEX_CENTRE, Geometry
 from services.core.config import Intrinsics
 from services.core.errors import ConfigError
+from .decode import Detections
 
 CROP_MM = (22.0, 33.0)  # (w, h) around the index centre: a large index (rank and suit) fits with room
 CROP_PX = (48, 72)  # (w, h) the classifier's input: about 2.2 px/mm, the rack photo's own scale
@@ -93,15 +95,27 @@ class CornerClassifier:
             return np.asarray(self.net.run(blob), np.float32).reshape(len(crops), len(DETECTOR_CLASSES))
 
 
-def disagreement(classes: np.ndarray, slots: np.ndarray, probs: np.ndarray, sure: float) -> str | None:
-    """Why the corner classifier's reads (``probs`` by slot) do not confirm the detector's
-    (``classes`` in ``slots``), or None when every slot's best card is the detector's, at least
-    ``sure`` probable."""
-    for cls, slot in sorted(zip(classes.tolist(), slots.tolist()), key=lambda p: p[1]):
-        best = int(probs[slot].argmax())
-        if best != cls:
-            return (f"slot {slot}: the detector read {DETECTOR_CLASSES[cls]}, the corner check reads "
-                    f"{DETECTOR_CLASSES[best]} ({probs[slot, best]:.2f})")
+def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure: float) -> tuple[np.ndarray, str | None]:
+    """The corner classifier decides between the detector's candidates at each corner: slot by
+    slot, its best card (at least ``sure`` probable) must be one the detector found there. Returns
+    the index of the chosen candidate per slot (13, slot order) and None, or what was wrong."""
+    chosen = []
+    for slot in range(13):
+        best, here = int(probs[slot].argmax()), np.flatnonzero(slots == slot)
+        if not len(here):
+            return np.array(chosen, np.int64), f"slot {slot}: no corner index found"
         if probs[slot, best] < sure:
-            return f"slot {slot}: the corner check is unsure of {DETECTOR_CLASSES[cls]} ({probs[slot, best]:.2f} < {sure:.2f})"
-    return None
+            return np.array(chosen, np.int64), (f"slot {slot}: the corner check is unsure ({DETECTOR_CLASSES[best]} "
+                                                f"{probs[slot, best]:.2f} < {sure:.2f})")
+        match = here[candidates.classes[here] == best]
+        if not len(match):
+            top = here[np.argmax(candidates.scores[here])]
+            return np.array(chosen, np.int64), (f"slot {slot}: the detector read {DETECTOR_CLASSES[candidates.classes[top]]}, "
+                                                f"the corner check reads {DETECTOR_CLASSES[best]} ({probs[slot, best]:.2f})")
+        chosen.append(int(match[np.argmax(candidates.scores[match])]))
+    cards = candidates.classes[chosen]
+    for card in np.unique(cards):
+        twice = np.flatnonzero(cards == card)
+        if len(twice) > 1:
+            return np.array(chosen, np.int64), f"{DETECTOR_CLASSES[card]} read in slots {twice[0]} and {twice[1]}"
+    return np.array(chosen, np.int64), None

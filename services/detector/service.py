@@ -21,9 +21,9 @@ from services.core.config import CellConfig
 from services.core.errors import BadRequest, DetectionFailed
 from services.core.zservice import Binary, Client, Service
 from .annotate import annotate
-from .corners import SHIPPED_CORNERS, CornerClassifier, RackCorners, disagreement, registration
+from .corners import SHIPPED_CORNERS, CornerClassifier, RackCorners, arbitrate, registration
 from .decode import Detections
-from .filters import read_rack
+from .filters import RackRead, assign_slots, in_bands, one_per_corner, read_rack
 from .inference import SHIPPED_RACK_MODEL, Model
 
 STRIP_MARGIN = 0.06  # of the photo's height, above and below each row's band: half an index and more
@@ -63,6 +63,13 @@ class RackReader:
         self.intrinsics = intrinsics
         self.strips = row_strips(self.bands, intrinsics.height)
 
+    def detect(self, image: np.ndarray) -> Detections:
+        """Detections in camera pixels (``image`` may be any size of the camera's aspect)."""
+        dets = self._detect_strips(image)
+        dets.boxes = dets.boxes * np.array([self.intrinsics.width / image.shape[1], self.intrinsics.height / image.shape[0]] * 2,
+                                           np.float32)
+        return dets
+
     def _detect_strips(self, image: np.ndarray) -> Detections:
         """Detections in the photo's pixels from the stacked strips of ``image``."""
         sy = image.shape[0] / self.intrinsics.height
@@ -76,24 +83,33 @@ class RackReader:
         dets.boxes = dets.boxes + np.stack([np.zeros_like(shift), shift] * 2, 1).astype(np.float32)
         return dets
 
-    def _second_look(self, image: np.ndarray, result) -> np.ndarray:
-        """[13, 52] the corner classifier's card probabilities by slot, the crops placed by the
-        geometry registered on the detector's boxes (camera pixels)."""
-        centres = (result.dets.boxes[:, :2] + result.dets.boxes[:, 2:]) / 2
-        offset = registration(centres, result.slots, self.slot_pixels)
-        return self.corner_classifier.probabilities(self.corners.crops(image, offset))
+    def _second_look(self, image: np.ndarray, dets: Detections) -> tuple[RackRead, np.ndarray]:
+        """The read decided with the corner classifier: the crops placed by the geometry,
+        registered on the detector's boxes (one a corner), and each slot's card the classifier's
+        best among the detector's candidates there. Returns the read and the classifier's [13, 52]
+        card probabilities by slot."""
+        candidates = in_bands(dets, self.bands)
+        slots = assign_slots(candidates, self.slot_pixels)
+        corners = one_per_corner(candidates)
+        centres = (corners.boxes[:, :2] + corners.boxes[:, 2:]) / 2
+        offset = registration(centres, assign_slots(corners, self.slot_pixels), self.slot_pixels)
+        probs = self.corner_classifier.probabilities(self.corners.crops(image, offset))
+        chosen, problem = arbitrate(candidates, slots, probs, self.config.detector.corner_sure)
+        if problem is None:
+            return RackRead(candidates.take(chosen), np.arange(13), True, None), probs
+        seen = read_rack(dets, self.bands, self.slot_pixels)  # the detector's own read, to show with the problem
+        return RackRead(seen.dets, seen.slots, False, problem), probs
 
     def read(self, image: np.ndarray) -> tuple[dict, np.ndarray]:
         started = time.perf_counter()
         sx = self.intrinsics.width / image.shape[1]
         sy = self.intrinsics.height / image.shape[0]
-        dets = self._detect_strips(image)
-        dets.boxes = dets.boxes * np.array([sx, sy, sx, sy], np.float32)
-        result = read_rack(dets, self.bands, self.slot_pixels, self.config.detector.accept_confidence)
-        corner_probs = self._second_look(image, result) if result.ok and self.corner_classifier else None
-        if corner_probs is not None:
-            result.problem = disagreement(result.dets.classes, result.slots, corner_probs, self.config.detector.corner_sure)
-            result.ok = result.problem is None
+        dets = self.detect(image)
+        corner_probs = None
+        if self.corner_classifier is None:
+            result = read_rack(dets, self.bands, self.slot_pixels, self.config.detector.accept_confidence)
+        else:
+            result, corner_probs = self._second_look(image, dets)
         cards = []
         for box, score, cls, slot in zip(result.dets.boxes, result.dets.scores, result.dets.classes, result.slots):
             entry = {"card": DETECTOR_CLASSES[cls], "box": [round(float(v), 1) for v in box],
