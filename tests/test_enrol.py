@@ -141,54 +141,49 @@ def _rack_jpeg(deck: str = "classic") -> tuple[bytes, list[str]]:
     return cv2.imencode(".jpg", photo)[1].tobytes(), [str(c) for c in cards]
 
 
-def test_a_model_is_swapped_only_after_it_reads_the_check_photo(detector, tmp_path):
+def _swapped_only_when_good(client, key: str, shipped, refused: list, tmp_path) -> None:
+    """Each of ``refused`` ((request, error code)) leaves the detector's ``key`` model in use and
+    reading as before; then a good copy of ``shipped`` is checked on the last photo and swapped in."""
     from services.core.errors import RemoteError
     from services.core.zservice import Binary
+
+    jpeg, cards = _rack_jpeg()
+    assert client.call("detector", "detect", Binary(jpeg), timeout=30)["ok"]
+    for request, code in refused:
+        with pytest.raises(RemoteError) as err:
+            client.call("detector", "load", request, timeout=30)
+        assert err.value.code == code and all(Path(v).name in err.value.message for v in request.values())
+        assert client.state("detector")[key] == str(shipped)  # the old one is still in use
+        assert [c["card"] for c in client.call("detector", "detect", Binary(jpeg), timeout=30)["cards"]] == cards
+    copy = tmp_path / f"copy-{key}.onnx"
+    copy.write_bytes(Path(shipped).read_bytes())
+    reply = client.call("detector", "load", {key: str(copy)}, timeout=30)
+    assert reply["checked"] == 1 and reply["cards"] == cards and client.state("detector")[key] == str(copy)
+
+
+def test_a_model_is_swapped_only_after_it_reads_the_check_photo(detector, tmp_path):
     from services.detector.inference import SHIPPED_RACK_MODEL
     from services.detector.model import CornerNet
     from services.detector.train import export_onnx
 
-    service, client = detector
-    jpeg, cards = _rack_jpeg()
-    assert client.call("detector", "detect", Binary(jpeg), timeout=30)["ok"]
     broken = tmp_path / "broken.onnx"
     broken.write_bytes(SHIPPED_RACK_MODEL.read_bytes()[:4000])
     untrained = export_onnx(CornerNet(), tmp_path / "untrained.onnx", (192, 640))
-    for path, code in ((broken, "bad_config"), (untrained, "detection_failed")):
-        with pytest.raises(RemoteError) as err:
-            client.call("detector", "load", {"model": str(path)}, timeout=30)
-        assert err.value.code == code and str(path.name) in err.value.message
-        assert client.state("detector")["model"] == str(SHIPPED_RACK_MODEL)  # the old one is still in use
-        assert [c["card"] for c in client.call("detector", "detect", Binary(jpeg), timeout=30)["cards"]] == cards
-    copy = tmp_path / "copy.onnx"
-    copy.write_bytes(SHIPPED_RACK_MODEL.read_bytes())
-    reply = client.call("detector", "load", {"model": str(copy)}, timeout=30)
-    assert reply["checked"] and reply["cards"] == cards
-    assert client.state("detector")["model"] == str(copy)
+    _swapped_only_when_good(detector[1], "model", SHIPPED_RACK_MODEL,
+                            [({"model": str(broken)}, "bad_config"), ({"model": str(untrained)}, "detection_failed")],
+                            tmp_path)
 
 
 def test_a_corner_classifier_is_swapped_only_when_it_is_one(detector, tmp_path):
-    from services.core.errors import RemoteError
-    from services.core.zservice import Binary
     from services.detector.corners import SHIPPED_CORNERS
     from services.detector.inference import SHIPPED_RACK_MODEL
 
-    service, client = detector
-    jpeg, cards = _rack_jpeg()
-    assert client.call("detector", "detect", Binary(jpeg), timeout=30)["ok"]
     broken = tmp_path / "broken.onnx"
     broken.write_bytes(SHIPPED_CORNERS.read_bytes()[:3000])
-    for request, code in (({"corners": str(broken)}, "bad_config"), ({"corners": str(SHIPPED_RACK_MODEL)}, "bad_config"),
-                          ({}, "bad_request")):
-        with pytest.raises(RemoteError) as err:
-            client.call("detector", "load", request, timeout=30)
-        assert err.value.code == code
-        assert client.state("detector")["corners"] == str(SHIPPED_CORNERS)
-    copy = tmp_path / "corners.onnx"
-    copy.write_bytes(SHIPPED_CORNERS.read_bytes())
-    reply = client.call("detector", "load", {"corners": str(copy)}, timeout=30)
-    assert reply["checked"] and reply["cards"] == cards and client.state("detector")["corners"] == str(copy)
-    assert client.state("detector")["model"] == str(SHIPPED_RACK_MODEL)  # the detector stays
+    _swapped_only_when_good(detector[1], "corners", SHIPPED_CORNERS,
+                            [({"corners": str(broken)}, "bad_config"), ({"corners": str(SHIPPED_RACK_MODEL)}, "bad_config"),
+                             ({}, "bad_request")], tmp_path)
+    assert detector[1].state("detector")["model"] == str(SHIPPED_RACK_MODEL)  # the detector stays
 
 
 def test_the_cell_enrols_its_own_deck_fine_tunes_on_it_and_loads_the_new_models(tmp_path):

@@ -26,7 +26,7 @@ from services.core.errors import ConfigError
 from .cornerdata import load_corner_crops
 from .corners import CROP_PX
 from .model import card_probabilities, conv
-from .train import _ema_decay, _lr_at, write_logs
+from .train import _lr_at, update_ema, write_logs, write_metadata
 
 SERIES = (("loss", (200, 0, 0), True), ("accuracy", (0, 160, 0), False), ("confident_wrong", (0, 0, 200), False))
 FINETUNE_WARMUP = 20  # steps: a trained classifier needs only a short warm-up
@@ -78,24 +78,16 @@ class _Exported(nn.Module):
 
 
 def export_corners(net: CornerNet, path: Path, extra: dict | None = None) -> Path:
-    import onnx
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     w, h = CROP_PX
     torch.onnx.export(_Exported(copy.deepcopy(net).eval()), torch.zeros(13, 3, h, w), str(path), dynamo=False,
                       opset_version=17, input_names=["crops"], output_names=["cards"],
                       dynamic_axes={"crops": {0: "n"}, "cards": {0: "n"}})
-    proto = onnx.load(str(path))
-    meta = {"task": "card-corners", "names": str({i: n for i, n in enumerate(DETECTOR_CLASSES)}),
-            "imgsz": str([h, w]), "author": "poker-robot",
-            "description": "rack slot corner crop -> 52 card probabilities (DETECTOR_CLASSES order)",
-            **{k: str(v) for k, v in (extra or {}).items()}}
-    del proto.metadata_props[:]
-    for key, value in meta.items():
-        proto.metadata_props.add(key=key, value=value)
-    onnx.save(proto, str(path))
-    return path
+    return write_metadata(path, {"task": "card-corners", "names": str({i: n for i, n in enumerate(DETECTOR_CLASSES)}),
+                                 "imgsz": str([h, w]),
+                                 "description": "rack slot corner crop -> 52 card probabilities (DETECTOR_CLASSES order)"},
+                          extra)
 
 
 # --- data ------------------------------------------------------------------------------------
@@ -193,10 +185,7 @@ def train_corners(s: CornerSettings, log=print) -> dict:
             loss.backward()
             opt.step()
             step += 1
-            d = _ema_decay(step)
-            with torch.no_grad():
-                for e, p in zip(ema.state_dict().values(), net.state_dict().values()):
-                    e.copy_(e * d + p.detach() * (1 - d)) if e.dtype.is_floating_point else e.copy_(p)
+            update_ema(ema, net, step)
             loss_sum += loss.item()
             print(f"\rcorners epoch {epoch + 1}/{s.epochs} step {i + 1}/{steps} loss {loss_sum / (i + 1):.3f}",
                   end="", file=sys.stderr, flush=True)

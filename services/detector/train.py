@@ -187,22 +187,26 @@ def evaluate(net: CornerNet, items: list[Item], hw=EXPORT_HW) -> dict:
 # --- export ----------------------------------------------------------------------------------
 def export_onnx(net: CornerNet, path: Path, hw=EXPORT_HW, names=DETECTOR_CLASSES, extra: dict | None = None) -> Path:
     """Export with the decode inside, YOLOv8 layout, class names and stride in the metadata."""
-    import onnx
-
     net = copy.deepcopy(net).eval()
     model = Exported(net, *hw)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.onnx.export(model, torch.zeros(1, 3, *hw), str(path), dynamo=False, opset_version=17,
                       input_names=["images"], output_names=["output0"])
+    return write_metadata(path, {"names": str({i: n for i, n in enumerate(names)}), "stride": str(max(STRIDES)),
+                                 "imgsz": str(list(hw)), "task": "detect",
+                                 "description": "card corner-index detector (52 classes, Roboflow playing-cards order)"},
+                          extra)
+
+
+def write_metadata(path: Path, meta: dict, extra: dict | None = None) -> Path:
+    """Replace an exported ONNX file's metadata with ``meta`` and ``extra`` (values as text)."""
+    import onnx
+
     proto = onnx.load(str(path))
-    meta = {"names": str({i: n for i, n in enumerate(names)}), "stride": str(max(STRIDES)),
-            "imgsz": str(list(hw)), "task": "detect", "author": "poker-robot",
-            "description": "card corner-index detector (52 classes, Roboflow playing-cards order)",
-            **{k: str(v) for k, v in (extra or {}).items()}}
     del proto.metadata_props[:]
-    for key, value in meta.items():
-        proto.metadata_props.add(key=key, value=value)
+    for key, value in {**meta, "author": "poker-robot", **(extra or {})}.items():
+        proto.metadata_props.add(key=key, value=str(value))
     onnx.save(proto, str(path))
     return path
 
@@ -250,6 +254,14 @@ def resume_settings(checkpoint: str | Path) -> TrainSettings:
 
 def _ema_decay(updates: int) -> float:
     return 0.9995 * (1 - math.exp(-updates / 1000))
+
+
+def update_ema(ema: torch.nn.Module, net: torch.nn.Module, updates: int) -> None:
+    """Move the averaged weights towards ``net``'s after its ``updates``-th step."""
+    d = _ema_decay(updates)
+    with torch.no_grad():
+        for e, p in zip(ema.state_dict().values(), net.state_dict().values()):
+            e.copy_(e * d + p.detach() * (1 - d)) if e.dtype.is_floating_point else e.copy_(p)
 
 
 def _lr_at(step: int, progress: float, base: float, warmup: int = 300) -> float:
@@ -320,10 +332,7 @@ def train(settings: TrainSettings, log=print) -> dict:
             torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
             opt.step()
             step += 1
-            d = _ema_decay(step)
-            with torch.no_grad():
-                for e, p in zip(ema.state_dict().values(), net.state_dict().values()):
-                    e.copy_(e * d + p.detach() * (1 - d)) if e.dtype.is_floating_point else e.copy_(p)
+            update_ema(ema, net, step)
             sums += [loss.item(), cls_loss.item(), box_loss.item()]
             _progress(epoch, s.epochs, i + 1, steps_per_epoch, sums / (i + 1), step - first_epoch * steps_per_epoch,
                       total - step, time.time() - started - elapsed)
