@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import sqlite3
 import time
+from contextlib import closing
 from pathlib import Path
 
 import pytest
@@ -74,7 +75,7 @@ def report_of(cell: SecureCell, operator: Console, rid: int) -> dict:
 
 def ops_of(cell: SecureCell, rid: int) -> dict[str, str]:
     """The arm's record of round ``rid``'s ops: ``{step: status}`` (an op is its round's prefix, then the step)."""
-    with sqlite3.connect(f"file:{cell.journal}.arm-ops?mode=ro", uri=True) as db:
+    with closing(sqlite3.connect(f"file:{cell.journal}.arm-ops?mode=ro", uri=True)) as db:
         rows = db.execute("SELECT op, status FROM ops WHERE op LIKE ?", (f"round{rid}.%",)).fetchall()
     return {op.split(":", 1)[1]: status for op, status in rows}
 
