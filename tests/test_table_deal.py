@@ -148,3 +148,185 @@ def test_card_backs_are_found_on_overlapping_cards_in_twin_renders(table_twin, s
     assert uncovered <= matched
     parts = [c for c in view.cards if not c.top]  # a card across another may show it in two parts
     assert parts and all(part.visible_mm2 < 63 * 88 for part in parts)
+
+
+def table_cell(tmp_path):
+    from dataclasses import replace
+    from services.core.config import DealKind
+    from test_conductor import cell_config
+
+    config = cell_config(tmp_path)
+    return replace(config, cell=replace(config.cell, deal=DealKind.TABLE))
+
+
+
+def table_cell(tmp_path):
+    from dataclasses import replace
+    from services.core.config import DealKind
+    from test_conductor import cell_config
+
+    config = cell_config(tmp_path)
+    return replace(config, cell=replace(config.cell, deal=DealKind.TABLE))
+
+
+@pytest.fixture
+def table_round(tmp_path):
+    """A cell dealing on the table, every service in this process; yields (client, picks), picks
+    being every loose-card pick the twin reported (its offset from the card's centre and yaw)."""
+    import json
+    from contextlib import ExitStack
+    from services.conductor.robot import start_cell
+    from conftest import free_port
+
+    with ExitStack() as stack:
+        client = start_cell(table_cell(tmp_path), f"tcp/127.0.0.1:{free_port()}", stack)
+        picks = {}
+        sub = client.session.declare_subscriber("poker/t1/sim/state", lambda s: picks.update(
+            {p["card"]: p for p in [json.loads(s.payload.to_bytes()).get("last_pick")] if p}))
+        stack.callback(sub.undeclare)
+        yield client, picks
+
+
+def report_of(client) -> dict:
+    import json
+    from pathlib import Path
+
+    return json.loads(Path(client.state("conductor")["report"]).read_text())
+
+
+def test_a_full_table_deal_round_through_the_services(table_round, tmp_path):
+    """Dealt anywhere, every card found, taken top first, racked, read, arranged and played as
+    with the box, no person asked; each pick within 3 mm of its card's centre and 2 degrees of its
+    yaw; every look's outlines written as a picture."""
+    from services.conductor.robot import play_round
+    from test_conductor import check_report
+
+    client, picks = table_round
+    state = play_round(client, seed=11, timeout_s=600)
+    assert state["phase"] == "done", state.get("last_error")
+    report = report_of(client)
+    check_report(report, client.state("sim"))
+    assert report["holds"] == []
+    assert len(picks) == 13 and all(n == 2 for n in client.state("sim")["picks"].values())  # off the table, off the rack
+    assert max(p["offset_mm"] for p in picks.values()) < 3.0
+    assert max(abs(p["yaw_error_deg"]) for p in picks.values()) < 2.0
+    assert len(list((tmp_path / "run").glob("table-*.jpg"))) >= 13
+
+
+def hold_then(client, name: str, answer, timeout_s: float = 120) -> dict:
+    """Wait for the round's hold ``name``, let ``answer`` (a person) act, resume; the hold."""
+    from services.core.zservice import wait_until
+
+    assert wait_until(lambda: (client.state("conductor").get("hold") or {}).get("name") == name, timeout_s, 0.1), \
+        client.state("conductor")
+    hold = client.state("conductor")["hold"]
+    assert client.state("conductor")["phase"] == "waiting_for_person"
+    answer()
+    client.call("conductor", "resume", {})
+    return hold
+
+
+def finish(client, seed_holds: list[str]) -> dict:
+    from services.core.zservice import wait_until
+
+    assert wait_until(lambda: client.state("conductor")["phase"] == "done" and "report" in client.state("conductor"),
+                      300, 0.2), client.state("conductor")
+    report = report_of(client)
+    assert report["every_card_placed"] and [h["name"] for h in report["holds"]] == seed_holds
+    assert all(w["where"] == "play" for w in client.state("sim")["cards"].values())
+    return report
+
+
+def start_table_round(client, seed: int) -> None:
+    from services.conductor.robot import SERVICES
+    from services.core.zservice import wait_until
+
+    assert wait_until(lambda: all(client.alive(s) for s in SERVICES), 30, 0.2)
+    client.call("conductor", "start", {"seed": seed})
+    assert wait_until(lambda: client.state("conductor")["phase"] == "getting", 60, 0.05)
+
+
+def test_a_double_pick_holds_for_a_person_who_lays_the_cards_back(table_round):
+    client, _ = table_round
+    start_table_round(client, 11)
+    client.call("sim", "mishap", {"kind": "double_pick"})
+
+    def lay_back():
+        world = client.state("sim")
+        assert world["attached"] and world["stuck"]  # the twin knows: two cards on the cup
+        for card, at in ((world["attached"], [450, -300, 10]), (world["stuck"], [600, -400, 100])):
+            client.call("sim", "hand", {"card": card, "at": at})
+
+    hold = hold_then(client, "double_pick", lay_back)
+    assert "double pick" in hold["reason"] and "lay them face down in the deal area" in hold["reason"]
+    finish(client, ["double_pick"])
+
+
+def test_a_card_dropped_outside_the_area_holds_for_a_person(table_round):
+    client, _ = table_round
+    start_table_round(client, 12)
+    client.call("sim", "mishap", {"kind": "drop"})
+    dropped = []
+
+    def lay_back():
+        off = {c: w for c, w in client.state("sim")["cards"].items() if w["where"] == "table"}
+        assert len(off) == 1
+        dropped.extend(off)
+        client.call("sim", "hand", {"card": dropped[0], "at": [520, -340, 45]})
+
+    hold = hold_then(client, "card_dropped", lay_back)
+    assert "outside the deal area" in hold["reason"]
+    finish(client, ["card_dropped"])
+    assert client.state("sim")["picks"][dropped[0]] == 3  # twice off the table, once off the rack
+
+
+def test_no_card_found_in_the_area_holds_for_a_person(table_round):
+    """The cards still loose are taken off the area (a person tidies up): the round does not
+    guess, it asks; once they are back it goes on."""
+    from services.core.zservice import wait_until
+
+    client, _ = table_round
+    start_table_round(client, 13)
+    assert wait_until(lambda: client.state("conductor")["step"] == "get 4 look", 60, 0.02)
+    client.call("conductor", "pause", {})
+    assert wait_until(lambda: client.state("conductor")["phase"] == "paused", 60, 0.05)
+    loose = [c for c, w in client.state("sim")["cards"].items() if w["where"] == "deal"]
+    for k, card in enumerate(loose):
+        client.call("sim", "hand", {"card": card, "at": [100 + 70 * k, -600, 0]})  # off the area
+    client.call("conductor", "resume", {})
+
+    def lay_back():
+        for k, card in enumerate(loose):
+            client.call("sim", "hand", {"card": card, "at": [360 + 70 * (k % 5), -420 + 110 * (k // 5), 0]})
+
+    hold = hold_then(client, "card_not_found", lay_back)
+    assert "none lies whole in the deal area" in hold["reason"]
+    finish(client, [None, "card_not_found"])  # the pause, then the hold
+
+
+def test_a_table_deal_goes_on_from_the_journal_after_a_conductor_restart(tmp_path):
+    """The conductor stopped in the middle of the gets and started again on its journal: the round
+    goes on; no card is lost and none is taken twice."""
+    from contextlib import ExitStack
+    from services.conductor.robot import SERVICES, start_services
+    from services.conductor.service import ConductorService
+    from services.core.config import ZenohConfig, ZenohMode
+    from services.core.zservice import Client, open_session, wait_until
+    from conftest import free_port
+
+    config = table_cell(tmp_path)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with ExitStack() as stack:
+        stack.enter_context(open_session(ZenohConfig(mode=ZenohMode.ROUTER, listen=(endpoint,))))
+        start_services(config, endpoint, stack, tuple(s for s in SERVICES if s != "conductor"))
+        session = lambda: stack.enter_context(open_session(ZenohConfig(mode=ZenohMode.CLIENT, connect=(endpoint,))))  # noqa: E731
+        client = Client(session(), config.prefix)
+        conductor = ConductorService(session(), config)
+        start_table_round(client, 14)
+        assert wait_until(lambda: client.state("conductor")["step"] == "get 5 look", 60, 0.02)
+        conductor.close()
+        conductor = ConductorService(session(), config)
+        stack.callback(conductor.close)
+        report = finish(client, [])
+        assert sorted(report["read"]) == sorted(report["deal"])
+        assert all(n == 2 for n in client.state("sim")["picks"].values())  # once off the table, once off the rack

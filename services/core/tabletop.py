@@ -4,8 +4,8 @@ with its centre and yaw in the base frame.
 
 The photo is first mapped through the camera model onto the table plane (a top-down picture,
 MM_PER_PX a pixel), where every card is its true size. The cloth's colour is read just outside
-the deal area. A card back is a printed pattern inside a light border (most decks' backs, and
-the twin's): every pattern region is one card's, the border keeps the regions of overlapping
+the deal area. A card back is a coloured printed pattern inside a light border (most decks' backs,
+and the twin's), in another hue than the cloth: every pattern region is one card's, the border keeps the regions of overlapping
 cards apart. A region that is a whole card's inner rectangle belongs to a card nothing covers;
 any other region is the visible part of a covered card.
 
@@ -28,10 +28,12 @@ CLOTH_DISTANCE = 30.0  # Lab distance from the cloth beyond which a pixel is a c
 BORDER_MM = (0.5, 8.0)  # a card back's light border: what a whole inner rectangle leaves of the card
 SIZE_TOLERANCE_MM = 2.5
 WHOLE_FILL = 0.93  # a region filling this share of its rectangle is a whole one
-MISSING_MM2 = 25.0  # ... and lacking no more than this inside its rectangle (a corner under another card)
+MISSING_MM2 = 6.0  # ... and lacking no more than this inside its rectangle (a corner under another card)
 EDGE_MM = 0.5  # the band inside a rectangle's edge not counted as missing (the outline's own pixel steps)
 MIN_REGION_MM2 = 60.0  # smaller regions are specks, not a card's visible part
-BLUR_PX = (5, 5)
+PATTERN_CHROMA = 12.0  # Lab chroma of the back's printed ink, at least (its light border has next to none)
+INK_WINDOW_PX = (5, 5)  # the pattern is where its ink covers INK_DENSITY of this window (a hatch line's gap
+INK_DENSITY = 0.4  # is narrower, the border wider)
 
 
 @dataclass(frozen=True)
@@ -72,8 +74,7 @@ def top_down(photo: np.ndarray, model: CameraModel, tcp: np.ndarray, g: Geometry
 def find_cards(photo: np.ndarray, model: CameraModel, tcp: np.ndarray, g: Geometry) -> TableView:
     """Every card back seen in a photo of the deal area taken at TCP pose ``tcp``."""
     picture, (x0, y0) = top_down(photo, model, tcp, g)
-    # blurred over a little more than a hatch line of the back's pattern, a little less than its border
-    lab = cv2.cvtColor(cv2.blur(picture, BLUR_PX), cv2.COLOR_BGR2LAB).astype(np.float32)
+    lab = cv2.cvtColor(picture, cv2.COLOR_BGR2LAB).astype(np.float32)
     px = 1.0 / MM_PER_PX
     (cx, cy), (w, h) = g.config.deal_centre, g.config.deal_size
     cols, rows = np.meshgrid(np.arange(picture.shape[1]) * MM_PER_PX + x0, np.arange(picture.shape[0]) * MM_PER_PX + y0)
@@ -81,10 +82,14 @@ def find_cards(photo: np.ndarray, model: CameraModel, tcp: np.ndarray, g: Geomet
     ring = (outside >= CLOTH_RING_MM[0]) & (outside <= CLOTH_RING_MM[1])
     cloth = np.median(lab[ring], axis=0)
     card = (np.linalg.norm(lab - cloth, axis=2) > CLOTH_DISTANCE) & (outside <= 0)
-    light = (lab[..., 0] > 175) & (np.abs(lab[..., 1] - 128) < 18) & (np.abs(lab[..., 2] - 128) < 18)
-    pattern = (card & ~light).astype(np.uint8)
+    # the pattern's ink is coloured (the border is not), in another hue than the cloth (whose colour
+    # also tints the pixels where a card's edge meets it); where its ink is dense is the pattern
+    tint = lab[..., 1:] - 128.0
+    cloth_tint = (cloth[1:] - 128.0) / max(float(np.linalg.norm(cloth[1:] - 128.0)), 1e-6)
+    chroma = np.linalg.norm(tint, axis=2)
+    ink = (card & (chroma >= PATTERN_CHROMA) & (tint @ cloth_tint < 0.5 * chroma)).astype(np.float32)
+    pattern = (cv2.blur(ink, INK_WINDOW_PX) >= INK_DENSITY).astype(np.uint8)
     pattern = cv2.morphologyEx(pattern, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
-    pattern = cv2.morphologyEx(pattern, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))  # notches of a compressed photo
     count, labels, stats, _ = cv2.connectedComponentsWithStats(pattern, connectivity=4)
     found = []
     for k in range(1, count):
