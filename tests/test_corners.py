@@ -71,6 +71,11 @@ def test_the_check_can_be_turned_off_and_a_wrong_file_is_refused_by_name(tmp_pat
         CornerClassifier(SHIPPED_RACK_MODEL)  # a detector is not a classifier
     with pytest.raises(ConfigError, match="not found"):
         CornerClassifier(tmp_path / "none.onnx")
+    from services.detector.inference import Model
+
+    for load in (CornerClassifier, Model):  # a name the file system refuses is named, never an internal error
+        with pytest.raises(ConfigError, match="File name too long"):
+            load("m" * 5000 + ".onnx")
 
 
 def test_the_shipped_classifier_reads_any_number_of_crops_in_both_runtimes():

@@ -77,11 +77,9 @@ class CornerClassifier:
     (DETECTOR_CLASSES order)."""
 
     def __init__(self, path: str | Path = SHIPPED_CORNERS, runtime: str = "opencv"):
-        from .inference import open_net, read_metadata
+        from .inference import existing, open_net, read_metadata
 
-        self.path = Path(path)
-        if not self.path.exists():
-            raise ConfigError(f"corner classifier {self.path} not found")
+        self.path = existing(Path(path), "corner classifier")
         meta, hw = read_metadata(self.path)
         if hw != CROP_PX[::-1] or meta.get("task") != "card-corners":
             raise ConfigError(f"{self.path}: not a card-corner classifier ({CROP_PX[1]} x {CROP_PX[0]} input, "

@@ -31,6 +31,17 @@ def model_path(spec: str | Path) -> Path:
     return SHIPPED_NAMES.get(str(spec), Path(spec))
 
 
+def existing(path: Path, what: str) -> Path:
+    """``path`` if it is a file; else a ConfigError naming it (a name the file system refuses too)."""
+    try:
+        found = path.is_file()
+    except OSError as exc:  # a name too long, ...
+        raise ConfigError(f"{what} {str(path)[:200]}: {exc.strerror}") from None
+    if not found:
+        raise ConfigError(f"{what} {path} not found")
+    return path
+
+
 def read_metadata(path: Path) -> tuple[dict, tuple[int, int] | None]:
     """(metadata_props, input (h, w) when fixed) of an ONNX file."""
     import onnx
@@ -95,9 +106,7 @@ class Model:
 
     def __init__(self, path: str | Path = "", names_file: str | Path | None = None,
                  input_hw: tuple[int, int] | None = None, runtime: str = "opencv"):
-        path = model_path(path) if path else SHIPPED_MODEL
-        if not path.exists():
-            raise ConfigError(f"detector model {path} not found")
+        path = existing(model_path(path) if path else SHIPPED_MODEL, "detector model")
         meta, graph_hw = read_metadata(path)
         if names_file:
             names = parse_names(Path(names_file).read_text())
