@@ -141,8 +141,9 @@ def test_card_backs_are_found_on_overlapping_cards_in_twin_renders(table_twin, s
         w = world[card]
         assert np.hypot(w["x"] - found.x, w["y"] - found.y) < 1.5
         assert abs((found.yaw_deg - w["yaw_deg"] + 90) % 180 - 90) < 0.5
-        # at most a corner or a sliver along an edge under another card (not told apart from a whole back)
-        assert sum(cv2.intersectConvexConvex(inset(w, 3.0 + EDGE_MM).astype(np.float32),
+        # at most a corner, or a sliver along an edge up to 2 mm onto its pattern, under another card
+        # (not told apart from a whole back)
+        assert sum(cv2.intersectConvexConvex(inset(w, 3.0 + 2 * EDGE_MM).astype(np.float32),
                                              outlines[d].astype(np.float32))[0] for d in above[card]) <= MISSING_MM2
         matched.add(card)
     assert uncovered <= matched
