@@ -1,5 +1,5 @@
-"""The arm service: ``{prefix}/arm/@cmd/{move,grip,get_card,photo_pose,play_card,carry,vision_job,
-clear_fault}`` and ``{prefix}/arm/state``. With ``arm.backend = "sim"`` it also hosts the twin's Zenoh face."""
+"""The arm service: ``{prefix}/arm/@cmd/{move,grip,get_card,take_card,overview_pose,photo_pose,play_card,
+carry,vision_job,clear_fault}`` and ``{prefix}/arm/state``. With ``arm.backend = "sim"`` it also hosts the twin's Zenoh face."""
 from __future__ import annotations
 
 import logging
