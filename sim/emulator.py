@@ -252,7 +252,7 @@ class ControllerEmulator:
             elif code is tm.Command.VISION_JOB:
                 await self._vision_job()
             elif code in (tm.Command.MOVE_PTP_POSE, tm.Command.MOVE_LINE_POSE, tm.Command.MOVE_PTP_JOINTS):
-                await self._move(seq, code, target, max(1, h[tm.MB_SPEED]))
+                await self._move(seq, code, target, max(1, h[tm.MB_SPEED]), min(100, h[tm.MB_BLEND]))
             h[tm.MB_ERROR] = tm.MailboxError.NONE
             h[tm.MB_STATUS] = tm.Status.DONE
         except _Stopped as stop:
@@ -282,7 +282,7 @@ class ControllerEmulator:
         self.motion_s += 0.3
         self._write_motion_time()
 
-    async def _move(self, seq: int, code: tm.Command, target: list[float], speed: int) -> None:
+    async def _move(self, seq: int, code: tm.Command, target: list[float], speed: int, blend: int) -> None:
         start = self.twin.joints.copy()
         if code is tm.Command.MOVE_PTP_JOINTS:
             goal = np.array(target)
@@ -290,7 +290,7 @@ class ControllerEmulator:
             goal = inverse(target, start, self.tool)
             if goal is None:
                 raise _Stopped(tm.MailboxError.UNREACHABLE)
-        duration = joint_move_time(start, goal, speed)
+        duration = joint_move_time(start, goal, speed, blend)  # blended: the program goes on inside the blend
         wall = duration * self.scale
         steps = max(2, int(wall / TICK_S))
         self._stop_requested = False

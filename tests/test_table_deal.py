@@ -331,3 +331,31 @@ def test_a_table_deal_goes_on_from_the_journal_after_a_conductor_restart(tmp_pat
         report = finish(client, [])
         assert sorted(report["read"]) == sorted(report["deal"])
         assert all(n == 2 for n in client.state("sim")["picks"].values())  # once off the table, once off the rack
+
+
+def test_blending_the_approach_and_retreat_moves_brings_a_box_card_transfer_to_4_s():
+    """Robot time (the twin's trajectory model: the TM joint speeds at 100 %, 200 ms ramps, none of
+    them raised): the 13 gets and 13 plays of a box deal average at most 4.0 s a card transfer;
+    no move into a contact blends, nor one before a grip."""
+    from services.arm import skills
+    from services.arm.controller import ArmController
+    from services.arm.twin import TwinBackend
+    from sim.twin import Twin
+
+    config = CellConfig()
+    twin = Twin(config)
+    try:
+        arm = ArmController(config, TwinBackend(config, twin))
+        twin.deal(seed=2)
+        robot = sum(arm.get_card(slot)["robot_s"] for slot in range(13))
+        places = [(p, i) for p, n in (("front", 3), ("middle", 5), ("back", 5)) for i in range(n)]
+        robot += sum(arm.play_card(slot, *places[slot])["robot_s"] for slot in range(13))
+        assert robot / 26 <= 4.0
+        assert all(twin.state()["cards"][c]["where"] == "play" for c in twin.state()["cards"])
+    finally:
+        twin.close()
+    g = arm.geometry
+    for plan in (skills.get_card(g, 3, 10), skills.play_card(g, 3, "back", 2), skills.take_loose(g, 3, 500, -350, 30)):
+        moves = [step for step in plan if isinstance(step, skills.Move)]
+        assert all(not m.blend for m in moves if m.label.startswith(("touch", "press", "onto")))  # contacts stop
+        assert sum(bool(m.blend) for m in moves) >= 3

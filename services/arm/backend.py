@@ -27,8 +27,9 @@ class ArmBackend(Protocol):
     def move_joints(self, joints: list[float], speed_percent: int) -> float:
         """Move to joint angles (deg) through a joint-space trajectory; return its robot time (s)."""
 
-    def move_pose(self, pose: list[float], joints: list[float], speed_percent: int) -> float:
-        """Move the TCP to ``pose`` (PTP); ``joints`` is the checked IK solution the twin follows."""
+    def move_pose(self, pose: list[float], joints: list[float], speed_percent: int, blend_percent: int = 0) -> float:
+        """Move the TCP to ``pose`` (PTP); ``joints`` is the checked IK solution the twin follows;
+        ``blend_percent`` > 0: pass the point without stopping, into the next move (TMflow's blend)."""
 
     def grip(self, closed: bool) -> str:
         """Close (squeeze the suction ball) or open the gripper; return what the device observed

@@ -145,9 +145,11 @@ class ArmController:
     def _execute(self, plan, solutions) -> list[str]:
         speed = self.config.arm.speed_percent
         events, moves = [], iter(solutions)
-        for step in plan:
+        for k, step in enumerate(plan):
             if isinstance(step, skills.Move):
-                self.backend.move_pose(matrix_to_pose(step.target).tolist(), next(moves).tolist(), speed)
+                into_a_move = k + 1 < len(plan) and isinstance(plan[k + 1], skills.Move)  # a grip waits for a stop
+                self.backend.move_pose(matrix_to_pose(step.target).tolist(), next(moves).tolist(), speed,
+                                       step.blend if into_a_move else 0)
                 continue
             seen = self.backend.grip(step.closed)
             if seen not in ("none", "unknown"):

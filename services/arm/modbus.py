@@ -189,10 +189,10 @@ class ModbusBackend:
                                    {"conditions": reasons, "transport": self.last_transport_error})
 
     # --- commands ---------------------------------------------------------------------------------
-    async def _command(self, code: tm.Command, target=(0.0,) * 6, speed=100, param=0) -> list[int]:
+    async def _command(self, code: tm.Command, target=(0.0,) * 6, speed=100, param=0, blend=0) -> list[int]:
         self._seq = (self._seq % 0xFFFF) + 1
         seq = self._seq
-        body = tm.command_registers(seq, code, target, speed, 200, 0, param)
+        body = tm.command_registers(seq, code, target, speed, 200, blend, param)
         deadline = time.monotonic() + self.settings.move_timeout_s
         unsent = True  # until a write is known to have landed
         while True:
@@ -232,11 +232,11 @@ class ModbusBackend:
                                "detection server set in its settings (the camera service, camera.backend = tmvision)")
         raise DeviceError(f"the robot program refused {code.name}: {error.name.lower()}")
 
-    def _guarded(self, code: tm.Command, target=(0.0,) * 6, speed=100, param=0) -> list[int]:
+    def _guarded(self, code: tm.Command, target=(0.0,) * 6, speed=100, param=0, blend=0) -> list[int]:
         if self.fault:
             raise Fault(f"the arm is in fault: {self.fault}; clear it first")
         with self._command_lock:
-            return self._run(self._command(code, target, speed, param), self.settings.move_timeout_s + 5)
+            return self._run(self._command(code, target, speed, param, blend), self.settings.move_timeout_s + 5)
 
     def move_joints(self, joints, speed_percent: int) -> float:
         before = self._reading.robot_time_s
@@ -244,9 +244,9 @@ class ModbusBackend:
         self._run(self._refresh(), self.settings.timeout_s * 4)
         return self._reading.robot_time_s - before
 
-    def move_pose(self, pose, joints, speed_percent: int) -> float:
+    def move_pose(self, pose, joints, speed_percent: int, blend_percent: int = 0) -> float:
         before = self._reading.robot_time_s
-        self._guarded(tm.Command.MOVE_PTP_POSE, list(pose), speed_percent)
+        self._guarded(tm.Command.MOVE_PTP_POSE, list(pose), speed_percent, blend=blend_percent)
         self._run(self._refresh(), self.settings.timeout_s * 4)
         return self._reading.robot_time_s - before
 

@@ -13,10 +13,18 @@ from services.core.config import Pose
 from services.core.poses import pose_to_matrix
 
 
+# TMflow's blend percentage: a via point is passed without stopping; an approach or retreat point
+# (straight in front of a card or above it) is rounded off less, so the cup still meets the card
+# along its approach; a move into a contact, and a move before a grip, never blend
+BLEND_VIA = 100
+BLEND_APPROACH = 80
+
+
 @dataclass(frozen=True)
 class Move:
     target: np.ndarray  # TCP 4x4, mm
     label: str
+    blend: int = 0  # % (TMflow's blend) into the next move; the controller ignores it before a grip
 
 
 @dataclass(frozen=True)
@@ -48,13 +56,13 @@ def raised(T: np.ndarray, mm: float) -> np.ndarray:
 
 
 def _via(pose: Pose, label: str) -> Move:
-    return Move(pose_to_matrix(pose), label)
+    return Move(pose_to_matrix(pose), label, BLEND_VIA)
 
 
 def _suck(approach: np.ndarray, touch: np.ndarray, where: str) -> list[Step]:
     """Squeeze the ball, touch the card, release the ball: the card is sucked to the cup."""
     return [Grip(True, label="squeeze the suction ball"),
-            Move(approach, f"in front of {where}"),
+            Move(approach, f"in front of {where}", BLEND_APPROACH),
             Move(touch, f"touch the card in {where}"),
             Grip(False, expect="picked", label="release the ball: suck the card")]
 
@@ -74,13 +82,15 @@ def get_card(g: Geometry, slot: int, stack: int) -> list[Step]:
     above = raised(touch, g.config.approach_mm)
     shake_at = raised(touch, 12.0)
     dx = touch[:3, 0] * 6.0
+    squeeze, *suck = _suck(above, touch, "the get-card box")
     return [
+        squeeze,
         _via(g.config.middle_pose, "middle position"),
-        *_suck(above, touch, "the get-card box"),
+        *suck,
         Move(shake_at, "lift a little"),
         Move(_shifted(shake_at, dx), "shake"),
         Move(_shifted(shake_at, -dx), "shake"),
-        Move(above, "above the get-card box"),
+        Move(above, "above the get-card box", BLEND_APPROACH),
         *carry_to_rack(g, slot),
     ]
 
@@ -98,10 +108,10 @@ def take_loose(g: Geometry, slot: int, x: float, y: float, yaw_deg: float) -> li
     above = raised(touch, g.config.approach_mm)
     return [
         Grip(True, label="squeeze the suction ball"),
-        Move(above, "above the loose card"),
+        Move(above, "above the loose card", BLEND_APPROACH),
         Move(touch, "press on the loose card"),
         Grip(False, expect="picked", single=True, label="release the ball: suck the card"),
-        Move(above, "lift the card"),
+        Move(above, "lift the card", BLEND_APPROACH),
         *carry_to_rack(g, slot),
     ]
 
@@ -111,7 +121,7 @@ def carry_to_rack(g: Geometry, slot: int) -> list[Step]:
     place = g.slot_touch(slot)
     return [
         _via(g.config.middle_pose, "middle position"),
-        Move(backed_off(place, g.config.approach_mm), f"in front of rack slot {slot}"),
+        Move(backed_off(place, g.config.approach_mm), f"in front of rack slot {slot}", BLEND_APPROACH),
         *_let_go(place, backed_off(place, g.config.approach_mm), f"rack slot {slot}", "rack"),
     ]
 
@@ -123,7 +133,7 @@ def play_card(g: Geometry, slot: int, place: str, index: int) -> list[Step]:
     out = backed_off(touch, g.config.approach_mm)
     return [
         *_suck(out, touch, f"rack slot {slot}"),
-        Move(out, f"out of rack slot {slot}"),
+        Move(out, f"out of rack slot {slot}", BLEND_APPROACH),
         *carry_to_play(g, place, index),
     ]
 
@@ -133,7 +143,7 @@ def carry_to_play(g: Geometry, place: str, index: int) -> list[Step]:
     put = g.place_touch(place, index)
     return [
         _via(g.config.middle_pose, "middle position"),
-        Move(raised(put, g.config.approach_mm), f"above {place} {index}"),
+        Move(raised(put, g.config.approach_mm), f"above {place} {index}", BLEND_APPROACH),
         *_let_go(put, raised(put, g.config.approach_mm), f"{place} {index}", "play"),
     ]
 

@@ -27,20 +27,20 @@ class TwinBackend:
         self._lock = threading.Lock()
         self.twin.set_joints(self.twin.joints)
 
-    def move_joints(self, joints, speed_percent: int) -> float:
+    def move_joints(self, joints, speed_percent: int, blend_percent: int = 0) -> float:
         if self.fault:
             raise Fault(self.fault)
         target = np.asarray(joints, float)
         with self._lock:
-            duration = joint_move_time(self.twin.joints, target, speed_percent)
+            duration = joint_move_time(self.twin.joints, target, speed_percent, blend_percent)
             self.twin.set_joints(target)
             self.robot_time += duration
         if self.config.sim.time_scale > 0:
             time.sleep(duration * self.config.sim.time_scale)
         return duration
 
-    def move_pose(self, pose, joints, speed_percent: int) -> float:
-        return self.move_joints(joints, speed_percent)
+    def move_pose(self, pose, joints, speed_percent: int, blend_percent: int = 0) -> float:
+        return self.move_joints(joints, speed_percent, blend_percent)
 
     def grip(self, closed: bool) -> str:
         if self.fault:
