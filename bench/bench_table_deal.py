@@ -56,11 +56,21 @@ def play(client, seed: int, timeout_s: float = 300.0) -> tuple[dict, str | None]
             client.call("conductor", "abort", {})
             wait_until(lambda: client.state("conductor")["phase"] == "aborted", 30, 0.1)
             return state, (state.get("hold") or {}).get("name") or "unnamed"
-        if state["round"] == rid and state["phase"] in ("done", "aborted", "failed") and \
-                (state["phase"] != "done" or "report" in state):
-            return state, None if state["phase"] == "done" else state["phase"]
+        if state["round"] == rid and state["phase"] in ("aborted", "failed"):
+            return state, state["phase"]
+        if state["round"] == rid and state["phase"] == "done" and _report(state, rid) is not None:
+            return state, None
         time.sleep(0.1)
     return client.state("conductor"), "timeout"
+
+
+def _report(state: dict, rid: int) -> dict | None:
+    """Round ``rid``'s report once it is written (the state still names the last one's meanwhile)."""
+    try:
+        report = json.loads(Path(state.get("report", "")).read_text())
+    except (OSError, ValueError):
+        return None
+    return report if report["round"] == rid else None
 
 
 def run(config: CellConfig, seeds: range, out: Path, picks: list | None = None) -> tuple[list, Counter, int, list]:
@@ -90,7 +100,7 @@ def run(config: CellConfig, seeds: range, out: Path, picks: list | None = None) 
                 shutil.copytree(f"{tmp}/run", kept)
                 print(f"  seed {seed}: {hold}: {(state.get('hold') or {}).get('reason')} (pictures in {kept})", flush=True)
             else:
-                report = json.loads(Path(state["report"]).read_text())
+                report = _report(state, state["round"])
                 reports.append(report)
                 times.append(report["timings"]["get_cards"]["robot_s"] / 13)
             off |= seen
