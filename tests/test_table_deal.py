@@ -359,3 +359,18 @@ def test_blending_the_approach_and_retreat_moves_brings_a_box_card_transfer_to_4
         moves = [step for step in plan if isinstance(step, skills.Move)]
         assert all(not m.blend for m in moves if m.label.startswith(("touch", "press", "onto")))  # contacts stop
         assert sum(bool(m.blend) for m in moves) >= 3
+
+
+def test_a_table_deal_whose_overview_photo_misses_the_area_is_refused_at_load(tmp_path):
+    path = tmp_path / "cell.toml"
+    path.write_text('[cell]\ndeal = "table"\noverview_pose = [510, -350, 150, 180, 0, 0]\n')
+    with pytest.raises(ConfigError, match="cell.overview_pose: its photo does not show the whole deal area"):
+        load_config(path)
+    path.write_text('[cell]\ndeal = "table"\ndeal_centre = [510, -650]\n')
+    with pytest.raises(ConfigError, match="cell.deal_size: the deal area reaches outside the workspace"):
+        load_config(path)
+    path.write_text('[cell]\ndeal = "pile"\n')
+    with pytest.raises(ConfigError, match="cell.deal: expected one of 'box', 'table'"):
+        load_config(path)
+    path.write_text('[cell]\ndeal = "table"\n')
+    assert load_config(path).cell.deal.value == "table"

@@ -357,6 +357,30 @@ class CellConfig:
     def check(self) -> None:
         if not self.table or any(c in self.table for c in "/*$#?@ "):
             raise Invalid("table", f"expected a plain name without / * $ # ? @ or spaces, got {self.table!r}")
+        if self.cell.deal is DealKind.TABLE:
+            self._check_overview()
+
+    def _check_overview(self) -> None:
+        """The deal area lies inside the workspace, and the photo at the overview pose shows all of it."""
+        import math
+
+        import numpy as np
+
+        from .poses import pose_to_matrix
+
+        g, i = self.cell, self.camera.intrinsics
+        (cx, cy), (w, h) = g.deal_centre, g.deal_size
+        corners = np.array([(cx + sx * w / 2, cy + sy * h / 2, g.table_z) for sx in (-1, 1) for sy in (-1, 1)])
+        lo, hi = np.array(g.workspace_min[:2]), np.array(g.workspace_max[:2])
+        if np.any(corners[:, :2] < lo) or np.any(corners[:, :2] > hi):
+            raise Invalid("cell.deal_size", "the deal area reaches outside the workspace (cell.workspace_min/max)")
+        camera = pose_to_matrix(g.overview_pose) @ pose_to_matrix(g.camera_mount)
+        local = (corners - camera[:3, 3]) @ camera[:3, :3]
+        f = i.height / 2 / math.tan(math.radians(i.fov_y_deg) / 2)
+        u, v = i.width / 2 + f * local[:, 0] / local[:, 2], i.height / 2 + f * local[:, 1] / local[:, 2]
+        if np.any(local[:, 2] <= 0) or np.any((u < 0) | (u > i.width) | (v < 0) | (v > i.height)):
+            raise Invalid("cell.overview_pose", f"its photo does not show the whole deal area ({w:g} x {h:g} mm at "
+                                                f"({cx:g}, {cy:g})): raise it or aim it at the area's centre")
 
 
 def load_config(path: str | Path | None) -> CellConfig:
