@@ -73,21 +73,31 @@ def sample_photo(deck: str) -> np.ndarray:
         twin.close()
 
 
-def read_times(path: Path, photo: np.ndarray, runs: int = 60) -> dict[str, tuple[float, float]]:
-    """Per runtime: median ms of a whole rack read and of the bare forward, on the same file."""
+def read_times(path: Path, photo: np.ndarray, runs: int = 60) -> dict[str, dict[str, float]]:
+    """Per runtime, on the same files: median ms of a whole rack read with the corner check and
+    without, of the detector's bare forward, and of the corner classifier on the 13 crops."""
+    from services.detector.corners import SHIPPED_CORNERS, CornerClassifier, CROP_PX
+
     config = CellConfig()
+    off = replace(config, detector=replace(config.detector, corners="off"))
     out = {}
     for runtime in RUNTIMES:
         model = Model(path, runtime=runtime)
-        reader = RackReader(config, model)
+        corners = CornerClassifier(SHIPPED_CORNERS, runtime)
+        checked, alone = RackReader(config, model, corners), RackReader(off, model)
         blob = cv2.dnn.blobFromImage(np.zeros((*model.input_hw, 3), np.uint8), 1 / 255.0, swapRB=True)
-        full, bare = [], []
+        crops = np.zeros((13, CROP_PX[1], CROP_PX[0], 3), np.uint8)
+        times: dict[str, list] = {"checked": [], "alone": [], "bare": [], "corners": []}
         for _ in range(runs):
-            full.append(reader.read(photo)[0]["ms"])
+            times["checked"].append(checked.read(photo)[0]["ms"])
+            times["alone"].append(alone.read(photo)[0]["ms"])
             t = time.perf_counter()
             model.net.run(blob)
-            bare.append((time.perf_counter() - t) * 1e3)
-        out[runtime] = (float(np.median(full)), float(np.median(bare)))
+            times["bare"].append((time.perf_counter() - t) * 1e3)
+            t = time.perf_counter()
+            corners.probabilities(crops)
+            times["corners"].append((time.perf_counter() - t) * 1e3)
+        out[runtime] = {k: float(np.median(v)) for k, v in times.items()}
     return out
 
 
@@ -139,9 +149,10 @@ def main() -> None:
 
     if not args.skip_times:
         photo = sample_photo(deck_spec(HELD_OUT_DECKS[0], decks_dir))
-        for runtime, (full, bare) in read_times(rack_model.path, photo).items():
-            print(f"rack read, {runtime}, input {rack_model.input_hw[1]}x{rack_model.input_hw[0]}: {full:.1f} ms p50 "
-                  f"(strips, letterbox, forward, NMS, filters, slots), bare forward {bare:.1f} ms")
+        for runtime, t in read_times(rack_model.path, photo).items():
+            print(f"rack read, {runtime}, input {rack_model.input_hw[1]}x{rack_model.input_hw[0]}: {t['checked']:.1f} ms p50 "
+                  f"with the corner check, {t['alone']:.1f} ms without (strips, letterbox, forward, NMS, filters, slots); "
+                  f"bare forward {t['bare']:.1f} ms; the corner classifier on 13 crops {t['corners']:.1f} ms")
         print(f"the service's detect verb through Zenoh (decode, read, annotate, encode, write, publish): "
               f"{service_ms(photo):.1f} ms p50 with {CellConfig().detector.runtime}")
 
