@@ -288,7 +288,7 @@ def test_no_card_found_in_the_area_holds_for_a_person(table_round):
 
     client, _ = table_round
     start_table_round(client, 13)
-    assert wait_until(lambda: client.state("conductor")["step"] == "get 4 look", 60, 0.02)
+    assert wait_until(lambda: client.state("conductor").get("step") == "get 4 look", 60, 0.02)
     client.call("conductor", "pause", {})
     assert wait_until(lambda: client.state("conductor")["phase"] == "paused", 60, 0.05)
     loose = [c for c, w in client.state("sim")["cards"].items() if w["where"] == "deal"]
@@ -324,7 +324,7 @@ def test_a_table_deal_goes_on_from_the_journal_after_a_conductor_restart(tmp_pat
         client = Client(session(), config.prefix)
         conductor = ConductorService(session(), config)
         start_table_round(client, 14)
-        assert wait_until(lambda: client.state("conductor")["step"] == "get 5 look", 60, 0.02)
+        assert wait_until(lambda: client.state("conductor").get("step") == "get 5 look", 60, 0.02)
         conductor.close()
         conductor = ConductorService(session(), config)
         stack.callback(conductor.close)
@@ -374,3 +374,38 @@ def test_a_table_deal_whose_overview_photo_misses_the_area_is_refused_at_load(tm
         load_config(path)
     path.write_text('[cell]\ndeal = "table"\n')
     assert load_config(path).cell.deal.value == "table"
+
+
+def test_an_arm_killed_mid_take_on_the_twin_is_settled_by_the_twins_world(tmp_path):
+    """The arm hosting the twin killed with a loose card on its sucker: the take names no card,
+    the twin's world does (the one on the sucker), so it is carried on into its slot; no card is
+    lost and none taken twice."""
+    from contextlib import ExitStack
+    from services.conductor.robot import start_cell
+    from services.core.zservice import wait_until
+    from sim.twin import world_path
+    from conftest import free_port
+    from test_conductor import MODEL, write_config
+    from services.conductor.journal import Journal
+    from test_restarts import Processes, attached, finished
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    path = write_config(tmp_path, MODEL, endpoint, '[sim]\ntime_scale = 0.05\n[cell]\ndeal = "table"\n')
+    config = load_config(path)
+    with ExitStack() as stack:
+        procs = Processes(stack)
+        client = start_cell(config, endpoint, stack, services=("camera", "detector", "strategy", "conductor"))
+        arm = procs.spawn("arm", path)
+        assert wait_until(lambda: client.alive("arm") and client.alive("sim"), 30)
+        dealt = client.call("sim", "deal", {"seed": 21})["dealt"]
+        client.call("conductor", "start", {"cards": dealt})
+        assert wait_until(lambda: client.state("conductor").get("step") == "get 4 look", 120, 0.01)
+        assert wait_until(lambda: attached(world_path(config)) is not None, 60, 0.002)
+        arm.kill()
+        arm.wait()
+        procs.spawn("arm", path)
+        report = finished(client, dealt)
+        world = client.state("sim")
+        assert report["every_card_placed"] and world["picks"] == {c: 2 for c in dealt}
+        settled = Journal(config.conductor.journal).step(1, "get 4")["detail"]
+        assert "twin's world" in settled.get("settled", "") or settled.get("done", "").startswith("carry"), settled

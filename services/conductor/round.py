@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Protocol
 
 from services.core.cell import NUDGES, PLACES, PLACE_SIZES
@@ -297,9 +297,22 @@ class Round:
     def _settle(self, skill: Skill, exc: RemoteError) -> dict:
         """A skill an earlier arm process started and never finished: never run it again blindly.
         On the twin its world says where the card is; anywhere else a person does."""
-        if skill.card is not None and self._arm_backend() == "sim":
-            return self._settle_by_world(skill)
+        if self._arm_backend() == "sim":
+            card = skill.card or self._card_of(skill)
+            if card is not None:
+                return self._settle_by_world(replace(skill, card=card))
         return self._settle_by_person(skill, exc.message)
+
+    def _card_of(self, skill: Skill) -> str | None:
+        """The card of a cut skill that names none (a table take: which card its photo chose, only
+        the twin knows): the one at its target, else the one on the sucker, else one still where
+        it came from (then none was taken, and the skill runs again)."""
+        world = self._call(skill.name, self.cell.world)
+        for found in ([c for c, w in world["cards"].items() if w == skill.target], [world.get("attached")],
+                      [c for c, w in world["cards"].items() if {k: w.get(k) for k in skill.source} == skill.source]):
+            if found and found[0]:
+                return found[0]
+        return None
 
     def _arm_backend(self) -> str | None:
         try:
