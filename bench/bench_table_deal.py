@@ -25,7 +25,7 @@ from pathlib import Path
 
 from services.arm.calibration import calibrate_board_on_twin
 from services.conductor.robot import SERVICES, start_cell
-from services.core.config import CalibrationConfig, CellConfig, DealKind
+from services.core.config import CellConfig, DealKind
 from services.core.poses import matrix_to_pose
 from services.core.zservice import wait_until
 

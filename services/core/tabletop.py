@@ -5,9 +5,11 @@ with its centre and yaw in the base frame.
 The photo is first mapped through the camera model onto the table plane (a top-down picture,
 MM_PER_PX a pixel), where every card is its true size. The cloth's colour is read just outside
 the deal area. A card back is a coloured printed pattern inside a light border (most decks' backs,
-and the twin's), in another hue than the cloth: every pattern region is one card's, the border keeps the regions of overlapping
-cards apart. A region that is a whole card's inner rectangle belongs to a card nothing covers;
-any other region is the visible part of a covered card.
+and the twin's), in another hue than the cloth: every pattern region is one card's, the border
+keeps the regions of overlapping cards apart. A region that is a whole card's inner rectangle
+belongs to a card nothing covers; any other region is the visible part of a covered card. Not
+told apart: a card lying over another by no more than its own border and up to 2 mm of the
+other's pattern (MISSING_MM2, EDGE_MM).
 
 Pure image geometry (OpenCV, numpy): no Zenoh, no simulator.
 """
@@ -20,13 +22,13 @@ import cv2
 import numpy as np
 
 from .camera_model import CameraModel
-from .cell import CARD_H, CARD_T, CARD_W, Geometry
+from .cell import CARD_H, CARD_T, CARD_W, Geometry, card_outline
 
 MM_PER_PX = 0.5
 CLOTH_RING_MM = (3.0, 9.0)  # the band outside the deal area the cloth's colour is read from
 CLOTH_DISTANCE = 30.0  # Lab distance from the cloth beyond which a pixel is a card's
 BORDER_MM = (0.5, 8.0)  # a card back's light border: what a whole inner rectangle leaves of the card
-SIZE_TOLERANCE_MM = 2.5
+SIZE_TOLERANCE_MM = 2.5  # how far a whole inner rectangle's border may differ between its width and its height (x2)
 WHOLE_FILL = 0.93  # a region filling this share of its rectangle is a whole one
 MISSING_MM2 = 10.0  # ... and lacking no more than this inside its rectangle (a corner under another card)
 EDGE_MM = 1.0  # the band inside a rectangle's edge not counted as missing (the outline's own pixel steps)
@@ -115,11 +117,7 @@ def find_cards(photo: np.ndarray, model: CameraModel, tcp: np.ndarray, g: Geomet
         x, y = rc * MM_PER_PX + x0, rr * MM_PER_PX + y0
         yaw = (angle + 90.0) % 180.0 - 90.0
         if whole:
-            a = math.radians(yaw)
-            u = np.array([math.cos(a), math.sin(a)]) * CARD_W / 2
-            v = np.array([-math.sin(a), math.cos(a)]) * CARD_H / 2
-            outline = np.array([(x, y) - u - v, (x, y) + u - v, (x, y) + u + v, (x, y) - u + v])
-            found.append((fill, LooseCard(x, y, yaw, True, CARD_W * CARD_H, outline)))
+            found.append((fill, LooseCard(float(x), float(y), yaw, True, CARD_W * CARD_H, card_outline(x, y, yaw))))
         else:
             mx, my = base.mean(axis=0)
             found.append((-1.0 + fill, LooseCard(float(mx), float(my), yaw, False, area_mm2, base)))
