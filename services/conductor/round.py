@@ -235,9 +235,11 @@ class Round:
             tops = [c for c in look["cards"] if c["top"]]
             self._publish(table={"picture": look["picture"], "whole": len(tops), "in_part": len(look["cards"]) - len(tops)})
             if not tops:
+                seen = (f"{len(look['cards'])} seen in part" if look["cards"] else
+                        "the area is empty: two cards may have gone into one slot (a double pick), or one fell elsewhere")
                 self._wait(Hold(f"get {slot}: {13 - slot} cards are still to be racked, but none lies whole in the deal "
-                                f"area ({len(look['cards'])} seen in part; {look['picture']}): lay them face down in the "
-                                f"area, not all under one another, and resume", name="card_not_found"), "waiting_for_person")
+                                f"area ({seen}; {look['picture']}): lay them face down in the area, not all under one "
+                                "another, and resume", name="card_not_found"), "waiting_for_person")
                 continue
             try:
                 result = self.cell.take_card(slot, tops[0], op)
