@@ -409,3 +409,43 @@ def test_an_arm_killed_mid_take_on_the_twin_is_settled_by_the_twins_world(tmp_pa
         assert report["every_card_placed"] and world["picks"] == {c: 2 for c in dealt}
         settled = Journal(config.conductor.journal).step(1, "get 4")["detail"]
         assert "twin's world" in settled.get("settled", "") or settled.get("done", "").startswith("carry"), settled
+
+
+def test_the_board_calibration_through_a_running_cell(tmp_path, capsys):
+    """``calibrate --board --connect``: the running cell's arm moves and its camera photographs a
+    board a person laid on the deal area (here the twin's, through the arm, sim and camera services)."""
+    import cv2
+    from contextlib import ExitStack
+    from services.arm.calibration import board_image, board_size_mm
+    from services.arm.cli import main
+    from services.arm.service import ArmService
+    from services.camera.service import CameraService
+    from services.core.config import ZenohConfig, ZenohMode
+    from services.core.zservice import open_session
+    from sim.service import SimService
+    from sim.twin import Twin
+    from conftest import free_port
+
+    path = tmp_path / "cell.toml"
+    path.write_text(f'table = "t1"\n[conductor]\njournal = "{tmp_path / "j.sqlite"}"\n')
+    config = load_config(path)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with ExitStack() as stack:
+        stack.enter_context(open_session(ZenohConfig(mode=ZenohMode.ROUTER, listen=(endpoint,))))
+        session = lambda: stack.enter_context(open_session(ZenohConfig(mode=ZenohMode.CLIENT, connect=(endpoint,))))  # noqa: E731
+        twin = Twin(config)
+        stack.callback(twin.close)
+        pose = np.eye(4)
+        pose[:3, 3] = (*config.cell.deal_centre, 0.1)
+        twin.add_board(pose, cv2.cvtColor(board_image(), cv2.COLOR_GRAY2BGR), board_size_mm())  # the person's board
+        for service in (ArmService(session(), config, twin), SimService(session(), config, twin),
+                        CameraService(session(), config)):
+            stack.callback(service.close)
+        assert main(["calibrate", "--board", "--connect", endpoint, "--config", str(path)]) == 0
+    assert "residuals in mm need marks" in capsys.readouterr().out
+    c = load_config(path).calibration
+    assert c.board_views >= 12 and c.reprojection_px < 1.0 and not c.camera_to_base
+    model, nominal = CameraModel.from_config(load_config(path)), CameraModel.nominal(config)
+    tcp = pose_to_matrix(config.cell.overview_pose)
+    corners = np.array([[x, y, 0.0] for x in (330, 690) for y in (-470, -230)])
+    assert np.abs(model.project(corners, tcp) - nominal.project(corners, tcp)).max() < 3.0  # pixels

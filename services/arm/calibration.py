@@ -40,6 +40,13 @@ class Calibration:
     max_residual_mm: float
     points: int
 
+    @classmethod
+    def from_config(cls, c) -> "Calibration | None":
+        """The affine map a ``[calibration]`` table holds, if any."""
+        if not c.camera_to_base:
+            return None
+        return cls(np.array(c.camera_to_base, float), c.residual_mm or 0.0, c.residual_mm or 0.0, c.points)
+
     def to_base(self, pixels) -> np.ndarray:
         pixels = np.asarray(pixels, float).reshape(-1, 2)
         return (np.c_[pixels, np.ones(len(pixels))] @ self.T.T)[:, :2]
@@ -110,12 +117,13 @@ def calibrate_on_twin(config) -> tuple[Calibration, np.ndarray, np.ndarray]:
     return fit(pixels, base), pixels, base
 
 
-def write_calibration(path: Path, calibration: Calibration, board: "BoardCalibration | None" = None) -> Path:
+def write_calibration(path: Path, calibration: Calibration | None, board: "BoardCalibration | None" = None) -> Path:
     """Put the ``[calibration]`` table into a cell config file (replacing one already there)."""
     path = Path(path)
     text = path.read_text() if path.exists() else ""
     text = re.sub(r"(?ms)^\[calibration\]\n.*?(?=^\[|\Z)", "", text).rstrip()
-    path.write_text((text + "\n\n" if text else "") + calibration.toml() + (board.toml() if board else ""))
+    table = "[calibration]\n" + (calibration.toml().removeprefix("[calibration]\n") if calibration else "")
+    path.write_text((text + "\n\n" if text else "") + table + (board.toml() if board else ""))
     return path
 
 
@@ -319,15 +327,11 @@ def calibrate_board_on_twin(config) -> TwinBoardResult:
         board_pose = np.eye(4)
         board_pose[:3, 3] = (*config.cell.deal_centre, config.cell.table_z + 0.1)
         sheet = twin.add_board(board_pose, cv2.cvtColor(board_image(), cv2.COLOR_GRAY2BGR), board_size_mm())
-        views = []
-        for tcp in board_view_poses(g, board_pose[:3, 3]):
-            joints = inverse(matrix_to_pose(tcp), twin.joints, tool)
-            if joints is not None:
-                twin.set_joints(joints)
-                views.append(BoardView(twin.tcp, twin.render()))
+        move = _move(twin, tool, inverse)
+        views = take_board_views(board_view_poses(g, board_pose[:3, 3]), move, twin.render)
         twin.remove(sheet)
         board = calibrate_board(views)
-        shots = mark_shots(twin, _move(twin, tool, inverse))
+        shots = mark_shots(twin, lambda tcp: _reached(move(tcp)))
     finally:
         twin.close()
     errors = {area: residuals(board.model, [s for a, s in shots if a == area]) for area in ("deal", "rack")}
@@ -340,11 +344,29 @@ def calibrate_board_on_twin(config) -> TwinBoardResult:
     return TwinBoardResult(board, rms(nominal_errors["deal"]), rms(nominal_errors["rack"]), affine, affine.residual_mm)
 
 
-def _move(twin, tool, inverse) -> Callable[[np.ndarray], np.ndarray]:
-    def move(tcp: np.ndarray) -> np.ndarray:
+def take_board_views(poses: list[np.ndarray], move: Callable[[np.ndarray], np.ndarray | None],
+                     capture: Callable[[], np.ndarray]) -> list[BoardView]:
+    """A photo at each of ``poses`` the arm reaches: ``move`` goes there and returns the TCP pose
+    the arm reports (None where it cannot), ``capture`` takes the photo."""
+    views = []
+    for tcp in poses:
+        reached = move(tcp)
+        if reached is not None:
+            views.append(BoardView(reached, capture()))
+    return views
+
+
+def _reached(tcp: np.ndarray | None) -> np.ndarray:
+    if tcp is None:
+        raise BadRequest("a calibration pose is out of the arm's reach")
+    return tcp
+
+
+def _move(twin, tool, inverse) -> Callable[[np.ndarray], np.ndarray | None]:
+    def move(tcp: np.ndarray) -> np.ndarray | None:
         joints = inverse(matrix_to_pose(tcp), twin.joints, tool)
         if joints is None:
-            raise BadRequest("a calibration pose is out of the arm's reach")
+            return None
         twin.set_joints(joints)
         return twin.tcp
     return move
