@@ -46,6 +46,10 @@ def test_a_full_round_in_one_process(tmp_path):
         report = json.loads(Path(state["report"]).read_text())
         check_report(report, client.state("sim"))
         assert (tmp_path / "run" / "hands.png").exists() and (tmp_path / "run" / "detection.jpg").exists()
+        again = play_round(client, seed=8, timeout_s=600)  # a second round in the same cell
+        second = json.loads(Path(again["report"]).read_text())
+        assert again["round"] == again["report_round"] == second["round"] != report["round"]  # its own report
+        check_report(second, client.state("sim"))
 
 
 def refused(client: Client, request: dict) -> str:

@@ -69,7 +69,7 @@ def play_round(client: Client, seed: int | None, timeout_s: float = 1800.0, endp
             tick()
             state = _conductor_state(client)
             if state is not None and state["round"] == rid and state["phase"] in ("done", "aborted", "failed") \
-                    and (state["phase"] != "done" or "report" in state):
+                    and (state["phase"] != "done" or state.get("report_round") == rid):  # not the last round's report
                 return state
             time.sleep(0.2)
         raise PokerError(f"the round did not finish within {timeout_s:.0f} s")

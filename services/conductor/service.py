@@ -90,9 +90,11 @@ class ConductorService:
                   "holds": facts.get("holds", []),
                   "every_card_placed": check["every_card_placed"], "placement_check": check}
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        (self.out_dir / "round.json").write_text(json.dumps(report, indent=2))
-        self.service.update_state(report=str(self.out_dir / "round.json"), every_card_placed=check["every_card_placed"],
-                                  checked_against=against)
+        staged = self.out_dir / "round.json.tmp"
+        staged.write_text(json.dumps(report, indent=2))
+        staged.replace(self.out_dir / "round.json")  # a reader never sees half a report
+        self.service.update_state(report=str(self.out_dir / "round.json"), report_round=round_id,
+                                  every_card_placed=check["every_card_placed"], checked_against=against)
 
     # --- commands --------------------------------------------------------------------------------
     def start(self, request: StartRequest) -> dict:
