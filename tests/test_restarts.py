@@ -61,31 +61,46 @@ def finished(client: Client, dealt: list[str]) -> dict:
     return json.loads(Path(client.state("conductor")["report"]).read_text())
 
 
+def arm_apart(stack: ExitStack, config_path: Path, endpoint: str, seed: int):
+    """The cell in this process but the arm, which hosts the twin in a process of its own; a round
+    on a seeded deal started. Returns (config, processes, client, the arm's process, the deal)."""
+    config = load_config(config_path)
+    procs = Processes(stack)
+    client = start_cell(config, endpoint, stack, services=("camera", "detector", "strategy", "conductor"))
+    arm = procs.spawn("arm", config_path)
+    assert wait_until(lambda: client.alive("arm") and client.alive("sim"), 30)
+    dealt = client.call("sim", "deal", {"seed": seed})["dealt"]
+    client.call("conductor", "start", {"cards": dealt})
+    return config, procs, client, arm, dealt
+
+
+def restart_arm_and_finish(procs: Processes, arm, config_path: Path, config, client: Client, dealt: list[str],
+                           step: str) -> dict:
+    """Kill the arm, start it again and let the round finish: every card placed and picked exactly
+    twice (box or table, rack), the cut ``step`` settled by the twin's world. Returns the report."""
+    arm.kill()
+    arm.wait()
+    procs.spawn("arm", config_path)
+    report = finished(client, dealt)
+    world = client.state("sim")
+    assert report["every_card_placed"] and report["final"] == world["cards"]
+    assert world["picks"] == {c: 2 for c in dealt}  # no skill ran twice
+    settled = Journal(config.conductor.journal).step(1, step)["detail"]
+    assert "twin's world" in settled.get("settled", "") or settled.get("done", "").startswith("carry"), settled
+    return report
+
+
 def test_an_arm_killed_mid_get_card_on_the_twin_is_settled_by_the_twins_world(tmp_path):
     """The arm hosts the twin: killed with a card on its sucker, the restarted arm finds the twin's
     world where it was, refuses to run the cut op again, and the conductor, seeing the card on the
     sucker, has it carried on into its slot. Every card is picked exactly twice (box, rack)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     config_path = write_config(tmp_path, blind_model(tmp_path / "blind.onnx"), endpoint, "[sim]\ntime_scale = 0.05\n")
-    config = load_config(config_path)
     with ExitStack() as stack:
-        procs = Processes(stack)
-        client = start_cell(config, endpoint, stack, services=("camera", "detector", "strategy", "conductor"))
-        arm = procs.spawn("arm", config_path)
-        assert wait_until(lambda: client.alive("arm") and client.alive("sim"), 30)
-        dealt = client.call("sim", "deal", {"seed": 31})["dealt"]
-        client.call("conductor", "start", {"cards": dealt})
+        config, procs, client, arm, dealt = arm_apart(stack, config_path, endpoint, 31)
         card = dealt[12 - SLOT]
         assert wait_until(lambda: attached(world_path(config)) == card, 120, 0.002)
-        arm.kill()
-        arm.wait()
-        procs.spawn("arm", config_path)
-        report = finished(client, dealt)
-        world = client.state("sim")
-        assert report["every_card_placed"] and report["final"] == world["cards"]
-        assert world["picks"] == {c: 2 for c in dealt}  # no skill ran twice
-        settled = Journal(config.conductor.journal).step(1, f"get {SLOT}")["detail"]
-        assert "twin's world" in settled.get("settled", "") or settled.get("done", "").startswith("carry"), settled
+        restart_arm_and_finish(procs, arm, config_path, config, client, dealt, f"get {SLOT}")
 
 
 def test_an_arm_killed_mid_get_card_on_the_modbus_cell_asks_a_person(tmp_path):

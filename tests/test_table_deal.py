@@ -55,14 +55,17 @@ def test_a_board_never_seen_is_refused():
         calibrate_board([BoardView(np.eye(4), felt) for _ in range(5)])
 
 
-def test_a_camera_model_needs_both_its_halves(tmp_path):
+def refused_at_load(tmp_path, toml: str, match: str) -> None:
     path = tmp_path / "cell.toml"
-    path.write_text("[calibration]\ncamera_matrix = [[800, 0, 640], [0, 800, 480], [0, 0, 1]]\n")
-    with pytest.raises(ConfigError, match="calibration.hand_eye: the camera model needs both"):
+    path.write_text(toml)
+    with pytest.raises(ConfigError, match=match):
         load_config(path)
-    path.write_text("[calibration]\ndistortion = [0.1, 0.2, 0.3]\n")
-    with pytest.raises(ConfigError, match="calibration.distortion: expected 4, 5, 8"):
-        load_config(path)
+
+
+def test_a_camera_model_needs_both_its_halves(tmp_path):
+    refused_at_load(tmp_path, "[calibration]\ncamera_matrix = [[800, 0, 640], [0, 800, 480], [0, 0, 1]]\n",
+                    "calibration.hand_eye: the camera model needs both")
+    refused_at_load(tmp_path, "[calibration]\ndistortion = [0.1, 0.2, 0.3]\n", "calibration.distortion: expected 4, 5, 8")
 
 
 def table_config(**cell) -> CellConfig:
@@ -362,16 +365,12 @@ def test_blending_the_approach_and_retreat_moves_brings_a_box_card_transfer_to_4
 
 
 def test_a_table_deal_whose_overview_photo_misses_the_area_is_refused_at_load(tmp_path):
+    refused_at_load(tmp_path, '[cell]\ndeal = "table"\noverview_pose = [510, -350, 150, 180, 0, 0]\n',
+                    "cell.overview_pose: its photo does not show the whole deal area")
+    refused_at_load(tmp_path, '[cell]\ndeal = "table"\ndeal_centre = [510, -650]\n',
+                    "cell.deal_size: the deal area reaches outside the workspace")
+    refused_at_load(tmp_path, '[cell]\ndeal = "pile"\n', "cell.deal: expected one of 'box', 'table'")
     path = tmp_path / "cell.toml"
-    path.write_text('[cell]\ndeal = "table"\noverview_pose = [510, -350, 150, 180, 0, 0]\n')
-    with pytest.raises(ConfigError, match="cell.overview_pose: its photo does not show the whole deal area"):
-        load_config(path)
-    path.write_text('[cell]\ndeal = "table"\ndeal_centre = [510, -650]\n')
-    with pytest.raises(ConfigError, match="cell.deal_size: the deal area reaches outside the workspace"):
-        load_config(path)
-    path.write_text('[cell]\ndeal = "pile"\n')
-    with pytest.raises(ConfigError, match="cell.deal: expected one of 'box', 'table'"):
-        load_config(path)
     path.write_text('[cell]\ndeal = "table"\n')
     assert load_config(path).cell.deal.value == "table"
 
@@ -381,34 +380,19 @@ def test_an_arm_killed_mid_take_on_the_twin_is_settled_by_the_twins_world(tmp_pa
     the twin's world does (the one on the sucker), so it is carried on into its slot; no card is
     lost and none taken twice."""
     from contextlib import ExitStack
-    from services.conductor.robot import start_cell
     from services.core.zservice import wait_until
     from sim.twin import world_path
     from conftest import free_port
     from test_conductor import MODEL, write_config
-    from services.conductor.journal import Journal
-    from test_restarts import Processes, attached, finished
+    from test_restarts import arm_apart, attached, restart_arm_and_finish
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     path = write_config(tmp_path, MODEL, endpoint, '[sim]\ntime_scale = 0.05\n[cell]\ndeal = "table"\n')
-    config = load_config(path)
     with ExitStack() as stack:
-        procs = Processes(stack)
-        client = start_cell(config, endpoint, stack, services=("camera", "detector", "strategy", "conductor"))
-        arm = procs.spawn("arm", path)
-        assert wait_until(lambda: client.alive("arm") and client.alive("sim"), 30)
-        dealt = client.call("sim", "deal", {"seed": 21})["dealt"]
-        client.call("conductor", "start", {"cards": dealt})
+        config, procs, client, arm, dealt = arm_apart(stack, path, endpoint, 21)
         assert wait_until(lambda: client.state("conductor").get("step") == "get 4 look", 120, 0.01)
         assert wait_until(lambda: attached(world_path(config)) is not None, 60, 0.002)
-        arm.kill()
-        arm.wait()
-        procs.spawn("arm", path)
-        report = finished(client, dealt)
-        world = client.state("sim")
-        assert report["every_card_placed"] and world["picks"] == {c: 2 for c in dealt}
-        settled = Journal(config.conductor.journal).step(1, "get 4")["detail"]
-        assert "twin's world" in settled.get("settled", "") or settled.get("done", "").startswith("carry"), settled
+        restart_arm_and_finish(procs, arm, path, config, client, dealt, "get 4")
 
 
 def test_the_board_calibration_through_a_running_cell(tmp_path, capsys):
