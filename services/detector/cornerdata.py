@@ -63,14 +63,17 @@ def face_crop(face: Face, rng: np.random.Generator) -> np.ndarray:
     return optics.realistic(rng, crop, skip=("vignette", "glare", "shadow"))
 
 
-def _face_at(face: Face, px_per_mm: float, cache: dict = {}) -> tuple[np.ndarray, np.ndarray]:  # noqa: B006 (a cache)
-    """``face`` resampled to ``px_per_mm`` (area-averaged, as a camera sees it)."""
+def _face_at(face: Face, px_per_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """``face`` resampled to ``px_per_mm`` (area-averaged, as a camera sees it), kept for the next crop."""
     key = (id(face), px_per_mm)
-    if key not in cache:
+    if key not in _RESAMPLED:
         size = (int(round(CARD_W * px_per_mm)), int(round(CARD_H * px_per_mm)))
-        cache[key] = (cv2.resize(face.image, size, interpolation=cv2.INTER_AREA),
-                      cv2.resize(face.alpha, size, interpolation=cv2.INTER_AREA))
-    return cache[key]
+        _RESAMPLED[key] = (face, cv2.resize(face.image, size, interpolation=cv2.INTER_AREA),
+                           cv2.resize(face.alpha, size, interpolation=cv2.INTER_AREA))
+    return _RESAMPLED[key][1:]
+
+
+_RESAMPLED: dict = {}  # (id of a face, scale) -> (the face, kept alive so its id stays its own; image; alpha)
 
 
 def write_face_crops(out: str | Path, count: int, seed: int, decks: tuple[Deck, ...], progress: bool = True) -> Path:
