@@ -27,14 +27,13 @@ CROP_PX = (48, 72)  # (w, h) the classifier's input: about 2.2 px/mm, the rack p
 SHIPPED_CORNERS = Path(__file__).with_name("weights") / "cards-corners.onnx"
 
 
-def corner_quad(card_pose: np.ndarray, centre_mm, geometry: Geometry, intrinsics: Intrinsics,
-                camera: np.ndarray | None = None) -> np.ndarray:
-    """[4, 2] photo pixels (top-left, top-right, bottom-right, bottom-left) of the crop rectangle
-    centred at ``centre_mm`` (card coordinates) on a card at ``card_pose``."""
-    (cx, cy), (w, h) = centre_mm, CROP_MM
+def corner_quad(card_pose: np.ndarray, geometry: Geometry, intrinsics: Intrinsics) -> np.ndarray:
+    """[4, 2] pixels of the photo at the photo pose (top-left, top-right, bottom-right, bottom-left)
+    of the crop rectangle around the index centre of a card at ``card_pose``."""
+    (cx, cy), (w, h) = INDEX_CENTRE, CROP_MM
     rect = np.array([[cx - w / 2, cy + h / 2, 0], [cx + w / 2, cy + h / 2, 0], [cx + w / 2, cy - h / 2, 0],
                      [cx - w / 2, cy - h / 2, 0]])
-    return geometry.project(rect @ card_pose[:3, :3].T + card_pose[:3, 3], intrinsics, camera)
+    return geometry.project(rect @ card_pose[:3, :3].T + card_pose[:3, 3], intrinsics)
 
 
 def cut(photo: np.ndarray, quad: np.ndarray) -> np.ndarray:
@@ -58,7 +57,7 @@ class RackCorners:
 
     def __init__(self, geometry: Geometry, intrinsics: Intrinsics):
         self.intrinsics = intrinsics
-        self.quads = np.stack([corner_quad(geometry.slot_card(s), INDEX_CENTRE, geometry, intrinsics)
+        self.quads = np.stack([corner_quad(geometry.slot_card(s), geometry, intrinsics)
                                for s in range(13)])
 
     def crop(self, photo: np.ndarray, slot: int, offset_px) -> np.ndarray:

@@ -26,7 +26,7 @@ from services.core.errors import ConfigError
 from .cornerdata import load_corner_crops
 from .corners import CROP_PX
 from .model import card_probabilities, conv
-from .train import _lr_at, update_ema, write_logs, write_metadata
+from .train import _lr_at, _read_init, update_ema, write_logs, write_metadata
 
 SERIES = (("loss", (200, 0, 0), True), ("accuracy", (0, 160, 0), False), ("confident_wrong", (0, 0, 200), False))
 FINETUNE_WARMUP = 20  # steps: a trained classifier needs only a short warm-up
@@ -131,15 +131,6 @@ def score(net: nn.Module, crops: np.ndarray, classes: np.ndarray, sure: float = 
 
 
 # --- the loop --------------------------------------------------------------------------------
-def _init_weights(init: str) -> dict:
-    path = Path(init)
-    path = path.with_suffix(".pt") if path.suffix == ".onnx" else path
-    if not path.exists():
-        raise FileNotFoundError(f"{init}: no classifier checkpoint to start from (expected {path})")
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    return state["ema"]
-
-
 def train_corners(s: CornerSettings, log=print) -> dict:
     torch.manual_seed(s.seed)
     torch.set_num_threads(s.threads)
@@ -149,7 +140,7 @@ def train_corners(s: CornerSettings, log=print) -> dict:
     vals = {Path(v).name: load_corner_crops([v])[:2] for v in s.val}
     net = CornerNet(s.width)
     if s.init:
-        weights = _init_weights(s.init)
+        weights = _read_init(s.init)[0]
         if weights["head.3.weight"].shape[1] != 6 * s.width:
             raise ConfigError(f"{s.init}: a classifier of another width than --width {s.width}")
         net.load_state_dict(weights)
