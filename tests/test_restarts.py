@@ -13,7 +13,7 @@ from services.conductor.journal import Journal
 from services.conductor.robot import start_cell
 from services.core.cards import parse_card
 from services.core.config import load_config
-from services.core.errors import RemoteError
+from services.core.errors import NoSuchService, RemoteError
 from services.core.zservice import Client, wait_until
 from sim.twin import world_path
 from conftest import free_port
@@ -49,6 +49,24 @@ def attached(world: Path) -> str | None:
         return None
 
 
+def answering(client: Client, service: str) -> bool:
+    try:
+        client.state(service)
+        return True
+    except NoSuchService:
+        return False
+
+
+def restart(procs: Processes, arm: subprocess.Popen, config_path: Path, client: Client) -> None:
+    """Kill the arm (with the twin it hosts) and start it again; back once both answer again.
+    The killed process's liveliness tokens linger a moment, so they are waited out first."""
+    arm.kill()
+    arm.wait()
+    assert wait_until(lambda: not client.alive("arm") and not client.alive("sim"), 15, 0.05)
+    procs.spawn("arm", config_path)
+    assert wait_until(lambda: answering(client, "arm") and answering(client, "sim"), 30, 0.1)
+
+
 def finished(client: Client, dealt: list[str]) -> dict:
     """The report of the round once it is done; the read is given by hand where the detector
     cannot make it (the blind one of these tests: the detector is not what they are about)."""
@@ -78,9 +96,7 @@ def restart_arm_and_finish(procs: Processes, arm, config_path: Path, config, cli
                            step: str) -> dict:
     """Kill the arm, start it again and let the round finish: every card placed and picked exactly
     twice (box or table, rack), the cut ``step`` settled by the twin's world. Returns the report."""
-    arm.kill()
-    arm.wait()
-    procs.spawn("arm", config_path)
+    restart(procs, arm, config_path, client)
     report = finished(client, dealt)
     world = client.state("sim")
     assert report["every_card_placed"] and report["final"] == world["cards"]
@@ -155,10 +171,7 @@ def test_a_restarted_arm_keeps_the_twins_world(tmp_path):
         for slot in range(3):
             client.call("arm", "get_card", {"slot": slot}, timeout=60)
         before, joints = client.state("sim"), client.state("arm")["joints"]
-        arm.kill()
-        arm.wait()
-        procs.spawn("arm", config_path)
-        assert wait_until(lambda: client.alive("sim"), 30)
+        restart(procs, arm, config_path, client)
         assert client.state("sim") == before and client.state("arm")["joints"] == joints
 
 
