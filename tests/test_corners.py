@@ -41,21 +41,27 @@ def test_the_corner_check_picks_among_the_detectors_candidates_and_names_what_is
     offset = registration((corners.boxes[:, :2] + corners.boxes[:, 2:]) / 2, assign_slots(corners, reader.slot_pixels),
                           reader.slot_pixels)
     probs = CornerClassifier().probabilities(RackCorners(Geometry(config.cell), config.camera.intrinsics).crops(photo, offset))
-    chosen, problem = arbitrate(candidates, slots, probs, 0.5)
-    assert problem is None and candidates.classes[chosen].tolist() == truth.tolist()
+    cards_read, boxes, problem = arbitrate(candidates, slots, probs, 0.5)
+    assert problem is None and cards_read.tolist() == candidates.classes[boxes].tolist() == truth.tolist()
 
     misread = candidates.classes.copy()
     other = next(c for c in range(52) if c not in truth)
     misread[(slots == 7) & (misread == truth[7])] = other  # the detector saw another card at slot 7
-    problem = arbitrate(Detections(candidates.boxes, candidates.scores, misread), slots, probs, 0.5)[1]
+    wrong = Detections(candidates.boxes, candidates.scores, misread)
+    problem = arbitrate(wrong, slots, probs, 0.5)[2]
     assert problem.startswith(f"slot 7: the detector read {DETECTOR_CLASSES[other]}, the corner check reads {cards[7]}")
-    empty = np.flatnonzero(slots != 3)
-    assert arbitrate(candidates.take(empty), slots[empty], probs, 0.5)[1] == "slot 3: no corner index found"
-    assert arbitrate(candidates, slots, probs, 1.01)[1].startswith("slot 0: the corner check is unsure")
+    # a classifier sure enough reads the slot alone, in the box the detector drew there
+    sure_of_7 = float(probs[7].max())
+    cards_read, boxes, problem = arbitrate(wrong, slots, probs, 0.5, alone=sure_of_7)
+    assert problem is None and cards_read[7] == truth[7] and slots[boxes[7]] == 7 and misread[boxes[7]] == other
+    assert arbitrate(wrong, slots, probs, 0.5, alone=sure_of_7 + 1e-3)[2].startswith("slot 7: the detector read")
+    empty = np.flatnonzero(slots != 3)  # no index found at a corner: never read, however sure the classifier
+    assert arbitrate(candidates.take(empty), slots[empty], probs, 0.5, alone=0.0)[2] == "slot 3: no corner index found"
+    assert arbitrate(candidates, slots, probs, 1.01)[2].startswith("slot 0: the corner check is unsure")
     twice = probs.copy()
     twice[2] = probs[5]
     both = candidates.take(np.concatenate([np.arange(len(candidates)), np.flatnonzero(slots == 5)]))
-    problem = arbitrate(both, np.concatenate([slots, np.full((slots == 5).sum(), 2)]), twice, 0.5)[1]
+    problem = arbitrate(both, np.concatenate([slots, np.full((slots == 5).sum(), 2)]), twice, 0.5)[2]
     assert problem == f"{cards[5]} read in slots 2 and 5"
 
 

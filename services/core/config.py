@@ -170,11 +170,13 @@ class DetectorConfig:
     # a read is accepted only when every one of its 13 cards is at least this confident: an
     # unsure card costs another photo, never a wrong card played
     accept_confidence: Fraction = 0.5
-    # The second look (services/detector/corners.py): each slot's corner crop read by the corner
-    # classifier must be the detector's card, at least ``corner_sure`` probable; "" = the shipped
-    # classifier, "off" = the detector alone (the paper's rule)
+    # The second look (services/detector/corners.py): each slot's card is the corner classifier's
+    # read of its corner crop, where the detector found an index: at least ``corner_alone``
+    # probable, or at least ``corner_sure`` and the detector's card there too (``corner_alone`` 1:
+    # always the detector's too); "" = the shipped classifier, "off" = the detector alone (the paper's rule)
     corners: str = ""
-    corner_sure: Fraction = 0.5
+    corner_sure: Fraction = 0.3
+    corner_alone: Fraction = 0.85
     # The rows of the rack's visible corner indices in the photo, as [y_min, y_max] pixel bands.
     y_bands: tuple[tuple[float, float], ...] = ()
     annotated_dir: str = "runs/detector"

@@ -1,9 +1,10 @@
 """The second look at a rack photo: each slot's upper-left corner, cut out with the cell geometry
 and read by a small classifier (``cards-corners.onnx``), independently of the detector.
 
-The detector is confidently wrong on glyphs it has never seen (MODEL_CARD.md): a read of a printed
-deck is accepted only when, slot by slot, the corner classifier's card is one the detector found
-at that corner too (:func:`arbitrate`). The cut is
+The detector is confidently wrong on glyphs it has never seen (MODEL_CARD.md); the classifier,
+trained on the crops alone, is far surer of them. A read of a printed deck is the classifier's,
+slot by slot, where the detector found an index, each card either very probable or one the
+detector found at that corner too (:func:`arbitrate`). The cut is
 placed by the geometry, registered on the photo by the detector's own boxes (their median offset
 from where the slots' indices should appear), so a nudged photo pose or a deck whose index sits a
 little off the nominal place still gives the classifier the index in the middle of its crop.
@@ -92,27 +93,28 @@ class CornerClassifier:
             return np.asarray(self.net.run(blob), np.float32).reshape(len(crops), len(DETECTOR_CLASSES))
 
 
-def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure: float) -> tuple[np.ndarray, str | None]:
-    """The corner classifier decides between the detector's candidates at each corner: slot by
-    slot, its best card (at least ``sure`` probable) must be one the detector found there. Returns
-    the index of the chosen candidate per slot (13, slot order) and None, or what was wrong."""
-    chosen = []
+def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure: float,
+              alone: float = 1.0) -> tuple[np.ndarray, np.ndarray, str | None]:
+    """The corner classifier reads each slot where the detector found an index: its best card,
+    taken when it is at least ``alone`` probable, or at least ``sure`` and one the detector
+    proposed at that corner too (``alone`` 1: never without the detector). Returns per slot (13,
+    slot order) the card and the candidate drawn for its box (the detector's box of that card, else
+    its most confident box there), and None, or what was wrong."""
+    cards, boxes = probs.argmax(1), np.zeros(13, np.int64)
     for slot in range(13):
-        best, here = int(probs[slot].argmax()), np.flatnonzero(slots == slot)
+        best, here = int(cards[slot]), np.flatnonzero(slots == slot)
         if not len(here):
-            return np.array(chosen, np.int64), f"slot {slot}: no corner index found"
-        if probs[slot, best] < sure:
-            return np.array(chosen, np.int64), (f"slot {slot}: the corner check is unsure ({DETECTOR_CLASSES[best]} "
-                                                f"{probs[slot, best]:.2f} < {sure:.2f})")
-        match = here[candidates.classes[here] == best]
-        if not len(match):
-            top = here[np.argmax(candidates.scores[here])]
-            return np.array(chosen, np.int64), (f"slot {slot}: the detector read {DETECTOR_CLASSES[candidates.classes[top]]}, "
-                                                f"the corner check reads {DETECTOR_CLASSES[best]} ({probs[slot, best]:.2f})")
-        chosen.append(int(match[np.argmax(candidates.scores[match])]))
-    cards = candidates.classes[chosen]
+            return cards, boxes, f"slot {slot}: no corner index found"
+        p, match = float(probs[slot, best]), here[candidates.classes[here] == best]
+        boxes[slot] = (match if len(match) else here)[np.argmax(candidates.scores[match if len(match) else here])]
+        if (alone < 1 and p >= alone) or (p >= sure and len(match)):
+            continue
+        if p < sure:
+            return cards, boxes, f"slot {slot}: the corner check is unsure ({DETECTOR_CLASSES[best]} {p:.2f} < {sure:.2f})"
+        return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[candidates.classes[boxes[slot]]]}, "
+                              f"the corner check reads {DETECTOR_CLASSES[best]} ({p:.2f} < {alone:.2f} to read it alone)")
     for card in np.unique(cards):
         twice = np.flatnonzero(cards == card)
         if len(twice) > 1:
-            return np.array(chosen, np.int64), f"{DETECTOR_CLASSES[card]} read in slots {twice[0]} and {twice[1]}"
-    return np.array(chosen, np.int64), None
+            return cards, boxes, f"{DETECTOR_CLASSES[card]} read in slots {twice[0]} and {twice[1]}"
+    return cards, boxes, None

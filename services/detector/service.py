@@ -86,17 +86,22 @@ class RackReader:
     def _second_look(self, image: np.ndarray, dets: Detections) -> tuple[RackRead, np.ndarray]:
         """The read decided with the corner classifier: the crops placed by the geometry,
         registered on the detector's boxes (one a corner), and each slot's card the classifier's
-        best among the detector's candidates there. Returns the read and the classifier's [13, 52]
-        card probabilities by slot."""
+        (:func:`arbitrate`). A card the classifier read alone carries its probability as its
+        confidence. Returns the read and the classifier's [13, 52] card probabilities by slot."""
         candidates = in_bands(dets, self.bands)
         slots = assign_slots(candidates, self.slot_pixels)
         corners = one_per_corner(candidates)
         centres = (corners.boxes[:, :2] + corners.boxes[:, 2:]) / 2
         offset = registration(centres, assign_slots(corners, self.slot_pixels), self.slot_pixels)
         probs = self.corner_classifier.probabilities(self.corners.crops(image, offset))
-        chosen, problem = arbitrate(candidates, slots, probs, self.config.detector.corner_sure)
+        settings = self.config.detector
+        cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, settings.corner_alone)
         if problem is None:
-            return RackRead(candidates.take(chosen), np.arange(13), True, None), probs
+            read = candidates.take(boxes)
+            alone = read.classes != cards
+            read.scores[alone] = probs[np.flatnonzero(alone), cards[alone]]
+            read.classes = cards
+            return RackRead(read, np.arange(13), True, None), probs
         seen = read_rack(dets, self.bands, self.slot_pixels)  # the detector's own read, to show with the problem
         return RackRead(seen.dets, seen.slots, False, problem), probs
 
