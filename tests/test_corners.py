@@ -122,3 +122,25 @@ def test_a_short_training_run_learns_writes_its_curves_and_resumes(tmp_path):
     resumed = train_corners(longer, log=lambda *_: None)
     assert [r["epoch"] for r in resumed["history"]] == [1, 2, 3, 4]
     assert resumed["history"][:3] == first["history"]
+
+
+def test_a_deck_held_out_of_training_is_read_right_where_the_detector_alone_misreads_it():
+    """warwick is held out of every training stage: on these twin photos the real-deck detector
+    alone accepts wrong reads, and with the corner check every card is read right (most slots by
+    the classifier alone, the detector's card being another)."""
+    from services.detector.inference import SHIPPED_DECKS_RACK_MODEL, Model
+    from tests.test_decks import SHARED_DECKS
+
+    config = CellConfig()
+    model = Model(SHIPPED_DECKS_RACK_MODEL)
+    alone = RackReader(replace(config, detector=replace(config.detector, corners="off")), model)
+    checked = RackReader(config, model)
+    deck, wrong_alone = resolve_deck(str(SHARED_DECKS / "warwick")), 0
+    for seed in range(49, 54):
+        photo, cards = twin_rack_photo(seed, deck=deck)
+        truth = [str(c) for c in cards]
+        reply = alone.read(photo)[0]
+        wrong_alone += reply["ok"] and [c["card"] for c in reply["cards"]] != truth
+        reply = checked.read(photo)[0]
+        assert reply["ok"] and [c["card"] for c in reply["cards"]] == truth, (seed, reply["problem"])
+    assert wrong_alone >= 3
