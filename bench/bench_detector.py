@@ -27,7 +27,7 @@ from services.core.config import CellConfig
 from services.core.decks import resolve_deck
 from services.detector.dataset import load_dataset
 from services.detector.evaluation import evaluate_dataset, rack_read_rates
-from services.detector.inference import RUNTIMES, SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_MODEL, SHIPPED_RACK_MODEL, Model
+from services.detector.inference import RUNTIMES, SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_MODEL, Model
 from services.detector.service import RackReader
 from services.detector.synthetic import write_yolo_dataset
 
@@ -178,10 +178,10 @@ def default_table(photos: int, seed: int) -> None:
     renders in a round (no added light), the detector alone and with the corner check."""
     config = CellConfig()
     alone = replace(config, detector=replace(config.detector, corners="off"))
-    rates = rack_read_rates({"detector alone": RackReader(alone), "with the corner check": RackReader(config)},
-                            photos, seed, config=config, light=False, progress=False)
+    readers = {"detector alone": RackReader(alone), "with the corner check": RackReader(config)}
+    rates = rack_read_rates(readers, photos, seed, config=config, light=False, progress=False)
     for reader, r in rates.items():
-        print(f"default table ({config.sim.deck}, {Path(config.detector.model or SHIPPED_RACK_MODEL).name}), {photos} twin "
+        print(f"default table ({config.sim.deck}, {readers[reader].model.path.name}), {photos} twin "
               f"photos, {reader}: first photo {r['first_photo_rate']:.1%}, within 3 {r['within_3_rate']:.1%}, "
               f"wrong accepted {r['wrong_accepted']}")
 

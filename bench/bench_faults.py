@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 from services.core.config import ZenohConfig, ZenohMode  # noqa: E402
 from services.core.errors import PokerError  # noqa: E402
 from services.core.zservice import Client, open_session, wait_until  # noqa: E402
-from services.detector.inference import SHIPPED_RACK_MODEL  # noqa: E402
+from services.detector.inference import SHIPPED_DECKS_RACK_MODEL  # noqa: E402
 
 SERVICES = ("arm", "camera", "detector", "strategy", "conductor", "router")
 MOMENTS = {  # (the conductor's state, whether a card is on the sucker) -> now
@@ -62,7 +62,7 @@ class Cell:
         config = folder / "cell.toml"
         port = free_port()
         arm = (f'[arm]\nbackend = "modbus"\n[arm.modbus]\nport = {port}\nheartbeat_s = 0.2\n' if modbus else "")
-        config.write_text(f'table = "t1"\n[zenoh]\nmode = "client"\n[detector]\nmodel = "{SHIPPED_RACK_MODEL}"\n'
+        config.write_text(f'table = "t1"\n[zenoh]\nmode = "client"\n[detector]\nmodel = "{SHIPPED_DECKS_RACK_MODEL}"\n'
                           f'annotated_dir = "{folder / "det"}"\n[conductor]\njournal = "{folder / "journal.sqlite"}"\n'
                           f'out_dir = "{folder / "run"}"\n{arm}[sim]\ntime_scale = {time_scale}\n'
                           f'emulator_time_scale = {time_scale}\nemulator_listen = ["127.0.0.1", {port}]\n'

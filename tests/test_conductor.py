@@ -15,10 +15,10 @@ from services.conductor.round import bookkept_places, expected_places, placement
 from services.core.config import CellConfig, ZenohConfig, ZenohMode, load_config
 from services.core.errors import NoSuchService, RemoteError
 from services.core.zservice import Client, open_session, wait_until
-from services.detector.inference import SHIPPED_RACK_MODEL
+from services.detector.inference import SHIPPED_DECKS_RACK_MODEL
 from conftest import ROOT, free_port
 
-MODEL = SHIPPED_RACK_MODEL
+MODEL = SHIPPED_DECKS_RACK_MODEL
 
 
 def cell_config(tmp_path: Path, **conductor) -> CellConfig:

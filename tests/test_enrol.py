@@ -134,7 +134,7 @@ def detector(sessions, tmp_path):
     service.close()
 
 
-def _rack_jpeg(deck: str = "classic") -> tuple[bytes, list[str]]:
+def _rack_jpeg(deck: str = "knoll") -> tuple[bytes, list[str]]:
     from tests.conftest import twin_rack_photo
 
     photo, cards = twin_rack_photo(11, deck=resolve_deck(deck))
@@ -162,28 +162,28 @@ def _swapped_only_when_good(client, key: str, shipped, refused: list, tmp_path) 
 
 
 def test_a_model_is_swapped_only_after_it_reads_the_check_photo(detector, tmp_path):
-    from services.detector.inference import SHIPPED_RACK_MODEL
+    from services.detector.inference import SHIPPED_DECKS_RACK_MODEL
     from services.detector.model import CornerNet
     from services.detector.train import export_onnx
 
     broken = tmp_path / "broken.onnx"
-    broken.write_bytes(SHIPPED_RACK_MODEL.read_bytes()[:4000])
+    broken.write_bytes(SHIPPED_DECKS_RACK_MODEL.read_bytes()[:4000])
     untrained = export_onnx(CornerNet(), tmp_path / "untrained.onnx", (192, 640))
-    _swapped_only_when_good(detector[1], "model", SHIPPED_RACK_MODEL,
+    _swapped_only_when_good(detector[1], "model", SHIPPED_DECKS_RACK_MODEL,
                             [({"model": str(broken)}, "bad_config"), ({"model": str(untrained)}, "detection_failed")],
                             tmp_path)
 
 
 def test_a_corner_classifier_is_swapped_only_when_it_is_one(detector, tmp_path):
     from services.detector.corners import SHIPPED_CORNERS
-    from services.detector.inference import SHIPPED_RACK_MODEL
+    from services.detector.inference import SHIPPED_DECKS_RACK_MODEL
 
     broken = tmp_path / "broken.onnx"
     broken.write_bytes(SHIPPED_CORNERS.read_bytes()[:3000])
     _swapped_only_when_good(detector[1], "corners", SHIPPED_CORNERS,
-                            [({"corners": str(broken)}, "bad_config"), ({"corners": str(SHIPPED_RACK_MODEL)}, "bad_config"),
+                            [({"corners": str(broken)}, "bad_config"), ({"corners": str(SHIPPED_DECKS_RACK_MODEL)}, "bad_config"),
                              ({}, "bad_request")], tmp_path)
-    assert detector[1].state("detector")["model"] == str(SHIPPED_RACK_MODEL)  # the detector stays
+    assert detector[1].state("detector")["model"] == str(SHIPPED_DECKS_RACK_MODEL)  # the detector stays
 
 
 def test_the_cell_enrols_its_own_deck_fine_tunes_on_it_and_loads_the_new_models(tmp_path):

@@ -18,11 +18,10 @@ from services.conductor.robot import SERVICES, start_cell
 from services.conductor.round import expected_places
 from services.core.config import CellConfig, ViewConfig, ZenohConfig, ZenohMode, load_config
 from services.core.zservice import Client, open_session, wait_until
-from services.detector.inference import SHIPPED_RACK_MODEL
+from services.detector.inference import SHIPPED_DECKS_RACK_MODEL
 from conftest import ROOT, free_port
 
 CHROMIUM = shutil.which("chromium")
-needs_model = pytest.mark.skipif(not SHIPPED_RACK_MODEL.exists(), reason="the shipped detector model is not built yet")
 ROWS = ("front", "middle", "back")
 ROUND_S = 300_000  # ms: how long a page may wait for a round on the twin to reach a phase
 TOKEN = "a-token-of-the-operator-0123"
@@ -52,7 +51,7 @@ def blind_model(path: Path) -> Path:
 def cell_config(tmp_path: Path, blind: bool = False, view: ViewConfig | None = None, time_scale: float = 0.0,
                 **conductor) -> CellConfig:
     config = load_config(ROOT / "configs/sim.toml")
-    model = blind_model(tmp_path / "blind.onnx") if blind else SHIPPED_RACK_MODEL
+    model = blind_model(tmp_path / "blind.onnx") if blind else SHIPPED_DECKS_RACK_MODEL
     return replace(config, detector=replace(config.detector, model=str(model), annotated_dir=str(tmp_path / "det")),
                    conductor=replace(config.conductor, journal=str(tmp_path / "journal.sqlite"),
                                      out_dir=str(tmp_path / "run"), **conductor),
@@ -123,7 +122,6 @@ def check_world(client: Client, arrangement: dict) -> None:
         assert world[card] == where
 
 
-@needs_model
 def test_a_full_round_watched_on_the_page(tmp_path, pages):
     config = cell_config(tmp_path)
     with ExitStack() as stack:

@@ -163,7 +163,7 @@ class CameraConfig:
 
 @dataclass(frozen=True)
 class DetectorConfig:
-    model: str = ""  # an ONNX file; empty: the model shipped with the project
+    model: str = ""  # an ONNX file or a shipped model's name; empty: the shipped real-deck rack model (cards-decks-rack)
     runtime: str = "opencv"  # or "onnxruntime"; bench/bench_detector.py compares them (OpenCV DNN measured faster)
     confidence: Annotated[float, Range(0, 1, above=True)] = 0.1
     nms_iou: Annotated[float, Range(0, 1, above=True)] = 0.45
@@ -292,7 +292,7 @@ class CalibrationConfig:
 class SimConfig:
     seed: Seed = 0
     render_scale: Annotated[float, Range(0.25, 4)] = 1.0  # render this much larger, then downscale: sharp corner indices
-    deck: str = "classic"  # a shipped deck, a drawn style, or a deck folder (services/core/decks.py)
+    deck: str = "knoll"  # a shipped deck, a drawn style, or a deck folder (services/core/decks.py)
     time_scale: NonNegative = 0.0  # 0: as fast as possible; 1: real time (wall time follows robot time)
     emulator_time_scale: NonNegative = 0.01  # the TM emulator's wall seconds per robot second of motion
     emulator_listen: tuple[str, int] = ("127.0.0.1", 5020)  # where poker-sim serves the TM emulator

@@ -21,7 +21,7 @@ from pathlib import Path
 from services.core.cli import service_or_command
 from services.core.errors import PokerError
 
-from .inference import SHIPPED_MODEL as DEFAULT_MODEL, SHIPPED_RACK_MODEL
+from .inference import SHIPPED_DECKS_RACK_MODEL, SHIPPED_MODEL as DEFAULT_MODEL
 
 
 def deck_list(decks: list[str] | None, styles: str | None) -> tuple:
@@ -204,7 +204,7 @@ def _command(argv: list) -> int:
     p.add_argument("--data", help="YOLO-format dataset (default: a held-out synthetic set)")
     p.add_argument("--model", default=DEFAULT_MODEL)
     p.add_argument("--rack-photos", type=int, default=100, help="twin rack photos for the exact-13 rate")
-    p.add_argument("--rack-model", default=str(SHIPPED_RACK_MODEL), help="the model the service reads racks with")
+    p.add_argument("--rack-model", default=str(SHIPPED_DECKS_RACK_MODEL), help="the model the service reads racks with")
     p.add_argument("--rack-deck", help="the deck of the twin rack photos (default: the twin's, sim.deck)")
     p.add_argument("--holdout", type=int, default=300, help="held-out synthetic scenes (without --data)")
     p.add_argument("--seed", type=int, default=1000)

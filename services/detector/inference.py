@@ -19,8 +19,8 @@ from .decode import Detections, Letterbox, Layout, decode, detect_layout, nms, t
 SHIPPED_MODEL = Path(__file__).with_name("weights") / "cards-detector.onnx"  # 480 x 640 input
 # the same weights for a 192 x 640 input: the two rows' strips of a photo stacked, at under half the cost
 SHIPPED_RACK_MODEL = SHIPPED_MODEL.with_name("cards-detector-rack.onnx")
-# trained on real deck faces too (15 decks, real light): for cells that play with a printed deck;
-# the drawn-style model above stays the twin's default, which it reads more surely (MODEL_CARD.md)
+# trained on real deck faces too (15 decks, real light): the rack reader's default, its reads
+# decided with the corner classifier (corners.py); the drawn-style models read the drawn styles
 SHIPPED_DECKS_MODEL = SHIPPED_MODEL.with_name("cards-decks.onnx")
 SHIPPED_DECKS_RACK_MODEL = SHIPPED_MODEL.with_name("cards-decks-rack.onnx")
 SHIPPED_NAMES = {p.stem: p for p in (SHIPPED_MODEL, SHIPPED_RACK_MODEL, SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_MODEL)}

@@ -24,7 +24,7 @@ from .annotate import annotate
 from .corners import SHIPPED_CORNERS, CornerClassifier, RackCorners, arbitrate, registration
 from .decode import Detections
 from .filters import RackRead, assign_slots, in_bands, one_per_corner, read_rack
-from .inference import SHIPPED_RACK_MODEL, Model
+from .inference import SHIPPED_DECKS_RACK_MODEL, Model
 
 STRIP_MARGIN = 0.06  # of the photo's height, above and below each row's band: half an index and more
 
@@ -50,7 +50,7 @@ class RackReader:
     def __init__(self, config: CellConfig, model: Model | None = None, corners: CornerClassifier | None = None):
         self.config = config
         settings = config.detector
-        self.model = model or Model(settings.model or SHIPPED_RACK_MODEL, runtime=settings.runtime)
+        self.model = model or Model(settings.model or SHIPPED_DECKS_RACK_MODEL, runtime=settings.runtime)
         self.corner_classifier = corners or (None if settings.corners == "off" else
                                              CornerClassifier(settings.corners or SHIPPED_CORNERS, settings.runtime))
         geometry = Geometry(config.cell)
