@@ -50,6 +50,11 @@ def test_the_corner_check_picks_among_the_detectors_candidates_and_names_what_is
     wrong = Detections(candidates.boxes, candidates.scores, misread)
     problem = arbitrate(wrong, slots, probs, 0.5)[2]
     assert problem.startswith(f"slot 7: the detector read {DETECTOR_CLASSES[other]}, the corner check reads {cards[7]}")
+    seven = np.flatnonzero(slots == 7)[:1]  # the card proposed there too, but not as the detector's best
+    under = Detections(np.concatenate([wrong.boxes, wrong.boxes[seven]]), np.concatenate([wrong.scores, wrong.scores[seven] / 2]),
+                       np.concatenate([misread, truth[7:8]]))
+    problem = arbitrate(under, np.concatenate([slots, [7]]), probs, 0.5)[2]
+    assert problem.startswith(f"slot 7: the detector read {DETECTOR_CLASSES[other]}")
     # a classifier sure enough reads the slot alone, in the box the detector drew there
     sure_of_7 = float(probs[7].max())
     cards_read, boxes, problem = arbitrate(wrong, slots, probs, 0.5, alone=sure_of_7)

@@ -96,23 +96,23 @@ class CornerClassifier:
 def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure: float,
               alone: float = 1.0) -> tuple[np.ndarray, np.ndarray, str | None]:
     """The corner classifier reads each slot where the detector found an index: its best card,
-    taken when it is at least ``alone`` probable, or at least ``sure`` and one the detector
-    proposed at that corner too (``alone`` 1: never without the detector). Returns per slot (13,
-    slot order) the card and the candidate drawn for its box (the detector's box of that card, else
-    its most confident box there), and None, or what was wrong."""
+    taken when it is at least ``alone`` probable, or at least ``sure`` and the detector's own
+    (most confident) card at that corner too (``alone`` 1: never without the detector). Returns per
+    slot (13, slot order) the card and the detector's most confident box there, and None, or what
+    was wrong."""
     cards, boxes = probs.argmax(1), np.zeros(13, np.int64)
     for slot in range(13):
         best, here = int(cards[slot]), np.flatnonzero(slots == slot)
         if not len(here):
             return cards, boxes, f"slot {slot}: no corner index found"
-        p, match = float(probs[slot, best]), here[candidates.classes[here] == best]
-        boxes[slot] = (match if len(match) else here)[np.argmax(candidates.scores[match if len(match) else here])]
-        if (alone < 1 and p >= alone) or (p >= sure and len(match)):
+        p, boxes[slot] = float(probs[slot, best]), here[np.argmax(candidates.scores[here])]
+        seen = int(candidates.classes[boxes[slot]])
+        if (alone < 1 and p >= alone) or (p >= sure and seen == best):
             continue
         if p < sure:
             return cards, boxes, f"slot {slot}: the corner check is unsure ({DETECTOR_CLASSES[best]} {p:.2f} < {sure:.2f})"
-        return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[candidates.classes[boxes[slot]]]}, "
-                              f"the corner check reads {DETECTOR_CLASSES[best]} ({p:.2f} < {alone:.2f} to read it alone)")
+        return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
+                              f"{DETECTOR_CLASSES[best]} ({p:.2f} < {alone:.2f} to read it alone)")
     for card in np.unique(cards):
         twice = np.flatnonzero(cards == card)
         if len(twice) > 1:
