@@ -39,6 +39,16 @@ def test_every_face_is_found_within_2_px_of_its_true_corners(photos):
     assert len(errors) == 52 and max(errors.values()) <= 2.0, sorted(errors.items(), key=lambda e: -e[1])[:5]
 
 
+def test_a_small_turned_card_whose_rough_outline_misses_a_side_is_found(tmp_path):
+    """nicu's 6H in these photos (seed 2027) is small and turned: its outline's polygon sits 7.6 px
+    off a short side, once more than the side fit looked for its points (the deck was refused)."""
+    from tests.test_decks import SHARED_DECKS
+
+    truth = write_card_photos(tmp_path, resolve_deck(str(SHARED_DECKS / "nicu")), seed=2027, progress=False)
+    faces = extract_faces(tmp_path, progress=False)
+    assert len(faces) == 52 and _corner_error(faces["6H"][2], truth["6H"]) <= 2.0
+
+
 def test_enrolled_deck_folder_loads_and_its_index_boxes_match_the_measured_ones(photos, tmp_path):
     folder, _ = photos
     out = enrol_photos(folder, tmp_path / "my-deck", progress=False)

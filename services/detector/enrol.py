@@ -79,7 +79,9 @@ def _fit_corners(contour: np.ndarray, image: np.ndarray) -> np.ndarray | None:
         t = (points - a) @ side / length ** 2
         rel = points - a
         off = np.abs(side[0] * rel[:, 1] - side[1] * rel[:, 0]) / length
-        near = points[(t > 0.15) & (t < 0.85) & (off < 0.05 * length)]  # the straight middle of the side
+        # the straight middle of the side; the rough corners may sit a few px off it (0.03 of the
+        # perimeter is the polygon's tolerance), so its points are looked for within a tenth of its length
+        near = points[(t > 0.15) & (t < 0.85) & (off < 0.1 * length)]
         if len(near) < 5:
             return None
         vx, vy, x0, y0 = cv2.fitLine(near.astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
