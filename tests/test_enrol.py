@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from services.core.cards import full_deck, parse_cards
+from services.core.cards import full_deck, parse_card, parse_cards
 from services.core.config import CellConfig
 from services.core.decks import DeckError, load_deck_folder, resolve_deck
 from services.core.decks import FACE_PX
@@ -39,14 +39,18 @@ def test_every_face_is_found_within_2_px_of_its_true_corners(photos):
     assert len(errors) == 52 and max(errors.values()) <= 2.0, sorted(errors.items(), key=lambda e: -e[1])[:5]
 
 
-def test_a_small_turned_card_whose_rough_outline_misses_a_side_is_found(tmp_path):
-    """nicu's 6H in these photos (seed 2027) is small and turned: its outline's polygon sits 7.6 px
-    off a short side, once more than the side fit looked for its points (the deck was refused)."""
+def test_a_deck_with_a_bold_index_under_uneven_light_is_enrolled(tmp_path):
+    """nicu in these photos (seed 2027) was refused twice: its 6H is small and turned, its
+    outline's polygon 7.6 px off a short side, more than the side fit looked for its points; then
+    KC's paper colour came out black (its bold K and club outnumbered any one shade of the paper)."""
     from tests.test_decks import SHARED_DECKS
 
-    truth = write_card_photos(tmp_path, resolve_deck(str(SHARED_DECKS / "nicu")), seed=2027, progress=False)
-    faces = extract_faces(tmp_path, progress=False)
+    truth = write_card_photos(tmp_path / "photos", resolve_deck(str(SHARED_DECKS / "nicu")), seed=2027, progress=False)
+    faces = extract_faces(tmp_path / "photos", progress=False)
     assert len(faces) == 52 and _corner_error(faces["6H"][2], truth["6H"]) <= 2.0
+    deck = load_deck_folder(enrol_photos(tmp_path / "photos", tmp_path / "deck", progress=False))
+    x0, y0, x1, y1 = deck.index_box_fraction(parse_card("KC"))
+    assert x0 < 0.1 and y0 < 0.1 and 0.1 < x1 < 0.3 and 0.15 < y1 < 0.4, (x0, y0, x1, y1)
 
 
 def test_enrolled_deck_folder_loads_and_its_index_boxes_match_the_measured_ones(photos, tmp_path):

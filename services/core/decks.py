@@ -80,15 +80,19 @@ def corner_boxes(box: Box, w: int, h: int, corners) -> tuple[Box, ...]:
 
 # --- finding the index on a face -----------------------------------------------------------
 def _paper_colour(image: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """The colour of the paper around the corner index: the corner's pixels split in two by
+    brightness (Otsu), the larger part's median. (A histogram mode picked a bold black index
+    over a paper shaded unevenly by the light.)"""
     h, w = alpha.shape
     band = (slice(int(0.02 * h), int(0.45 * h)), slice(int(0.02 * w), int(0.35 * w)))
-    pixels = image[band][alpha[band] > 127].reshape(-1, 3).astype(np.int32)
+    pixels = image[band][alpha[band] > 127].reshape(-1, 3)
     if not len(pixels):
         return np.array([255, 255, 255])
-    # the paper is the commonest colour of the corner: quantise and take the mode
-    keys = (pixels // 16) @ np.array([256, 16, 1])
-    mode = np.bincount(keys).argmax()
-    return pixels[keys == mode].mean(0)
+    gray = cv2.cvtColor(pixels.reshape(-1, 1, 3), cv2.COLOR_BGR2GRAY).ravel()
+    threshold, _ = cv2.threshold(gray, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+    light = gray > threshold
+    paper = pixels[light] if light.sum() >= len(light) / 2 else pixels[~light]
+    return np.median(paper, 0)
 
 
 def _ink(image: np.ndarray, alpha: np.ndarray) -> np.ndarray:
