@@ -26,7 +26,7 @@ def test_the_corner_crops_of_a_twin_rack_photo_read_its_13_cards():
     assert [c["corner"]["card"] for c in reply["cards"]] == cards == [c["card"] for c in reply["cards"]]
 
 
-def test_the_corner_check_picks_among_the_detectors_candidates_and_names_what_is_wrong():
+def test_the_corner_check_reads_each_slot_alone_or_with_the_detectors_own_card_and_names_what_is_wrong():
     from services.detector.corners import arbitrate, registration
     from services.detector.decode import Detections
     from services.detector.filters import assign_slots, in_bands, one_per_corner

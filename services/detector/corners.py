@@ -3,8 +3,8 @@ and read by a small classifier (``cards-corners.onnx``), independently of the de
 
 The detector is confidently wrong on glyphs it has never seen (MODEL_CARD.md); the classifier,
 trained on the crops alone, is far surer of them. A read of a printed deck is the classifier's,
-slot by slot, where the detector found an index, each card either very probable or one the
-detector found at that corner too (:func:`arbitrate`). The cut is
+slot by slot, where the detector found an index, each card either very probable or the
+detector's own card at that corner too (:func:`arbitrate`). The cut is
 placed by the geometry, registered on the photo by the detector's own boxes (their median offset
 from where the slots' indices should appear), so a nudged photo pose or a deck whose index sits a
 little off the nominal place still gives the classifier the index in the middle of its crop.
@@ -105,8 +105,8 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
         best, here = int(cards[slot]), np.flatnonzero(slots == slot)
         if not len(here):
             return cards, boxes, f"slot {slot}: no corner index found"
-        p, boxes[slot] = float(probs[slot, best]), here[np.argmax(candidates.scores[here])]
-        seen = int(candidates.classes[boxes[slot]])
+        boxes[slot] = here[np.argmax(candidates.scores[here])]
+        p, seen = float(probs[slot, best]), int(candidates.classes[boxes[slot]])
         if (alone < 1 and p >= alone) or (p >= sure and seen == best):
             continue
         if p < sure:
