@@ -112,6 +112,36 @@ def test_crops_are_written_in_whole_parts_and_a_stopped_run_goes_on_after_them(t
     assert crops.shape[0] == 40 and classes.max() < 52
 
 
+def test_typeset_indices_are_inked_as_their_suits_inside_their_box_and_written_with_their_cards(tmp_path):
+    from services.detector.cornerdata import load_corner_crops
+    from services.detector.fontcorners import font_files, suit_fonts, typeset_corner, write_font_crops
+
+    fonts = font_files()
+    signs = suit_fonts(tuple(fonts))
+    assert signs, "no installed font draws the four suit signs"
+    rng = np.random.default_rng(4)
+    for card in ("10H", "QD", "AS", "7C", "KH", "2S") * 4:
+        image, alpha, (x1, y1, x2, y2) = typeset_corner(card, fonts, signs, rng)
+        index = image[int(y1):int(np.ceil(y2)), int(x1):int(np.ceil(x2))].astype(int)
+        ink = index[index.max(2) - index.min(2) > 60] if card[-1] in "HD" else index[index.max(2) < 110]
+        assert len(ink) > 0.08 * index[..., 0].size, card  # the box holds the index's ink
+        redness = (ink[:, 2] - ink[:, :2].max(1)).mean()
+        assert (redness > 100) if card[-1] in "HD" else (abs(redness) < 15), (card, redness)
+        assert alpha[0, 0] < 128 and alpha[int(y2), int(x2)] == 255  # a rounded card corner, the index on the card
+    out = write_font_crops(tmp_path / "typeset", 30, 9, progress=False)
+    crops, classes, decks = load_corner_crops([out])
+    again, _, _ = load_corner_crops([write_font_crops(tmp_path / "again", 30, 9, progress=False)])
+    assert crops.shape == (30, CROP_PX[1], CROP_PX[0], 3) and np.array_equal(crops, again)
+    assert classes.max() < 52 and set(decks) == {"typeset"} and (out / "samples.png").exists()
+
+
+def test_no_fonts_is_refused_naming_where_they_were_looked_for(tmp_path):
+    from services.detector.fontcorners import font_files
+
+    with pytest.raises(ConfigError, match=str(tmp_path)):
+        font_files((str(tmp_path),))
+
+
 def test_a_short_training_run_learns_writes_its_curves_and_resumes(tmp_path):
     from services.detector.cornerdata import write_face_crops
     from services.detector.cornertrain import CornerSettings, resume_corner_settings, train_corners

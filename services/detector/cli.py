@@ -9,6 +9,7 @@
     poker-detector eval [--data DIR] [--model M]       mAP on a YOLO-format dataset (per deck where it has decks.txt)
     poker-detector export CHECKPOINT [--out M] [--hw H W]  export a training checkpoint to ONNX
     poker-detector corners synth --decks DIR ... --out DIR --photos N [--faces N] --seed S  corner crops (twin rack photos, or faces)
+    poker-detector corners synth --fonts N --out DIR --seed S                  corner crops typeset with the machine's fonts
     poker-detector corners train --data DIR ... [--val DIR ...] [--out DIR]   train the corner classifier
 """
 from __future__ import annotations
@@ -124,6 +125,13 @@ def _corners(args) -> int:
     if args.action == "synth":
         from .cornerdata import write_corner_crops, write_face_crops
 
+        if args.fonts:
+            from .fontcorners import write_font_crops
+
+            out = write_font_crops(args.out, args.fonts, args.seed)
+            print(f"wrote {args.fonts} corner crops typeset with this machine's fonts to {out} "
+                  f"(samples: {out / 'samples.png'})")
+            return 0
         decks = deck_list(args.decks, args.styles)
         if args.faces:
             out = write_face_crops(args.out, args.faces, args.seed, decks)
@@ -215,6 +223,8 @@ def _command(argv: list) -> int:
     p.add_argument("--styles", help="synth: comma-separated drawn card styles")
     p.add_argument("--photos", type=int, default=400, help="synth: twin rack photos (13 crops each)")
     p.add_argument("--faces", type=int, default=0, help="synth: this many crops made straight from the faces instead")
+    p.add_argument("--fonts", type=int, default=0,
+                   help="synth: this many crops of indices typeset with the machine's fonts instead (no --decks)")
     p.add_argument("--out", default="runs/train-corners", help="synth: the crops' folder; train: the run's folder")
     p.add_argument("--data", nargs="+", help="train: crop folders to train on")
     p.add_argument("--val", nargs="+", help="train: crop folders scored after every epoch, each on its own")

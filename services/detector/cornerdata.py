@@ -25,6 +25,7 @@ from .corners import CROP_MM, CROP_PX, RackCorners
 PART_PHOTOS = 50
 REGISTRATION_ERROR_PX = 6.0  # the crop placed up to this far off the index centre (about 2.5 mm)
 FACE_OVERSAMPLE = 2  # face crops are drawn at twice the crop's scale, then area-averaged down
+FINE_PX_PER_MM = FACE_OVERSAMPLE * CROP_PX[0] / CROP_MM[0]
 
 
 def photo_crops(shot, corners: RackCorners, slot_pixels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -38,15 +39,21 @@ def photo_crops(shot, corners: RackCorners, slot_pixels: np.ndarray, rng: np.ran
 
 
 def face_crop(face: Face, rng: np.random.Generator) -> np.ndarray:
-    """A corner crop made straight from a face image, as the rack photo would show it: placed up to
-    the registration error off the index, turned and scaled a little, seen a little askew, on the
-    rack's dark back, resampled at the photo's scale, lit and noised."""
+    """A corner crop made straight from a face image, as the rack photo would show it
+    (:func:`view_corner` of the face resampled at the crop's scale, around its top-left index)."""
+    image, alpha = _face_at(face, FINE_PX_PER_MM)
+    x1, y1, x2, y2 = np.array(face.boxes[0]) * FINE_PX_PER_MM * CARD_W / face.size[0]
+    return view_corner(image, alpha, np.array([(x1 + x2) / 2, (y1 + y2) / 2]), rng)
+
+
+def view_corner(image: np.ndarray, alpha: np.ndarray, centre: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The crop of a card ``image`` (with its ``alpha``, at ``FINE_PX_PER_MM``) around the index
+    ``centre`` (pixels) as the rack photo would show it: placed up to the registration error off
+    the index, turned and scaled a little, seen a little askew, on the rack's dark back, resampled
+    at the photo's scale, lit and noised."""
     w, h = CROP_PX
     fine = FACE_OVERSAMPLE * np.array([w, h])
-    px_per_mm = FACE_OVERSAMPLE * w / CROP_MM[0]
-    image, alpha = _face_at(face, px_per_mm)
-    x1, y1, x2, y2 = np.array(face.boxes[0]) * px_per_mm * CARD_W / face.size[0]
-    centre = np.array([(x1 + x2) / 2, (y1 + y2) / 2]) + rng.uniform(-1, 1, 2) * REGISTRATION_ERROR_PX * FACE_OVERSAMPLE
+    centre = centre + rng.uniform(-1, 1, 2) * REGISTRATION_ERROR_PX * FACE_OVERSAMPLE
     half = fine / 2 * rng.uniform(0.93, 1.07)
     a = np.radians(rng.uniform(-2.5, 2.5))
     rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
