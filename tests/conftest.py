@@ -46,9 +46,9 @@ def python_command(*args: str) -> list[str]:
     return [sys.executable, *args]
 
 
-def twin_rack_photo(seed: int, nudge=(0, 0, 0, 0, 0, 0), deck=None):
-    """A photo of a seeded deal filled into the twin's rack, from the photo pose shifted by
-    ``nudge``; returns (BGR photo, the cards by slot)."""
+def twin_rack_photo(seed: int, nudge=(0, 0, 0, 0, 0, 0), deck=None, racked: int = 13):
+    """A photo of a seeded deal filled into the twin's rack (its first ``racked`` cards, into
+    slots 0..), from the photo pose shifted by ``nudge``; returns (BGR photo, the cards by slot)."""
     from services.core.config import CellConfig
     from sim.photos import nudged_camera
     from sim.twin import Twin
@@ -56,7 +56,7 @@ def twin_rack_photo(seed: int, nudge=(0, 0, 0, 0, 0, 0), deck=None):
     twin = Twin(CellConfig())
     try:
         cards = twin.deal(seed=seed, deck=deck)
-        twin.fill_rack(cards)
-        return twin.render(nudged_camera(twin.geometry, list(nudge))), cards
+        twin.fill_rack(cards[:racked])
+        return twin.render(nudged_camera(twin.geometry, list(nudge))), cards[:racked]
     finally:
         twin.close()

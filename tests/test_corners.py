@@ -1,5 +1,5 @@
-"""The second look: each rack slot's corner crop, read by the corner classifier, must confirm the
-detector's card before a read is accepted."""
+"""The second look: each rack slot's corner crop, read by the corner classifier, decides its card:
+alone where it is sure, else only confirming the detector's card."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -13,6 +13,7 @@ from services.core.config import CellConfig
 from services.core.decks import resolve_deck
 from services.core.errors import ConfigError
 from services.detector.corners import CROP_PX, SHIPPED_CORNERS, CornerClassifier, RackCorners
+from services.detector.filters import assign_slots
 from services.detector.service import RackReader
 from tests.conftest import twin_rack_photo
 
@@ -60,14 +61,37 @@ def test_the_corner_check_reads_each_slot_alone_or_with_the_detectors_own_card_a
     cards_read, boxes, problem = arbitrate(wrong, slots, probs, 0.5, alone=sure_of_7)
     assert problem is None and cards_read[7] == truth[7] and slots[boxes[7]] == 7 and misread[boxes[7]] == other
     assert arbitrate(wrong, slots, probs, 0.5, alone=sure_of_7 + 1e-3)[2].startswith("slot 7: the detector read")
-    empty = np.flatnonzero(slots != 3)  # no index found at a corner: never read, however sure the classifier
-    assert arbitrate(candidates.take(empty), slots[empty], probs, 0.5, alone=0.0)[2] == "slot 3: no corner index found"
+    empty = np.flatnonzero(slots != 3)  # no index found at a corner: read only by a classifier sure enough alone
+    unseen = candidates.take(empty), slots[empty], probs, 0.5
+    assert arbitrate(*unseen)[2] == "slot 3: no corner index found"
+    assert arbitrate(*unseen, alone=float(probs[3].max()) + 1e-3)[2] == "slot 3: no corner index found"
+    cards_read, boxes, problem = arbitrate(*unseen, alone=float(probs[3].max()))
+    assert problem is None and cards_read.tolist() == truth.tolist() and boxes[3] == -1 and (boxes >= 0).sum() == 12
     assert arbitrate(candidates, slots, probs, 1.01)[2].startswith("slot 0: the corner check is unsure")
     twice = probs.copy()
     twice[2] = probs[5]
     both = candidates.take(np.concatenate([np.arange(len(candidates)), np.flatnonzero(slots == 5)]))
     problem = arbitrate(both, np.concatenate([slots, np.full((slots == 5).sum(), 2)]), twice, 0.5)[2]
     assert problem == f"{cards[5]} read in slots 2 and 5"
+
+
+def test_a_rack_with_an_empty_slot_is_refused_naming_it_and_an_index_the_detector_missed_is_read_in_its_crop():
+    config = CellConfig()
+    reader = RackReader(config)
+    photo, cards = twin_rack_photo(24, racked=12)
+    reply, _ = reader.read(photo)
+    assert not reply["ok"] and reply["problem"].startswith("slot 12: ")
+    photo, cards = twin_rack_photo(24)
+    dets = reader.detect(photo)
+    box = assign_slots(dets, reader.slot_pixels) == 12
+    blind = RackReader(config)
+    blind.detect = lambda image: dets.take(~box)  # the detector found no index at slot 12
+    reply, _ = blind.read(photo)
+    assert reply["ok"], reply["problem"]
+    assert [c["card"] for c in reply["cards"]] == [str(c) for c in cards]
+    x1, y1, x2, y2 = reply["cards"][12]["box"]
+    cx, cy = reader.slot_pixels[12]
+    assert x1 < cx < x2 and y1 < cy < y2
 
 
 def test_the_check_can_be_turned_off_and_a_wrong_file_is_refused_by_name(tmp_path):

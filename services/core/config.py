@@ -171,8 +171,8 @@ class DetectorConfig:
     # unsure card costs another photo, never a wrong card played
     accept_confidence: Fraction = 0.5
     # The second look (services/detector/corners.py): each slot's card is the corner classifier's
-    # read of its corner crop, where the detector found an index: at least ``corner_alone``
-    # probable, or at least ``corner_sure`` and the detector's own card there (``corner_alone`` 1:
+    # read of its corner crop: at least ``corner_alone`` probable, or, where the detector found an
+    # index, at least ``corner_sure`` and the detector's own card there (``corner_alone`` 1:
     # always the detector's too); "" = the shipped classifier, "off" = the detector alone (the paper's rule)
     corners: str = ""
     corner_sure: Fraction = 0.3

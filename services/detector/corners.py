@@ -3,8 +3,8 @@ and read by a small classifier (``cards-corners.onnx``), independently of the de
 
 The detector is confidently wrong on glyphs it has never seen (MODEL_CARD.md); the classifier,
 trained on the crops alone, is far surer of them. A read of a printed deck is the classifier's,
-slot by slot, where the detector found an index, each card either very probable or the
-detector's own card at that corner too (:func:`arbitrate`). The cut is
+slot by slot, each card either very probable or the detector's own card at that corner too
+(:func:`arbitrate`); on an empty slot the classifier is never near sure (MODEL_CARD.md). The cut is
 placed by the geometry, registered on the photo by the detector's own boxes (their median offset
 from where the slots' indices should appear), so a nudged photo pose or a deck whose index sits a
 little off the nominal place still gives the classifier the index in the middle of its crop.
@@ -61,11 +61,19 @@ class RackCorners:
         self.quads = np.stack([corner_quad(geometry.slot_card(s), geometry, intrinsics)
                                for s in range(13)])
 
-    def crop(self, photo: np.ndarray, slot: int, offset_px) -> np.ndarray:
-        """``slot``'s crop of ``photo`` (any size of the camera's aspect), shifted by ``offset_px``
-        (camera pixels)."""
+    def quad(self, photo: np.ndarray, slot: int, offset_px) -> np.ndarray:
+        """[4, 2] pixels of ``photo`` (any size of the camera's aspect) under ``slot``'s crop,
+        shifted by ``offset_px`` (camera pixels)."""
         scale = np.array([photo.shape[1] / self.intrinsics.width, photo.shape[0] / self.intrinsics.height])
-        return cut(photo, (self.quads[slot] + offset_px) * scale)
+        return (self.quads[slot] + offset_px) * scale
+
+    def crop(self, photo: np.ndarray, slot: int, offset_px) -> np.ndarray:
+        return cut(photo, self.quad(photo, slot, offset_px))
+
+    def box(self, photo: np.ndarray, slot: int, offset_px) -> np.ndarray:
+        """x1 y1 x2 y2 (pixels of ``photo``) around ``slot``'s crop."""
+        quad = self.quad(photo, slot, offset_px)
+        return np.concatenate([quad.min(0), quad.max(0)]).astype(np.float32)
 
     def crops(self, photo: np.ndarray, offset_px) -> np.ndarray:
         """[13, h, w, 3]: every slot's crop."""
@@ -95,19 +103,24 @@ class CornerClassifier:
 
 def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure: float,
               alone: float = 1.0) -> tuple[np.ndarray, np.ndarray, str | None]:
-    """The corner classifier reads each slot where the detector found an index: its best card,
-    taken when it is at least ``alone`` probable, or at least ``sure`` and the detector's own
-    (most confident) card at that corner too (``alone`` 1: never without the detector). Returns per
-    slot (13, slot order) the card and the detector's most confident box there, and None, or what
-    was wrong."""
-    cards, boxes = probs.argmax(1), np.zeros(13, np.int64)
+    """The corner classifier reads each slot: its best card, taken when it is at least ``alone``
+    probable, or, where the detector found an index, at least ``sure`` and the detector's own (most
+    confident) card at that corner too (``alone`` 1: never without the detector). Returns per slot
+    (13, slot order) the card and the detector's most confident box there (-1 where it found
+    none), and None, or what was wrong."""
+    cards, boxes = probs.argmax(1), np.full(13, -1, np.int64)
     for slot in range(13):
         best, here = int(cards[slot]), np.flatnonzero(slots == slot)
+        p = float(probs[slot, best])
+        if alone < 1 and p >= alone:
+            if len(here):
+                boxes[slot] = here[np.argmax(candidates.scores[here])]
+            continue
         if not len(here):
             return cards, boxes, f"slot {slot}: no corner index found"
         boxes[slot] = here[np.argmax(candidates.scores[here])]
-        p, seen = float(probs[slot, best]), int(candidates.classes[boxes[slot]])
-        if (alone < 1 and p >= alone) or (p >= sure and seen == best):
+        seen = int(candidates.classes[boxes[slot]])
+        if p >= sure and seen == best:
             continue
         if p < sure:
             return cards, boxes, f"slot {slot}: the corner check is unsure ({DETECTOR_CLASSES[best]} {p:.2f} < {sure:.2f})"

@@ -87,7 +87,8 @@ class RackReader:
         """The read decided with the corner classifier: the crops placed by the geometry,
         registered on the detector's boxes (one a corner), and each slot's card the classifier's
         (:func:`arbitrate`). A card the classifier read alone carries its probability as its
-        confidence. Returns the read and the classifier's [13, 52] card probabilities by slot."""
+        confidence, and the crop's box where the detector found no index. Returns the read and the
+        classifier's [13, 52] card probabilities by slot."""
         candidates = in_bands(dets, self.bands)
         slots = assign_slots(candidates, self.slot_pixels)
         corners = one_per_corner(candidates)
@@ -96,11 +97,13 @@ class RackReader:
         probs = self.corner_classifier.probabilities(self.corners.crops(image, offset))
         settings = self.config.detector
         cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, settings.corner_alone)
-        if problem is None:
-            read = candidates.take(boxes)
-            alone = read.classes != cards
-            read.scores[alone] = probs[np.flatnonzero(alone), cards[alone]]
-            read.classes = cards
+        if problem is None:  # each card in the detector's box, or the crop's where it found none
+            read = Detections(np.stack([self.corners.box(image, slot, offset) for slot in range(13)]),
+                              probs[np.arange(13), cards], cards)
+            seen = np.flatnonzero(boxes >= 0)
+            read.boxes[seen] = candidates.boxes[boxes[seen]]
+            agreed = seen[candidates.classes[boxes[seen]] == cards[seen]]
+            read.scores[agreed] = candidates.scores[boxes[agreed]]
             return RackRead(read, np.arange(13), True, None), probs
         seen = read_rack(dets, self.bands, self.slot_pixels)  # the detector's own read, to show with the problem
         return RackRead(seen.dets, seen.slots, False, problem), probs
