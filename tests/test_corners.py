@@ -67,6 +67,8 @@ def test_the_corner_check_reads_each_slot_alone_or_with_the_detectors_own_card_a
     assert arbitrate(*unseen, alone=float(probs[3].max()) + 1e-3)[2] == "slot 3: no corner index found"
     cards_read, boxes, problem = arbitrate(*unseen, alone=float(probs[3].max()))
     assert problem is None and cards_read.tolist() == truth.tolist() and boxes[3] == -1 and (boxes >= 0).sum() == 12
+    few = np.flatnonzero(slots >= 7)  # indices found in 6 slots only: the crops are not registered enough
+    assert arbitrate(candidates.take(few), slots[few], probs, 0.5, alone=0.0)[2] == "slot 0: no corner index found"
     assert arbitrate(candidates, slots, probs, 1.01)[2].startswith("slot 0: the corner check is unsure")
     twice = probs.copy()
     twice[2] = probs[5]

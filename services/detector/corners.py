@@ -26,6 +26,10 @@ from .decode import Detections
 CROP_MM = (22.0, 33.0)  # (w, h) around the index centre: a large index (rank and suit) fits with room
 CROP_PX = (48, 72)  # (w, h) the classifier's input: about 2.2 px/mm, the rack photo's own scale
 SHIPPED_CORNERS = Path(__file__).with_name("weights") / "cards-corners.onnx"
+# A slot the detector found no index at is read by the classifier alone only when the crops are
+# registered on the detector's boxes of at least this many slots: without them a crop may sit off
+# its index, and a detector that sees nothing is a fault to show a person, not a read.
+REGISTERED_SLOTS = 7
 
 
 def corner_quad(card_pose: np.ndarray, geometry: Geometry, intrinsics: Intrinsics) -> np.ndarray:
@@ -105,14 +109,17 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
               alone: float = 1.0) -> tuple[np.ndarray, np.ndarray, str | None]:
     """The corner classifier reads each slot: its best card, taken when it is at least ``alone``
     probable, or, where the detector found an index, at least ``sure`` and the detector's own (most
-    confident) card at that corner too (``alone`` 1: never without the detector). Returns per slot
+    confident) card at that corner too (``alone`` 1: never without the detector). A slot with no
+    index found is read only where the crops are registered on the indices of most slots
+    (REGISTERED_SLOTS). Returns per slot
     (13, slot order) the card and the detector's most confident box there (-1 where it found
     none), and None, or what was wrong."""
     cards, boxes = probs.argmax(1), np.full(13, -1, np.int64)
+    registered = len(np.unique(slots)) >= REGISTERED_SLOTS
     for slot in range(13):
         best, here = int(cards[slot]), np.flatnonzero(slots == slot)
         p = float(probs[slot, best])
-        if alone < 1 and p >= alone:
+        if alone < 1 and p >= alone and (len(here) or registered):
             if len(here):
                 boxes[slot] = here[np.argmax(candidates.scores[here])]
             continue
