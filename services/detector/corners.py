@@ -4,7 +4,7 @@ and read by a small classifier (``cards-corners.onnx``), independently of the de
 The detector is confidently wrong on glyphs it has never seen (MODEL_CARD.md); the classifier,
 trained on the crops alone, is far surer of them. A read of a printed deck is the classifier's,
 slot by slot, each card either very probable or the detector's own card at that corner too
-(:func:`arbitrate`); on an empty slot the classifier is never near sure (MODEL_CARD.md). The cut is
+(:func:`arbitrate`); on empty slots the classifier was far from sure (MODEL_CARD.md). The cut is
 placed by the geometry, registered on the photo by the detector's own boxes (their median offset
 from where the slots' indices should appear), so a nudged photo pose or a deck whose index sits a
 little off the nominal place still gives the classifier the index in the middle of its crop.
@@ -111,21 +111,19 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
     probable, or, where the detector found an index, at least ``sure`` and the detector's own (most
     confident) card at that corner too (``alone`` 1: never without the detector). A slot with no
     index found is read only where the crops are registered on the indices of most slots
-    (REGISTERED_SLOTS). Returns per slot
-    (13, slot order) the card and the detector's most confident box there (-1 where it found
-    none), and None, or what was wrong."""
+    (REGISTERED_SLOTS). Returns per slot (13, slot order) the card and the detector's most
+    confident box there (-1 where it found none), and None, or what was wrong."""
     cards, boxes = probs.argmax(1), np.full(13, -1, np.int64)
     registered = len(np.unique(slots)) >= REGISTERED_SLOTS
     for slot in range(13):
         best, here = int(cards[slot]), np.flatnonzero(slots == slot)
         p = float(probs[slot, best])
+        if len(here):
+            boxes[slot] = here[np.argmax(candidates.scores[here])]
         if alone < 1 and p >= alone and (len(here) or registered):
-            if len(here):
-                boxes[slot] = here[np.argmax(candidates.scores[here])]
             continue
         if not len(here):
             return cards, boxes, f"slot {slot}: no corner index found"
-        boxes[slot] = here[np.argmax(candidates.scores[here])]
         seen = int(candidates.classes[boxes[slot]])
         if p >= sure and seen == best:
             continue

@@ -98,10 +98,11 @@ class RackReader:
         settings = self.config.detector
         cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, settings.corner_alone)
         if problem is None:  # each card in the detector's box, or the crop's where it found none
-            read = Detections(np.stack([self.corners.box(image, slot, offset) for slot in range(13)]),
-                              probs[np.arange(13), cards], cards)
+            read = Detections(np.zeros((13, 4), np.float32), probs[np.arange(13), cards], cards)
             seen = np.flatnonzero(boxes >= 0)
             read.boxes[seen] = candidates.boxes[boxes[seen]]
+            for slot in np.flatnonzero(boxes < 0):
+                read.boxes[slot] = self.corners.box(image, slot, offset)
             agreed = seen[candidates.classes[boxes[seen]] == cards[seen]]
             read.scores[agreed] = candidates.scores[boxes[agreed]]
             return RackRead(read, np.arange(13), True, None), probs
