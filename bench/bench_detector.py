@@ -76,7 +76,7 @@ def sample_photo(deck: str) -> np.ndarray:
 def read_times(path: Path, photo: np.ndarray, runs: int = 60) -> dict[str, dict[str, float]]:
     """Per runtime, on the same files: median ms of a whole rack read with the corner check and
     without, of the detector's bare forward, and of the corner classifier on the 13 crops."""
-    from services.detector.corners import SHIPPED_CORNERS, CornerClassifier, CROP_PX
+    from services.detector.corners import SHIPPED_CORNERS, CornerClassifier
 
     config = CellConfig()
     off = replace(config, detector=replace(config.detector, corners="off"))
@@ -86,7 +86,7 @@ def read_times(path: Path, photo: np.ndarray, runs: int = 60) -> dict[str, dict[
         corners = CornerClassifier(SHIPPED_CORNERS, runtime)
         checked, alone = RackReader(config, model, corners), RackReader(off, model)
         blob = cv2.dnn.blobFromImage(np.zeros((*model.input_hw, 3), np.uint8), 1 / 255.0, swapRB=True)
-        crops = np.zeros((13, CROP_PX[1], CROP_PX[0], 3), np.uint8)
+        crops = np.zeros((13, *corners.view.size_px[::-1], 3), np.uint8)
         times: dict[str, list] = {"checked": [], "alone": [], "bare": [], "corners": []}
         for _ in range(runs):
             times["checked"].append(checked.read(photo)[0]["ms"])

@@ -12,7 +12,7 @@ from services.core.cell import Geometry
 from services.core.config import CellConfig
 from services.core.decks import resolve_deck
 from services.core.errors import ConfigError
-from services.detector.corners import CROP_PX, SHIPPED_CORNERS, CornerClassifier, RackCorners
+from services.detector.corners import INDEX_VIEW, SHIPPED_CORNERS, VIEWS, CornerClassifier, RackCorners
 from services.detector.filters import assign_slots
 from services.detector.service import RackReader
 from tests.conftest import twin_rack_photo
@@ -41,7 +41,7 @@ def test_the_corner_check_reads_each_slot_alone_or_with_the_detectors_own_card_a
     corners = one_per_corner(candidates)
     offset = registration((corners.boxes[:, :2] + corners.boxes[:, 2:]) / 2, assign_slots(corners, reader.slot_pixels),
                           reader.slot_pixels)
-    probs = CornerClassifier().probabilities(RackCorners(Geometry(config.cell), config.camera.intrinsics).crops(photo, offset))
+    probs = reader.corner_classifier.probabilities(RackCorners(Geometry(config.cell), config.camera.intrinsics, reader.corner_classifier.view).crops(photo, offset))
     cards_read, boxes, problem = arbitrate(candidates, slots, probs, 0.5)
     assert problem is None and cards_read.tolist() == candidates.classes[boxes].tolist() == truth.tolist()
 
@@ -116,7 +116,8 @@ def test_the_check_can_be_turned_off_and_a_wrong_file_is_refused_by_name(tmp_pat
 
 
 def test_the_shipped_classifier_reads_any_number_of_crops_in_both_runtimes():
-    crops = np.random.default_rng(0).integers(0, 255, (5, CROP_PX[1], CROP_PX[0], 3), dtype=np.uint8)
+    w, h = CornerClassifier(SHIPPED_CORNERS).view.size_px
+    crops = np.random.default_rng(0).integers(0, 255, (5, h, w, 3), dtype=np.uint8)
     a = CornerClassifier(SHIPPED_CORNERS, "opencv").probabilities(crops)
     b = CornerClassifier(SHIPPED_CORNERS, "onnxruntime").probabilities(crops)
     assert a.shape == (5, 52) and np.allclose(a.sum(1), 1, atol=1e-4) and np.allclose(a, b, atol=1e-4)
@@ -131,11 +132,26 @@ def test_crops_are_written_in_whole_parts_and_a_stopped_run_goes_on_after_them(t
     write_corner_crops(out, PART_PHOTOS + 1, 5, deck, progress=False)  # part 0 kept, part 1 added
     assert (out / "part-0000.npz").read_bytes() == first and (out / "part-0001.npz").exists()
     crops, classes, decks = load_corner_crops([out])
-    assert crops.shape == (26 + 13, CROP_PX[1], CROP_PX[0], 3) and set(decks) == {"knoll"}
+    assert crops.shape == (26 + 13, INDEX_VIEW.size_px[1], INDEX_VIEW.size_px[0], 3) and set(decks) == {"knoll"}
     assert (out / "samples.png").exists() and not list(out.glob("*.tmp.npz"))
     faces = write_face_crops(tmp_path / "faces", 40, 1, deck, progress=False)
     crops, classes, _ = load_corner_crops([faces])
     assert crops.shape[0] == 40 and classes.max() < 52
+
+
+def test_crops_of_the_card_face_view_show_the_upper_half_and_views_are_never_mixed(tmp_path):
+    from services.detector.cornerdata import crops_view, face_crop, load_corner_crops, write_face_crops
+
+    deck = resolve_deck("knoll")
+    crop = face_crop(deck.faces[next(iter(deck.faces))], np.random.default_rng(2), VIEWS["face"])
+    assert crop.shape == (60, 80, 3)
+    bright = crop.mean(2) > 120  # the card's white face fills the middle; the rack's dark back shows at the sides
+    assert bright[10:50, 20:60].mean() > 0.6 and bright[:, :2].mean() < 0.5
+    index = write_face_crops(tmp_path / "index", 8, 1, (deck,), progress=False)
+    faces = write_face_crops(tmp_path / "face", 8, 1, (deck,), progress=False, view=VIEWS["face"])
+    assert crops_view([index]) == INDEX_VIEW and crops_view([faces]).name == "face"
+    with pytest.raises(ConfigError, match="several views: index .*face"):
+        load_corner_crops([index, faces])
 
 
 def test_typeset_indices_are_inked_as_their_suits_inside_their_box_and_written_with_their_cards(tmp_path):
@@ -157,7 +173,7 @@ def test_typeset_indices_are_inked_as_their_suits_inside_their_box_and_written_w
     out = write_font_crops(tmp_path / "typeset", 30, 9, progress=False)
     crops, classes, decks = load_corner_crops([out])
     again, _, _ = load_corner_crops([write_font_crops(tmp_path / "again", 30, 9, progress=False)])
-    assert crops.shape == (30, CROP_PX[1], CROP_PX[0], 3) and np.array_equal(crops, again)
+    assert crops.shape == (30, INDEX_VIEW.size_px[1], INDEX_VIEW.size_px[0], 3) and np.array_equal(crops, again)
     assert classes.max() < 52 and set(decks) == {"typeset"} and (out / "samples.png").exists()
 
 
@@ -172,13 +188,15 @@ def test_a_short_training_run_learns_writes_its_curves_and_resumes(tmp_path):
     from services.detector.cornerdata import write_face_crops
     from services.detector.cornertrain import CornerSettings, resume_corner_settings, train_corners
 
-    data = write_face_crops(tmp_path / "faces", 256, 3, (resolve_deck("classic"),), progress=False)
+    face = VIEWS["face"]
+    data = write_face_crops(tmp_path / "faces", 256, 3, (resolve_deck("classic"),), progress=False, view=face)
     settings = CornerSettings(train=[str(data)], val=[str(data)], out=str(tmp_path / "run"), epochs=3, batch=32, lr=3e-3)
     first = train_corners(settings, log=lambda *_: None)
     assert first["history"][-1]["loss"] < first["history"][0]["loss"]
     for name in ("last.pt", "training.png", "log.csv", "cards-corners.onnx"):
         assert (tmp_path / "run" / name).exists()
-    assert CornerClassifier(first["onnx"]).probabilities(np.zeros((1, CROP_PX[1], CROP_PX[0], 3), np.uint8)).shape == (1, 52)
+    trained = CornerClassifier(first["onnx"])  # it reads the view it was trained on
+    assert trained.view == face and trained.probabilities(np.zeros((1, 60, 80, 3), np.uint8)).shape == (1, 52)
     longer = replace(resume_corner_settings(tmp_path / "run" / "last.pt"), epochs=4)
     resumed = train_corners(longer, log=lambda *_: None)
     assert [r["epoch"] for r in resumed["history"]] == [1, 2, 3, 4]

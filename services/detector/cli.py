@@ -8,7 +8,7 @@
     poker-detector train --from M --decks DECK_DIR --minutes N  fine-tune on a user's deck within N minutes
     poker-detector eval [--data DIR] [--model M]       mAP on a YOLO-format dataset (per deck where it has decks.txt)
     poker-detector export CHECKPOINT [--out M] [--hw H W]  export a training checkpoint to ONNX
-    poker-detector corners synth --decks DIR ... --out DIR --photos N [--faces N] --seed S  corner crops (twin rack photos, or faces)
+    poker-detector corners synth --decks DIR ... --out DIR --photos N [--faces N] [--view V] --seed S  crops (twin rack photos, or faces)
     poker-detector corners synth --fonts N --out DIR --seed S                  corner crops typeset with the machine's fonts
     poker-detector corners train --data DIR ... [--val DIR ...] [--out DIR]   train the corner classifier
 """
@@ -125,8 +125,14 @@ def _corners(args) -> int:
     if args.action == "synth":
         from .cornerdata import write_corner_crops, write_face_crops
 
+        from .corners import VIEWS
+
+        view = VIEWS[args.view]
         if args.fonts:
             from .fontcorners import write_font_crops
+
+            if view.name != "index":
+                raise PokerError("corners synth --fonts typesets indices: it makes crops of the index view only")
 
             out = write_font_crops(args.out, args.fonts, args.seed)
             print(f"wrote {args.fonts} corner crops typeset with this machine's fonts to {out} "
@@ -134,11 +140,11 @@ def _corners(args) -> int:
             return 0
         decks = deck_list(args.decks, args.styles)
         if args.faces:
-            out = write_face_crops(args.out, args.faces, args.seed, decks)
-            print(f"wrote {args.faces} corner crops made from the faces to {out} (samples: {out / 'samples.png'})")
+            out = write_face_crops(args.out, args.faces, args.seed, decks, view=view)
+            print(f"wrote {args.faces} {view.name} crops made from the faces to {out} (samples: {out / 'samples.png'})")
         else:
-            out = write_corner_crops(args.out, args.photos, args.seed, decks)
-            print(f"wrote the corner crops of {args.photos} rack photos to {out} (samples: {out / 'samples.png'})")
+            out = write_corner_crops(args.out, args.photos, args.seed, decks, view=view)
+            print(f"wrote the {view.name} crops of {args.photos} rack photos to {out} (samples: {out / 'samples.png'})")
         return 0
     from .cornertrain import CornerSettings, resume_corner_settings, train_corners
 
@@ -225,6 +231,8 @@ def _command(argv: list) -> int:
     p.add_argument("--faces", type=int, default=0, help="synth: this many crops made straight from the faces instead")
     p.add_argument("--fonts", type=int, default=0,
                    help="synth: this many crops of indices typeset with the machine's fonts instead (no --decks)")
+    p.add_argument("--view", choices=("index", "face"), default="index",
+                   help="synth: what each crop shows: the top-left index, or the card's upper half (index and pips)")
     p.add_argument("--out", default="runs/train-corners", help="synth: the crops' folder; train: the run's folder")
     p.add_argument("--data", nargs="+", help="train: crop folders to train on")
     p.add_argument("--val", nargs="+", help="train: crop folders scored after every epoch, each on its own")

@@ -4,7 +4,7 @@ exactly as the service cuts it (the nominal slot's crop moved by the photo's off
 own index offset plus an error as large as the registration's), with its card.
 
 Written in parts of ``PART_PHOTOS`` photos (``part-0000.npz`` ...: ``crops`` uint8 [N, h, w, 3],
-``classes`` in DETECTOR_CLASSES order, ``decks`` names), so a stopped run keeps what it wrote and
+``classes`` in DETECTOR_CLASSES order, ``decks`` names, ``view`` the crops' view's name), so a stopped run keeps what it wrote and
 goes on after it; ``samples.png`` shows the first crops with their cards.
 """
 from __future__ import annotations
@@ -17,15 +17,20 @@ import numpy as np
 
 from services.core import optics
 from services.core.cards import DETECTOR_CLASSES
-from services.core.cell import CARD_W, CARD_H
+from services.core.cell import CARD_W, CARD_H, INDEX_CENTRE
 from services.core.config import CellConfig
 from services.core.decks import Deck, Face
-from .corners import CROP_MM, CROP_PX, RackCorners
+from services.core.errors import ConfigError
+from .corners import INDEX_VIEW, VIEWS, RackCorners, View
 
 PART_PHOTOS = 50
-REGISTRATION_ERROR_PX = 6.0  # the crop placed up to this far off the index centre (about 2.5 mm)
+REGISTRATION_ERROR_PX = 6.0  # a photo's crop placed up to this far off (camera pixels; about 2.75 mm)
+REGISTRATION_ERROR_MM = 2.75
 FACE_OVERSAMPLE = 2  # face crops are drawn at twice the crop's scale, then area-averaged down
-FINE_PX_PER_MM = FACE_OVERSAMPLE * CROP_PX[0] / CROP_MM[0]
+
+
+def fine_px_per_mm(view: View) -> float:
+    return FACE_OVERSAMPLE * view.px_per_mm
 
 
 def photo_crops(shot, corners: RackCorners, slot_pixels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -38,22 +43,27 @@ def photo_crops(shot, corners: RackCorners, slot_pixels: np.ndarray, rng: np.ran
     return np.stack(crops)
 
 
-def face_crop(face: Face, rng: np.random.Generator) -> np.ndarray:
-    """A corner crop made straight from a face image, as the rack photo would show it
-    (:func:`view_corner` of the face resampled at the crop's scale, around its top-left index)."""
-    image, alpha = _face_at(face, FINE_PX_PER_MM)
-    x1, y1, x2, y2 = np.array(face.boxes[0]) * FINE_PX_PER_MM * CARD_W / face.size[0]
-    return view_corner(image, alpha, np.array([(x1 + x2) / 2, (y1 + y2) / 2]), rng)
+def face_crop(face: Face, rng: np.random.Generator, view: View = INDEX_VIEW) -> np.ndarray:
+    """A crop of ``view`` made straight from a face image, as the rack photo would show it
+    (:func:`view_corner` of the face resampled at the crop's scale), placed as the service places
+    it: the view moved by the offset of the face's top-left index from the nominal one."""
+    mm = fine_px_per_mm(view)
+    image, alpha = _face_at(face, mm)
+    x1, y1, x2, y2 = np.array(face.boxes[0]) * mm * CARD_W / face.size[0]
+    nominal = np.array([INDEX_CENTRE[0] + CARD_W / 2, CARD_H / 2 - INDEX_CENTRE[1]]) * mm
+    at = np.array([view.centre_mm[0] + CARD_W / 2, CARD_H / 2 - view.centre_mm[1]]) * mm
+    return view_corner(image, alpha, at + np.array([(x1 + x2) / 2, (y1 + y2) / 2]) - nominal, rng, view)
 
 
-def view_corner(image: np.ndarray, alpha: np.ndarray, centre: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """The crop of a card ``image`` (with its ``alpha``, at ``FINE_PX_PER_MM``) around the index
-    ``centre`` (pixels) as the rack photo would show it: placed up to the registration error off
-    the index, turned and scaled a little, seen a little askew, on the rack's dark back, resampled
-    at the photo's scale, lit and noised."""
-    w, h = CROP_PX
+def view_corner(image: np.ndarray, alpha: np.ndarray, centre: np.ndarray, rng: np.random.Generator,
+                view: View = INDEX_VIEW) -> np.ndarray:
+    """The crop of ``view`` of a card ``image`` (with its ``alpha``, at :func:`fine_px_per_mm`)
+    around ``centre`` (pixels) as the rack photo would show it: placed up to the registration
+    error off, turned and scaled a little, seen a little askew, on the rack's dark back,
+    resampled at the photo's scale, lit and noised."""
+    w, h = view.size_px
     fine = FACE_OVERSAMPLE * np.array([w, h])
-    centre = centre + rng.uniform(-1, 1, 2) * REGISTRATION_ERROR_PX * FACE_OVERSAMPLE
+    centre = centre + rng.uniform(-1, 1, 2) * REGISTRATION_ERROR_MM * fine_px_per_mm(view)
     half = fine / 2 * rng.uniform(0.93, 1.07)
     a = np.radians(rng.uniform(-2.5, 2.5))
     rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
@@ -83,9 +93,10 @@ def _face_at(face: Face, px_per_mm: float) -> tuple[np.ndarray, np.ndarray]:
 _RESAMPLED: dict = {}  # (id of a face, scale) -> (the face, kept alive so its id stays its own; image; alpha)
 
 
-def write_face_crops(out: str | Path, count: int, seed: int, decks: tuple[Deck, ...], progress: bool = True) -> Path:
-    """``count`` crops made straight from the faces of ``decks`` (:func:`face_crop`), in the parts
-    layout of the twin's crops."""
+def write_face_crops(out: str | Path, count: int, seed: int, decks: tuple[Deck, ...], progress: bool = True,
+                     view: View = INDEX_VIEW) -> Path:
+    """``count`` crops of ``view`` made straight from the faces of ``decks`` (:func:`face_crop`),
+    in the parts layout of the twin's crops."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
@@ -93,21 +104,21 @@ def write_face_crops(out: str | Path, count: int, seed: int, decks: tuple[Deck, 
     for k in range(count):
         deck = decks[int(rng.integers(len(decks)))]
         card = list(deck.faces)[int(rng.integers(len(deck.faces)))]
-        crops.append(face_crop(deck.faces[card], rng))
+        crops.append(face_crop(deck.faces[card], rng, view))
         classes.append(DETECTOR_CLASSES.index(str(card)))
         names.append(deck.name)
         if progress and (k + 1) % 500 == 0:
             print(f"\rface crops {k + 1}/{count}", end="", file=sys.stderr, flush=True)
-    _write_part(out, 0, crops, classes, names)
+    _write_part(out, 0, crops, classes, names, view)
     if progress:
         print(file=sys.stderr)
     return out
 
 
-def _write_part(out: Path, part: int, crops: list, classes: list, names: list) -> None:
+def _write_part(out: Path, part: int, crops: list, classes: list, names: list, view: View = INDEX_VIEW) -> None:
     tmp = out / f"part-{part:04d}.tmp.npz"
     np.savez_compressed(tmp, crops=np.stack(crops) if crops[0].ndim == 3 else np.concatenate(crops),
-                        classes=np.array(classes, np.int16), decks=np.array(names))
+                        classes=np.array(classes, np.int16), decks=np.array(names), view=np.array(view.name))
     tmp.replace(out / f"part-{part:04d}.npz")  # a part is there whole or not at all
     if part == 0:
         first = np.stack(crops[:64]) if crops[0].ndim == 3 else np.concatenate(crops)[:64]
@@ -119,8 +130,9 @@ def _parts(out: Path) -> list[Path]:
 
 
 def write_corner_crops(out: str | Path, photos: int, seed: int, decks: tuple[Deck, ...],
-                       config: CellConfig | None = None, progress: bool = True) -> Path:
-    """``photos`` twin rack photos' crops (13 each) into ``out``; parts already there are kept."""
+                       config: CellConfig | None = None, progress: bool = True, view: View = INDEX_VIEW) -> Path:
+    """``photos`` twin rack photos' crops of ``view`` (13 each) into ``out``; parts already there
+    are kept."""
     from services.core.cell import Geometry
     from sim.photos import rack_photo
     from sim.twin import Twin
@@ -129,7 +141,7 @@ def write_corner_crops(out: str | Path, photos: int, seed: int, decks: tuple[Dec
     out.mkdir(parents=True, exist_ok=True)
     config = config or CellConfig()
     geometry, intrinsics = Geometry(config.cell), config.camera.intrinsics
-    corners, slot_pixels = RackCorners(geometry, intrinsics), geometry.slot_index_pixels(intrinsics)
+    corners, slot_pixels = RackCorners(geometry, intrinsics, view), geometry.slot_index_pixels(intrinsics)
     twin = Twin(config)
     try:
         for part in range(len(_parts(out)), -(-photos // PART_PHOTOS)):
@@ -142,7 +154,7 @@ def write_corner_crops(out: str | Path, photos: int, seed: int, decks: tuple[Dec
                 names += [shot.deck.name] * 13
                 if progress:
                     print(f"\rcorner crops: photo {part * PART_PHOTOS + k + 1}/{photos}", end="", file=sys.stderr, flush=True)
-            _write_part(out, part, crops, classes, names)
+            _write_part(out, part, crops, classes, names, view)
     finally:
         twin.close()
     if progress:
@@ -151,11 +163,27 @@ def write_corner_crops(out: str | Path, photos: int, seed: int, decks: tuple[Dec
 
 
 def load_corner_crops(folders) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(crops, classes, deck names) of every part in ``folders``."""
+    """(crops, classes, deck names) of every part in ``folders``, all of one view."""
+    crops_view(folders)
     parts = [np.load(p) for folder in folders for p in _parts(Path(folder))]
-    if not parts:
-        raise FileNotFoundError(f"no corner crops (part-*.npz) in {', '.join(map(str, folders))}")
     return tuple(np.concatenate([p[k] for p in parts]) for k in ("crops", "classes", "decks"))
+
+
+def crops_view(folders) -> View:
+    """The one view the crops of ``folders`` show (parts written before views were named: the index)."""
+    paths = [p for folder in folders for p in _parts(Path(folder))]
+    if not paths:
+        raise FileNotFoundError(f"no corner crops (part-*.npz) in {', '.join(map(str, folders))}")
+    names = {}
+    for path in paths:
+        with np.load(path) as part:
+            names.setdefault(str(part["view"]) if "view" in part.files else INDEX_VIEW.name, path)
+    if len(names) > 1:
+        raise ConfigError("corner crops of several views: " + ", ".join(f"{v} ({p})" for v, p in names.items()))
+    name = next(iter(names))
+    if name not in VIEWS:
+        raise ConfigError(f"{names[name]}: crops of an unknown view {name!r} (known: {', '.join(VIEWS)})")
+    return VIEWS[name]
 
 
 def crop_sheet(crops: np.ndarray, classes, reads=None, columns: int = 16) -> np.ndarray:

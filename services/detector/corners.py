@@ -12,19 +12,41 @@ little off the nominal place still gives the classifier the index in the middle 
 from __future__ import annotations
 
 import threading
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from services.core.cards import DETECTOR_CLASSES
-from services.core.cell import INDEX_CENTRE, Geometry
+from services.core.cell import CARD_H, INDEX_CENTRE, Geometry
 from services.core.config import Intrinsics
 from services.core.errors import ConfigError
 from .decode import Detections
 
-CROP_MM = (22.0, 33.0)  # (w, h) around the index centre: a large index (rank and suit) fits with room
-CROP_PX = (48, 72)  # (w, h) the classifier's input: about 2.2 px/mm, the rack photo's own scale
+
+
+@dataclass(frozen=True)
+class View:
+    """Where a classifier looks on each rack card: a rectangle of the card's face (mm in the
+    card's frame: x right, y up, from its centre) and the crop's pixels (w, h)."""
+    name: str
+    centre_mm: tuple[float, float]
+    size_mm: tuple[float, float]
+    size_px: tuple[int, int]
+
+    @property
+    def px_per_mm(self) -> float:
+        return self.size_px[0] / self.size_mm[0]
+
+
+VIEWS = {v.name: v for v in (
+    # the top-left index (rank and suit) with room, at about 2.2 px/mm: the rack photo's own scale
+    View("index", INDEX_CENTRE, (22.0, 33.0), (48, 72)),
+    # the card's upper half with room, above any rack's board: the index and the pips, at 1.14 px/mm
+    View("face", (0.0, CARD_H / 2 + 3 - 26), (70.0, 52.0), (80, 60)),
+)}
+INDEX_VIEW = VIEWS["index"]
 SHIPPED_CORNERS = Path(__file__).with_name("weights") / "cards-corners.onnx"
 # A slot the detector found no index at is read by the classifier alone only when the crops are
 # registered on the detector's boxes of at least this many slots: without them a crop may sit off
@@ -32,18 +54,18 @@ SHIPPED_CORNERS = Path(__file__).with_name("weights") / "cards-corners.onnx"
 REGISTERED_SLOTS = 7
 
 
-def corner_quad(card_pose: np.ndarray, geometry: Geometry, intrinsics: Intrinsics) -> np.ndarray:
+def corner_quad(card_pose: np.ndarray, geometry: Geometry, intrinsics: Intrinsics, view: View) -> np.ndarray:
     """[4, 2] pixels of the photo at the photo pose (top-left, top-right, bottom-right, bottom-left)
-    of the crop rectangle around the index centre of a card at ``card_pose``."""
-    (cx, cy), (w, h) = INDEX_CENTRE, CROP_MM
+    of the ``view``'s rectangle of a card at ``card_pose``."""
+    (cx, cy), (w, h) = view.centre_mm, view.size_mm
     rect = np.array([[cx - w / 2, cy + h / 2, 0], [cx + w / 2, cy + h / 2, 0], [cx + w / 2, cy - h / 2, 0],
                      [cx - w / 2, cy - h / 2, 0]])
     return geometry.project(rect @ card_pose[:3, :3].T + card_pose[:3, 3], intrinsics)
 
 
-def cut(photo: np.ndarray, quad: np.ndarray) -> np.ndarray:
-    """The crop (CROP_PX, BGR) under ``quad`` (pixels of ``photo``)."""
-    w, h = CROP_PX
+def cut(photo: np.ndarray, quad: np.ndarray, size_px: tuple[int, int]) -> np.ndarray:
+    """The crop (``size_px`` w, h; BGR) under ``quad`` (pixels of ``photo``)."""
+    w, h = size_px
     target = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
     matrix = cv2.getPerspectiveTransform(quad.astype(np.float32) - 0.5, target - 0.5)
     return cv2.warpPerspective(photo, matrix, (w, h), flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REPLICATE)
@@ -58,11 +80,11 @@ def registration(centres: np.ndarray, slots: np.ndarray, slot_pixels: np.ndarray
 
 
 class RackCorners:
-    """Where each slot's corner crop lies in a photo taken at the photo pose."""
+    """Where each slot's crop (of ``view``) lies in a photo taken at the photo pose."""
 
-    def __init__(self, geometry: Geometry, intrinsics: Intrinsics):
-        self.intrinsics = intrinsics
-        self.quads = np.stack([corner_quad(geometry.slot_card(s), geometry, intrinsics)
+    def __init__(self, geometry: Geometry, intrinsics: Intrinsics, view: View = INDEX_VIEW):
+        self.intrinsics, self.view = intrinsics, view
+        self.quads = np.stack([corner_quad(geometry.slot_card(s), geometry, intrinsics, view)
                                for s in range(13)])
 
     def quad(self, photo: np.ndarray, slot: int, offset_px) -> np.ndarray:
@@ -72,7 +94,7 @@ class RackCorners:
         return (self.quads[slot] + offset_px) * scale
 
     def crop(self, photo: np.ndarray, slot: int, offset_px) -> np.ndarray:
-        return cut(photo, self.quad(photo, slot, offset_px))
+        return cut(photo, self.quad(photo, slot, offset_px), self.view.size_px)
 
     def box(self, photo: np.ndarray, slot: int, offset_px) -> np.ndarray:
         """x1 y1 x2 y2 (pixels of ``photo``) around ``slot``'s crop."""
@@ -86,16 +108,17 @@ class RackCorners:
 
 class CornerClassifier:
     """``cards-corners.onnx``: [N, 3, h, w] RGB in [0, 1] in, [N, 52] card probabilities out
-    (DETECTOR_CLASSES order)."""
+    (DETECTOR_CLASSES order). Its metadata names the view it reads (``view``; none: the index)."""
 
     def __init__(self, path: str | Path = SHIPPED_CORNERS, runtime: str = "opencv"):
         from .inference import existing, open_net, read_metadata
 
         self.path = existing(Path(path), "corner classifier")
         meta, hw = read_metadata(self.path)
-        if hw != CROP_PX[::-1] or meta.get("task") != "card-corners":
-            raise ConfigError(f"{self.path}: not a card-corner classifier ({CROP_PX[1]} x {CROP_PX[0]} input, "
-                              f"task card-corners)")
+        self.view = VIEWS.get(meta.get("view", INDEX_VIEW.name))
+        if meta.get("task") != "card-corners" or self.view is None or hw != self.view.size_px[::-1]:
+            raise ConfigError(f"{self.path}: not a card-corner classifier (task card-corners, a view of "
+                              f"{', '.join(VIEWS)} and its input size)")
         self.net = open_net(self.path, runtime)
         self._lock = threading.Lock()
 

@@ -1,5 +1,6 @@
 """Training the corner classifier on the CPU (``poker-detector corners train``), and its export
-to ONNX (``cards-corners.onnx``: [N, 3, 72, 48] in, [N, 52] card probabilities out).
+to ONNX (``cards-corners.onnx``: [N, 3, h, w] crops of its view in, [N, 52] card probabilities
+out; the view's name in the metadata).
 
 A small plain CNN predicting rank and suit apart (P(card) = P(rank) x P(suit), as the detector's
 head does), trained on the crops of :mod:`.cornerdata` with shifts, light and noise added on the
@@ -23,8 +24,8 @@ from torch.nn import functional as F
 
 from services.core.cards import DETECTOR_CLASSES, parse_card
 from services.core.errors import ConfigError
-from .cornerdata import load_corner_crops
-from .corners import CROP_PX
+from .cornerdata import crops_view, load_corner_crops
+from .corners import View
 from .model import card_probabilities, conv
 from .train import _lr_at, _read_init, update_ema, write_logs, write_metadata
 
@@ -77,16 +78,16 @@ class _Exported(nn.Module):
         return card_probabilities(*self.net(x))
 
 
-def export_corners(net: CornerNet, path: Path, extra: dict | None = None) -> Path:
+def export_corners(net: CornerNet, path: Path, view: View, extra: dict | None = None) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    w, h = CROP_PX
+    w, h = view.size_px
     torch.onnx.export(_Exported(copy.deepcopy(net).eval()), torch.zeros(13, 3, h, w), str(path), dynamo=False,
                       opset_version=17, input_names=["crops"], output_names=["cards"],
                       dynamic_axes={"crops": {0: "n"}, "cards": {0: "n"}})
     return write_metadata(path, {"task": "card-corners", "names": str({i: n for i, n in enumerate(DETECTOR_CLASSES)}),
-                                 "imgsz": str([h, w]),
-                                 "description": "rack slot corner crop -> 52 card probabilities (DETECTOR_CLASSES order)"},
+                                 "imgsz": str([h, w]), "view": view.name,
+                                 "description": f"rack slot crop ({view.name}) -> 52 card probabilities (DETECTOR_CLASSES order)"},
                           extra)
 
 
@@ -136,6 +137,7 @@ def train_corners(s: CornerSettings, log=print) -> dict:
     torch.set_num_threads(s.threads)
     out = Path(s.out)
     out.mkdir(parents=True, exist_ok=True)
+    view = crops_view([*s.train, *s.val])
     crops, classes, _ = load_corner_crops(s.train)
     vals = {Path(v).name: load_corner_crops([v])[:2] for v in s.val}
     net = CornerNet(s.width)
@@ -152,7 +154,7 @@ def train_corners(s: CornerSettings, log=print) -> dict:
         state = torch.load(s.resume, map_location="cpu", weights_only=False)
         net.load_state_dict(state["model"]), ema.load_state_dict(state["ema"]), opt.load_state_dict(state["optimizer"])
         history, first, elapsed = state["history"], state["epoch"], state["elapsed_s"]
-    log(f"training the corner classifier on {len(crops)} crops, {sum(p.numel() for p in net.parameters()) / 1e6:.2f} M "
+    log(f"training the corner classifier on {len(crops)} crops of the {view.name} view, {sum(p.numel() for p in net.parameters()) / 1e6:.2f} M "
         f"parameters, {s.epochs} epochs x {steps} steps" + (f", resuming after epoch {first}" if s.resume else ""))
     started, budget_s, step = time.time() - elapsed, s.minutes * 60, first * steps
     total = steps * s.epochs
@@ -196,7 +198,7 @@ def train_corners(s: CornerSettings, log=print) -> dict:
         if budget_s and time.time() - started >= budget_s:
             break
     wall_s = round(time.time() - started, 1)
-    onnx_path = export_corners(ema, out / "cards-corners.onnx", {"train_wall_s": wall_s, "epochs": len(history), **s.extra})
+    onnx_path = export_corners(ema, out / "cards-corners.onnx", view, {"train_wall_s": wall_s, "epochs": len(history), **s.extra})
     torch.save({"ema": ema.state_dict(), "width": s.width, "train_wall_s": wall_s}, out / "cards-corners.pt")
     return {"onnx": str(onnx_path), "history": history, "train_wall_s": wall_s}
 

@@ -50,17 +50,18 @@ def _scores(model: Model, sets: dict[str, Path]) -> dict[str, float]:
             for name, path in sets.items()}
 
 
-def _corner_data(work: Path, deck, known: tuple, data: DeckData, seed: int) -> dict[str, Path]:
-    """Corner crops: to train on (the new deck's faces and rack photos), to replay (the known
-    decks' faces), and fresh held-out rack photos of each for the figures."""
+def _corner_data(work: Path, deck, known: tuple, data: DeckData, seed: int, view) -> dict[str, Path]:
+    """Crops of the classifier's ``view``: to train on (the new deck's faces and rack photos), to
+    replay (the known decks' faces), and fresh held-out rack photos of each for the figures."""
+    from functools import partial
     from .cornerdata import write_corner_crops, write_face_crops
 
-    return {"faces": write_face_crops(work / "corners-deck-faces", data.face_crops, seed + 5, (deck,), progress=False),
-            "rack": write_corner_crops(work / "corners-deck-rack", data.twin_photos, seed + 6, (deck,), progress=False),
-            "replay": write_face_crops(work / "corners-replay", data.replay_crops, seed + 7, known, progress=False),
-            deck.name: write_corner_crops(work / "corners-held-out-deck", data.held_out_photos, seed + 8, (deck,), progress=False),
-            "known decks": write_corner_crops(work / "corners-held-out-known", data.held_out_photos, seed + 9, known,
-                                              progress=False)}
+    faces, rack = partial(write_face_crops, progress=False, view=view), partial(write_corner_crops, progress=False, view=view)
+    return {"faces": faces(work / "corners-deck-faces", data.face_crops, seed + 5, (deck,)),
+            "rack": rack(work / "corners-deck-rack", data.twin_photos, seed + 6, (deck,)),
+            "replay": faces(work / "corners-replay", data.replay_crops, seed + 7, known),
+            deck.name: rack(work / "corners-held-out-deck", data.held_out_photos, seed + 8, (deck,)),
+            "known decks": rack(work / "corners-held-out-known", data.held_out_photos, seed + 9, known)}
 
 
 def _corner_scores(classifier: str | Path, crops: dict[str, Path]) -> dict[str, float]:
@@ -83,6 +84,7 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     new models (detector at full frame and rack input, corner classifier) and their figures land
     in ``out``."""
     from sim.photos import write_twin_dataset
+    from .corners import CornerClassifier
     from .cornertrain import CornerSettings, train_corners
     from .train import TrainSettings, export_checkpoint, train
 
@@ -101,7 +103,7 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     held_out = {deck.name: work / "held-out-deck", "known decks": work / "held-out-known"}
     write_yolo_dataset(held_out[deck.name], data.held_out, seed + 3, (deck,), progress=False)
     write_yolo_dataset(held_out["known decks"], data.held_out, seed + 4, known, progress=False)
-    crops = _corner_data(work, deck, known, data, seed)
+    crops = _corner_data(work, deck, known, data, seed, CornerClassifier(corners).view)
     before = _scores(Model(model), held_out)
     corners_before = _corner_scores(corners, crops)
     log(f"before: {json.dumps(before)}, corner accuracy {json.dumps(corners_before)}")

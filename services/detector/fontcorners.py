@@ -21,7 +21,8 @@ from PIL import Image, ImageDraw, ImageFont
 
 from services.core.cards import DETECTOR_CLASSES
 from services.core.errors import ConfigError
-from .cornerdata import FINE_PX_PER_MM, view_corner, _write_part
+from .cornerdata import fine_px_per_mm, view_corner, _write_part
+from .corners import INDEX_VIEW
 
 FONT_DIRS = ("/usr/share/fonts", "/usr/local/share/fonts")
 NOT_TEXT = ("math", "symbol", "d050000l", "dingbat", "emoji")  # font files whose letters are not letters
@@ -127,9 +128,9 @@ def _paste(canvas: np.ndarray, mask: np.ndarray, x: int, y: int, colour) -> None
 def typeset_corner(card: str, fonts: list[Path], signs: tuple[Path, ...], rng: np.random.Generator
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A card's top-left corner with its index made up from ``fonts`` (and suit signs from
-    ``signs``, or drawn): BGR image and alpha at ``FINE_PX_PER_MM``, and the index's box (x1, y1,
+    ``signs``, or drawn): BGR image and alpha at the index view's fine scale, and the index's box (x1, y1,
     x2, y2 px)."""
-    mm = FINE_PX_PER_MM * DRAW
+    mm = fine_px_per_mm(INDEX_VIEW) * DRAW
     rank, suit = card[:-1], card[-1]
     size = (int(CORNER_MM[0] * mm), int(CORNER_MM[1] * mm))
     paper = rng.uniform(215, 255) - rng.uniform(0, 25, 3) * rng.random()

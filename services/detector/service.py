@@ -21,7 +21,7 @@ from services.core.config import CellConfig
 from services.core.errors import BadRequest, DetectionFailed
 from services.core.zservice import Binary, Client, Service
 from .annotate import annotate
-from .corners import SHIPPED_CORNERS, CornerClassifier, RackCorners, arbitrate, registration
+from .corners import INDEX_VIEW, SHIPPED_CORNERS, CornerClassifier, RackCorners, arbitrate, registration
 from .decode import Detections
 from .filters import RackRead, assign_slots, in_bands, one_per_corner, read_rack
 from .inference import SHIPPED_DECKS_RACK_MODEL, Model
@@ -55,7 +55,7 @@ class RackReader:
                                              CornerClassifier(settings.corners or SHIPPED_CORNERS, settings.runtime))
         geometry = Geometry(config.cell)
         intrinsics = config.camera.intrinsics
-        self.corners = RackCorners(geometry, intrinsics)
+        self.corners = RackCorners(geometry, intrinsics, self.corner_classifier.view if self.corner_classifier else INDEX_VIEW)
         self.slot_pixels = geometry.slot_index_pixels(intrinsics)
         self.bands = list(settings.y_bands) or geometry.index_bands(intrinsics)
         rows = config.calibration.camera_to_base
