@@ -86,7 +86,7 @@ def read_times(path: Path, photo: np.ndarray, runs: int = 60) -> dict[str, dict[
         corners = CornerClassifier(SHIPPED_CORNERS, runtime)
         checked, alone = RackReader(config, model, corners), RackReader(off, model)
         blob = cv2.dnn.blobFromImage(np.zeros((*model.input_hw, 3), np.uint8), 1 / 255.0, swapRB=True)
-        crops = np.zeros((13, *corners.view.size_px[::-1], 3), np.uint8)
+        crops = [np.zeros((13, *view.size_px[::-1], 3), np.uint8) for view in corners.views]
         times: dict[str, list] = {"checked": [], "alone": [], "bare": [], "corners": []}
         for _ in range(runs):
             times["checked"].append(checked.read(photo)[0]["ms"])

@@ -41,7 +41,8 @@ def test_the_corner_check_reads_each_slot_alone_or_with_the_detectors_own_card_a
     corners = one_per_corner(candidates)
     offset = registration((corners.boxes[:, :2] + corners.boxes[:, 2:]) / 2, assign_slots(corners, reader.slot_pixels),
                           reader.slot_pixels)
-    probs = reader.corner_classifier.probabilities(RackCorners(Geometry(config.cell), config.camera.intrinsics, reader.corner_classifier.view).crops(photo, offset))
+    probs = reader.corner_classifier.probabilities([RackCorners(Geometry(config.cell), config.camera.intrinsics, view).crops(photo, offset)
+                                                    for view in reader.corner_classifier.views])
     cards_read, boxes, problem = arbitrate(candidates, slots, probs, 0.5)
     assert problem is None and cards_read.tolist() == candidates.classes[boxes].tolist() == truth.tolist()
 
@@ -116,8 +117,8 @@ def test_the_check_can_be_turned_off_and_a_wrong_file_is_refused_by_name(tmp_pat
 
 
 def test_the_shipped_classifier_reads_any_number_of_crops_in_both_runtimes():
-    w, h = CornerClassifier(SHIPPED_CORNERS).view.size_px
-    crops = np.random.default_rng(0).integers(0, 255, (5, h, w, 3), dtype=np.uint8)
+    rng = np.random.default_rng(0)
+    crops = [rng.integers(0, 255, (5, *v.size_px[::-1], 3), dtype=np.uint8) for v in CornerClassifier(SHIPPED_CORNERS).views]
     a = CornerClassifier(SHIPPED_CORNERS, "opencv").probabilities(crops)
     b = CornerClassifier(SHIPPED_CORNERS, "onnxruntime").probabilities(crops)
     assert a.shape == (5, 52) and np.allclose(a.sum(1), 1, atol=1e-4) and np.allclose(a, b, atol=1e-4)
@@ -184,9 +185,9 @@ def test_no_fonts_is_refused_naming_where_they_were_looked_for(tmp_path):
         font_files((str(tmp_path),))
 
 
-def test_a_short_training_run_learns_writes_its_curves_and_resumes(tmp_path):
+def test_a_short_training_run_learns_writes_its_curves_combines_with_another_view_and_resumes(tmp_path):
     from services.detector.cornerdata import write_face_crops
-    from services.detector.cornertrain import CornerSettings, resume_corner_settings, train_corners
+    from services.detector.cornertrain import CornerSettings, combine_corners, resume_corner_settings, train_corners
 
     face = VIEWS["face"]
     data = write_face_crops(tmp_path / "faces", 256, 3, (resolve_deck("classic"),), progress=False, view=face)
@@ -196,7 +197,15 @@ def test_a_short_training_run_learns_writes_its_curves_and_resumes(tmp_path):
     for name in ("last.pt", "training.png", "log.csv", "cards-corners.onnx"):
         assert (tmp_path / "run" / name).exists()
     trained = CornerClassifier(first["onnx"])  # it reads the view it was trained on
-    assert trained.view == face and trained.probabilities(np.zeros((1, 60, 80, 3), np.uint8)).shape == (1, 52)
+    assert trained.views == [face] and trained.probabilities(np.zeros((1, 60, 80, 3), np.uint8)).shape == (1, 52)
+    combined = CornerClassifier(combine_corners([SHIPPED_CORNERS, first["onnx"]], tmp_path / "both.onnx"))
+    assert combined.views == [INDEX_VIEW, face]
+    rng = np.random.default_rng(1)
+    crops = [rng.integers(0, 255, (4, *v.size_px[::-1], 3), dtype=np.uint8) for v in combined.views]
+    product = CornerClassifier(SHIPPED_CORNERS).probabilities(crops[0]) * trained.probabilities(crops[1])
+    assert np.allclose(combined.probabilities(crops), product / product.sum(1, keepdims=True), atol=1e-4)
+    with pytest.raises(ConfigError, match="a second classifier of the face view"):
+        combine_corners([first["onnx"], first["onnx"]], tmp_path / "twice.onnx")
     longer = replace(resume_corner_settings(tmp_path / "run" / "last.pt"), epochs=4)
     resumed = train_corners(longer, log=lambda *_: None)
     assert [r["epoch"] for r in resumed["history"]] == [1, 2, 3, 4]

@@ -10,7 +10,8 @@
     poker-detector export CHECKPOINT [--out M] [--hw H W]  export a training checkpoint to ONNX
     poker-detector corners synth --decks DIR ... --out DIR --photos N [--faces N] [--view V] --seed S  crops (twin rack photos, or faces)
     poker-detector corners synth --fonts N --out DIR --seed S                  corner crops typeset with the machine's fonts
-    poker-detector corners train --data DIR ... [--val DIR ...] [--out DIR]   train the corner classifier
+    poker-detector corners train --data DIR ... [--val DIR ...] [--out DIR]   train the corner classifier (of the crops' view)
+    poker-detector corners combine --classifiers A.onnx B.onnx --out X.onnx   one classifier of their views (probabilities multiplied)
 """
 from __future__ import annotations
 
@@ -146,8 +147,16 @@ def _corners(args) -> int:
             out = write_corner_crops(args.out, args.photos, args.seed, decks, view=view)
             print(f"wrote the {view.name} crops of {args.photos} rack photos to {out} (samples: {out / 'samples.png'})")
         return 0
-    from .cornertrain import CornerSettings, resume_corner_settings, train_corners
+    from .cornertrain import CornerSettings, combine_corners, resume_corner_settings, train_corners
 
+    if args.action == "combine":
+        if not args.classifiers or len(args.classifiers) < 2 or not args.out.endswith(".onnx"):
+            raise PokerError("corners combine needs --classifiers A.onnx B.onnx ... and --out X.onnx")
+        out = combine_corners(args.classifiers, args.out)
+        from .corners import CornerClassifier
+
+        print(f"wrote {out} (views: {', '.join(v.name for v in CornerClassifier(out).views)})")
+        return 0
     if args.resume:
         settings = resume_corner_settings(args.resume)
     elif not args.data:
@@ -224,7 +233,8 @@ def _command(argv: list) -> int:
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--json", action="store_true")
     p = sub.add_parser("corners", help="the corner classifier: its data and its training")
-    p.add_argument("action", choices=("synth", "train"))
+    p.add_argument("action", choices=("synth", "train", "combine"))
+    p.add_argument("--classifiers", nargs="+", metavar="ONNX", help="combine: classifiers of different views")
     p.add_argument("--decks", nargs="+", metavar="DECK", help="synth: deck folders or shipped deck names")
     p.add_argument("--styles", help="synth: comma-separated drawn card styles")
     p.add_argument("--photos", type=int, default=400, help="synth: twin rack photos (13 crops each)")

@@ -107,25 +107,34 @@ class RackCorners:
 
 
 class CornerClassifier:
-    """``cards-corners.onnx``: [N, 3, h, w] RGB in [0, 1] in, [N, 52] card probabilities out
-    (DETECTOR_CLASSES order). Its metadata names the view it reads (``view``; none: the index)."""
+    """``cards-corners.onnx``: for each of its views (metadata ``view``: names, comma-separated;
+    none: the index) an input of [N, 3, h, w] RGB crops in [0, 1] named as the view, and [N, 52]
+    card probabilities out (DETECTOR_CLASSES order): with several views, the normalised product
+    of each view's net's probabilities."""
 
     def __init__(self, path: str | Path = SHIPPED_CORNERS, runtime: str = "opencv"):
         from .inference import existing, open_net, read_metadata
 
         self.path = existing(Path(path), "corner classifier")
-        meta, hw = read_metadata(self.path)
-        self.view = VIEWS.get(meta.get("view", INDEX_VIEW.name))
-        if meta.get("task") != "card-corners" or self.view is None or hw != self.view.size_px[::-1]:
-            raise ConfigError(f"{self.path}: not a card-corner classifier (task card-corners, a view of "
-                              f"{', '.join(VIEWS)} and its input size)")
+        meta = read_metadata(self.path)[0]
+        names = meta.get("view", INDEX_VIEW.name).split(",")
+        self.views = [VIEWS[n] for n in names if n in VIEWS]
+        sizes = list(meta["inputs"].values())
+        if meta.get("task") != "card-corners" or len(self.views) != len(names) or sizes != [
+                v.size_px[::-1] for v in self.views]:
+            raise ConfigError(f"{self.path}: not a card-corner classifier (task card-corners, views of "
+                              f"{', '.join(VIEWS)} with their input sizes)")
         self.net = open_net(self.path, runtime)
         self._lock = threading.Lock()
 
-    def probabilities(self, crops: np.ndarray) -> np.ndarray:
-        blob = cv2.dnn.blobFromImages(list(crops), 1 / 255.0, swapRB=True)
+    def probabilities(self, crops) -> np.ndarray:
+        """[N, 52] from the crops of each view (a list in the order of ``views``; one array for
+        one view)."""
+        crops = [crops] if isinstance(crops, np.ndarray) else list(crops)
+        blobs = {v.name: cv2.dnn.blobFromImages(list(c), 1 / 255.0, swapRB=True) for v, c in zip(self.views, crops)}
         with self._lock:
-            return np.asarray(self.net.run(blob), np.float32).reshape(len(crops), len(DETECTOR_CLASSES))
+            out = self.net.run(blobs if len(blobs) > 1 else next(iter(blobs.values())))
+        return np.asarray(out, np.float32).reshape(len(crops[0]), len(DETECTOR_CLASSES))
 
 
 def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure: float,

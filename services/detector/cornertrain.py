@@ -25,9 +25,9 @@ from torch.nn import functional as F
 from services.core.cards import DETECTOR_CLASSES, parse_card
 from services.core.errors import ConfigError
 from .cornerdata import crops_view, load_corner_crops
-from .corners import View
+from .corners import INDEX_VIEW, VIEWS
 from .model import card_probabilities, conv
-from .train import _lr_at, _read_init, update_ema, write_logs, write_metadata
+from .train import _lr_at, update_ema, write_logs, write_metadata
 
 SERIES = (("loss", (200, 0, 0), True), ("accuracy", (0, 160, 0), False), ("confident_wrong", (0, 0, 200), False))
 FINETUNE_WARMUP = 20  # steps: a trained classifier needs only a short warm-up
@@ -70,25 +70,59 @@ class CornerNet(nn.Module):
 
 
 class _Exported(nn.Module):
-    def __init__(self, net: CornerNet):
+    """Each view's net on its own input; the normalised product of their card probabilities."""
+
+    def __init__(self, nets: dict[str, CornerNet]):
         super().__init__()
-        self.net = net
+        self.nets = nn.ModuleDict(nets)
 
-    def forward(self, x):
-        return card_probabilities(*self.net(x))
+    def forward(self, *crops):
+        p = torch.stack([card_probabilities(*net(x)) for net, x in zip(self.nets.values(), crops)]).prod(0)
+        return p / p.sum(1, keepdim=True)
 
 
-def export_corners(net: CornerNet, path: Path, view: View, extra: dict | None = None) -> Path:
+def export_corners(nets: dict[str, CornerNet], path: Path, extra: dict | None = None) -> Path:
+    """``path`` (.onnx) reading the crops of each view of ``nets`` (by view name), and the nets'
+    weights beside it (.pt) for fine-tuning."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    w, h = view.size_px
-    torch.onnx.export(_Exported(copy.deepcopy(net).eval()), torch.zeros(13, 3, h, w), str(path), dynamo=False,
-                      opset_version=17, input_names=["crops"], output_names=["cards"],
-                      dynamic_axes={"crops": {0: "n"}, "cards": {0: "n"}})
+    views = [VIEWS[name] for name in nets]
+    exported = _Exported({name: copy.deepcopy(net).eval() for name, net in nets.items()})
+    torch.onnx.export(exported, tuple(torch.zeros(13, 3, v.size_px[1], v.size_px[0]) for v in views), str(path),
+                      dynamo=False, opset_version=17, input_names=[v.name for v in views], output_names=["cards"],
+                      dynamic_axes={**{v.name: {0: "n"} for v in views}, "cards": {0: "n"}})
+    torch.save({"views": {name: net.state_dict() for name, net in nets.items()},
+                "width": next(iter(nets.values())).width, **(extra or {})}, path.with_suffix(".pt"))
+    names = ",".join(v.name for v in views)
     return write_metadata(path, {"task": "card-corners", "names": str({i: n for i, n in enumerate(DETECTOR_CLASSES)}),
-                                 "imgsz": str([h, w]), "view": view.name,
-                                 "description": f"rack slot crop ({view.name}) -> 52 card probabilities (DETECTOR_CLASSES order)"},
+                                 "imgsz": str([list(v.size_px[::-1]) for v in views] if len(views) > 1 else
+                                              list(views[0].size_px[::-1])), "view": names,
+                                 "description": f"rack slot crops ({names}) -> 52 card probabilities (DETECTOR_CLASSES order)"},
                           extra)
+
+
+def corner_nets(path: str | Path) -> dict[str, dict]:
+    """The weights by view name of a corner classifier (its .pt, or the .onnx with its .pt beside)."""
+    path = Path(path)
+    pt = path.with_suffix(".pt") if path.suffix == ".onnx" else path
+    if not pt.exists():
+        raise ConfigError(f"{path}: no corner-classifier weights (expected {pt})")
+    state = torch.load(pt, map_location="cpu", weights_only=False)
+    if "views" in state:
+        return state["views"]
+    return {INDEX_VIEW.name: state["ema"] if "ema" in state else state}  # written before views were named
+
+
+def combine_corners(paths, out: str | Path) -> Path:
+    """One classifier reading every view of the classifiers at ``paths`` (each view once)."""
+    nets: dict[str, CornerNet] = {}
+    for path in paths:
+        for name, weights in corner_nets(path).items():
+            if name in nets:
+                raise ConfigError(f"{path}: a second classifier of the {name} view")
+            nets[name] = CornerNet(weights["head.3.weight"].shape[1] // 6)
+            nets[name].load_state_dict(weights)
+    return export_corners(nets, Path(out), {"combined": ",".join(map(str, paths))})
 
 
 # --- data ------------------------------------------------------------------------------------
@@ -142,7 +176,9 @@ def train_corners(s: CornerSettings, log=print) -> dict:
     vals = {Path(v).name: load_corner_crops([v])[:2] for v in s.val}
     net = CornerNet(s.width)
     if s.init:
-        weights = _read_init(s.init)[0]
+        weights = corner_nets(s.init).get(view.name)
+        if weights is None:
+            raise ConfigError(f"{s.init}: no net of the {view.name} view the crops show")
         if weights["head.3.weight"].shape[1] != 6 * s.width:
             raise ConfigError(f"{s.init}: a classifier of another width than --width {s.width}")
         net.load_state_dict(weights)
@@ -198,8 +234,8 @@ def train_corners(s: CornerSettings, log=print) -> dict:
         if budget_s and time.time() - started >= budget_s:
             break
     wall_s = round(time.time() - started, 1)
-    onnx_path = export_corners(ema, out / "cards-corners.onnx", view, {"train_wall_s": wall_s, "epochs": len(history), **s.extra})
-    torch.save({"ema": ema.state_dict(), "width": s.width, "train_wall_s": wall_s}, out / "cards-corners.pt")
+    onnx_path = export_corners({view.name: ema}, out / "cards-corners.onnx", {"train_wall_s": wall_s, "epochs": len(history),
+                                                                            **s.extra})
     return {"onnx": str(onnx_path), "history": history, "train_wall_s": wall_s}
 
 

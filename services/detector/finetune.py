@@ -51,8 +51,9 @@ def _scores(model: Model, sets: dict[str, Path]) -> dict[str, float]:
 
 
 def _corner_data(work: Path, deck, known: tuple, data: DeckData, seed: int, view) -> dict[str, Path]:
-    """Crops of the classifier's ``view``: to train on (the new deck's faces and rack photos), to
-    replay (the known decks' faces), and fresh held-out rack photos of each for the figures."""
+    """Crops of one of the classifier's views: to train on (the new deck's faces and rack photos),
+    to replay (the known decks' faces), and fresh held-out rack photos of each for the figures
+    (the same seeds for every view: the same cards, photos and crops' places)."""
     from functools import partial
     from .cornerdata import write_corner_crops, write_face_crops
 
@@ -64,16 +65,18 @@ def _corner_data(work: Path, deck, known: tuple, data: DeckData, seed: int, view
             "known decks": rack(work / "corners-held-out-known", data.held_out_photos, seed + 9, known)}
 
 
-def _corner_scores(classifier: str | Path, crops: dict[str, Path]) -> dict[str, float]:
-    """The corner classifier's accuracy on the held-out crops of the new deck and of the known decks."""
+def _corner_scores(classifier: str | Path, crops: dict[str, dict[str, Path]]) -> dict[str, float]:
+    """The corner classifier's accuracy on the held-out crops (of each of its views) of the new
+    deck and of the known decks."""
     from .cornerdata import load_corner_crops
     from .corners import CornerClassifier
 
     net = CornerClassifier(classifier)
     scores = {}
-    for name in [k for k in crops if k not in TRAINING_CROPS]:
-        images, classes, _ = load_corner_crops([crops[name]])
-        scores[name] = round(float((net.probabilities(images).argmax(1) == classes).mean()), 4)
+    for name in [k for k in next(iter(crops.values())) if k not in TRAINING_CROPS]:
+        views = [load_corner_crops([crops[v.name][name]]) for v in net.views]
+        probs = net.probabilities([images for images, _, _ in views])
+        scores[name] = round(float((probs.argmax(1) == views[0][1]).mean()), 4)
     return scores
 
 
@@ -85,7 +88,7 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     in ``out``."""
     from sim.photos import write_twin_dataset
     from .corners import CornerClassifier
-    from .cornertrain import CornerSettings, train_corners
+    from .cornertrain import CornerSettings, combine_corners, train_corners
     from .train import TrainSettings, export_checkpoint, train
 
     started = time.time()
@@ -103,7 +106,8 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     held_out = {deck.name: work / "held-out-deck", "known decks": work / "held-out-known"}
     write_yolo_dataset(held_out[deck.name], data.held_out, seed + 3, (deck,), progress=False)
     write_yolo_dataset(held_out["known decks"], data.held_out, seed + 4, known, progress=False)
-    crops = _corner_data(work, deck, known, data, seed, CornerClassifier(corners).view)
+    views = CornerClassifier(corners).views
+    crops = {v.name: _corner_data(work / f"{v.name}-crops", deck, known, data, seed, v) for v in views}
     before = _scores(Model(model), held_out)
     corners_before = _corner_scores(corners, crops)
     log(f"before: {json.dumps(before)}, corner accuracy {json.dumps(corners_before)}")
@@ -116,14 +120,18 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
                              model_name="cards-detector", freeze_norm=True, extra={"finetuned_on": deck.name})
     result = train(settings, log=lambda *_: None)
     rack = export_checkpoint(Path(out) / "last.pt", Path(out) / "cards-detector-rack.onnx", RACK_HW)
-    corner_run = train_corners(CornerSettings(train=[str(crops[k]) for k in TRAINING_CROPS], val=[], out=str(Path(out) / "corners"),
-                                              epochs=1000, lr=1e-3, seed=seed, init=corners, minutes=corner_min,
-                                              extra={"finetuned_on": deck.name}), log=lambda *_: None)
+    corner_runs = [train_corners(CornerSettings(train=[str(crops[v.name][k]) for k in TRAINING_CROPS], val=[],
+                                                out=str(Path(out) / f"corners-{v.name}"), epochs=1000, lr=1e-3, seed=seed,
+                                                init=corners, minutes=corner_min / len(views),
+                                                extra={"finetuned_on": deck.name}), log=lambda *_: None) for v in views]
+    corners_onnx = combine_corners([r["onnx"] for r in corner_runs], Path(out) / "corners" / "cards-corners.onnx") \
+        if len(views) > 1 else Path(corner_runs[0]["onnx"])
     after = _scores(Model(result["onnx"]), held_out)
-    report = {"onnx": result["onnx"], "rack_onnx": str(rack), "corners_onnx": corner_run["onnx"], "deck": deck.name,
+    report = {"onnx": result["onnx"], "rack_onnx": str(rack), "corners_onnx": str(corners_onnx), "deck": deck.name,
               "before": before, "after": after, "corners_before": corners_before,
-              "corners_after": _corner_scores(corner_run["onnx"], crops),
-              "steps": result["history"][-1]["steps"], "train_wall_s": result["train_wall_s"] + corner_run["train_wall_s"],
+              "corners_after": _corner_scores(corners_onnx, crops),
+              "steps": result["history"][-1]["steps"],
+              "train_wall_s": result["train_wall_s"] + sum(r["train_wall_s"] for r in corner_runs),
               "wall_s": round(time.time() - started, 1)}
     (Path(out) / "finetune.json").write_text(json.dumps(report, indent=1))
     return report

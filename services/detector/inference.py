@@ -43,7 +43,8 @@ def existing(path: Path, what: str) -> Path:
 
 
 def read_metadata(path: Path) -> tuple[dict, tuple[int, int] | None]:
-    """(metadata_props, input (h, w) when fixed) of an ONNX file."""
+    """(metadata_props and ``inputs``: each input's (h, w) by name, the first input's (h, w) when
+    fixed) of an ONNX file."""
     import onnx
 
     try:
@@ -51,9 +52,12 @@ def read_metadata(path: Path) -> tuple[dict, tuple[int, int] | None]:
     except Exception as exc:  # onnx raises DecodeError, OSError, ... for a file that is not a model
         raise ConfigError(f"{path}: not an ONNX model ({str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__})") from None
     meta = {p.key: p.value for p in model.metadata_props}
-    dims = [d.dim_value for d in model.graph.input[0].type.tensor_type.shape.dim]
-    hw = (dims[2], dims[3]) if len(dims) == 4 and dims[2] > 0 and dims[3] > 0 else None
-    return meta, hw
+    sizes = {}
+    for graph_input in model.graph.input:
+        dims = [d.dim_value for d in graph_input.type.tensor_type.shape.dim]
+        sizes[graph_input.name] = (dims[2], dims[3]) if len(dims) == 4 and dims[2] > 0 and dims[3] > 0 else None
+    meta["inputs"] = sizes
+    return meta, next(iter(sizes.values()), None)
 
 
 def parse_names(text: str) -> list[str]:
@@ -72,8 +76,10 @@ class _OpenCVNet:
     def __init__(self, path: Path):
         self.net = cv2.dnn.readNetFromONNX(str(path))
 
-    def run(self, blob: np.ndarray) -> np.ndarray:
-        self.net.setInput(blob)
+    def run(self, blob) -> np.ndarray:
+        """The output for one input's ``blob``, or for a dict of blobs by input name."""
+        for name, value in (blob.items() if isinstance(blob, dict) else [("", blob)]):
+            self.net.setInput(value, name)
         return self.net.forward()
 
 
@@ -86,8 +92,8 @@ class _OrtNet:
         self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         self.input = self.session.get_inputs()[0].name
 
-    def run(self, blob: np.ndarray) -> np.ndarray:
-        return self.session.run(None, {self.input: blob})[0]
+    def run(self, blob) -> np.ndarray:
+        return self.session.run(None, blob if isinstance(blob, dict) else {self.input: blob})[0]
 
 
 def open_net(path: Path, runtime: str):

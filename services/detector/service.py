@@ -21,7 +21,7 @@ from services.core.config import CellConfig
 from services.core.errors import BadRequest, DetectionFailed
 from services.core.zservice import Binary, Client, Service
 from .annotate import annotate
-from .corners import INDEX_VIEW, SHIPPED_CORNERS, CornerClassifier, RackCorners, arbitrate, registration
+from .corners import SHIPPED_CORNERS, CornerClassifier, RackCorners, arbitrate, registration
 from .decode import Detections
 from .filters import RackRead, assign_slots, in_bands, one_per_corner, read_rack
 from .inference import SHIPPED_DECKS_RACK_MODEL, Model
@@ -55,7 +55,8 @@ class RackReader:
                                              CornerClassifier(settings.corners or SHIPPED_CORNERS, settings.runtime))
         geometry = Geometry(config.cell)
         intrinsics = config.camera.intrinsics
-        self.corners = RackCorners(geometry, intrinsics, self.corner_classifier.view if self.corner_classifier else INDEX_VIEW)
+        self.corners = RackCorners(geometry, intrinsics)  # where an index unseen is shown
+        self.views = [RackCorners(geometry, intrinsics, v) for v in self.corner_classifier.views] if self.corner_classifier else []
         self.slot_pixels = geometry.slot_index_pixels(intrinsics)
         self.bands = list(settings.y_bands) or geometry.index_bands(intrinsics)
         rows = config.calibration.camera_to_base
@@ -94,7 +95,7 @@ class RackReader:
         corners = one_per_corner(candidates)
         centres = (corners.boxes[:, :2] + corners.boxes[:, 2:]) / 2
         offset = registration(centres, assign_slots(corners, self.slot_pixels), self.slot_pixels)
-        probs = self.corner_classifier.probabilities(self.corners.crops(image, offset))
+        probs = self.corner_classifier.probabilities([view.crops(image, offset) for view in self.views])
         settings = self.config.detector
         cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, settings.corner_alone)
         if problem is None:  # each card in the detector's box, or the crop's where it found none
