@@ -58,15 +58,21 @@ def test_the_corner_check_reads_each_slot_alone_or_with_the_detectors_own_card_a
     problem = arbitrate(under, np.concatenate([slots, [7]]), probs, 0.5)[2]
     assert problem.startswith(f"slot 7: the detector read {DETECTOR_CLASSES[other]}")
     # a classifier sure enough reads the slot alone, in the box the detector drew there
-    sure_of_7 = float(probs[7].max())
+    sure_of_7 = min(float(probs[7].max()), 0.999)  # (alone 1: never alone)
     cards_read, boxes, problem = arbitrate(wrong, slots, probs, 0.5, alone=sure_of_7)
     assert problem is None and cards_read[7] == truth[7] and slots[boxes[7]] == 7 and misread[boxes[7]] == other
     assert arbitrate(wrong, slots, probs, 0.5, alone=sure_of_7 + 1e-3)[2].startswith("slot 7: the detector read")
+    # ... unless it gives the detector's card more than the veto
+    given = float(probs[7, other])
+    assert arbitrate(wrong, slots, probs, 0.5, alone=sure_of_7, veto=given)[2] is None
+    assert arbitrate(wrong, slots, probs, 0.5, alone=sure_of_7, veto=given - 1e-6)[2] == (
+        f"slot 7: the detector read {DETECTOR_CLASSES[other]}, the corner check reads {cards[7]} "
+        f"({probs[7].max():.2f}) but gives {DETECTOR_CLASSES[other]} {given:.3f} > {given - 1e-6:.3f}")
     empty = np.flatnonzero(slots != 3)  # no index found at a corner: read only by a classifier sure enough alone
     unseen = candidates.take(empty), slots[empty], probs, 0.5
     assert arbitrate(*unseen)[2] == "slot 3: no corner index found"
     assert arbitrate(*unseen, alone=float(probs[3].max()) + 1e-3)[2] == "slot 3: no corner index found"
-    cards_read, boxes, problem = arbitrate(*unseen, alone=float(probs[3].max()))
+    cards_read, boxes, problem = arbitrate(*unseen, alone=min(float(probs[3].max()), 0.999))
     assert problem is None and cards_read.tolist() == truth.tolist() and boxes[3] == -1 and (boxes >= 0).sum() == 12
     few = np.flatnonzero(slots >= 7)  # indices found in 6 slots only: the crops are not registered enough
     assert arbitrate(candidates.take(few), slots[few], probs, 0.5, alone=0.0)[2] == "slot 0: no corner index found"
@@ -187,7 +193,8 @@ def test_no_fonts_is_refused_naming_where_they_were_looked_for(tmp_path):
 
 def test_a_short_training_run_learns_writes_its_curves_combines_with_another_view_and_resumes(tmp_path):
     from services.detector.cornerdata import write_face_crops
-    from services.detector.cornertrain import CornerSettings, combine_corners, resume_corner_settings, train_corners
+    from services.detector.cornertrain import (CornerNet, CornerSettings, combine_corners, corner_nets, export_corners,
+                                               resume_corner_settings, train_corners)
 
     face = VIEWS["face"]
     data = write_face_crops(tmp_path / "faces", 256, 3, (resolve_deck("classic"),), progress=False, view=face)
@@ -198,11 +205,14 @@ def test_a_short_training_run_learns_writes_its_curves_combines_with_another_vie
         assert (tmp_path / "run" / name).exists()
     trained = CornerClassifier(first["onnx"])  # it reads the view it was trained on
     assert trained.views == [face] and trained.probabilities(np.zeros((1, 60, 80, 3), np.uint8)).shape == (1, 52)
-    combined = CornerClassifier(combine_corners([SHIPPED_CORNERS, first["onnx"]], tmp_path / "both.onnx"))
+    index = CornerNet()
+    index.load_state_dict(corner_nets(SHIPPED_CORNERS)["index"])  # the shipped classifier's index net alone
+    index_only = export_corners({"index": index}, tmp_path / "index.onnx")
+    combined = CornerClassifier(combine_corners([index_only, first["onnx"]], tmp_path / "both.onnx"))
     assert combined.views == [INDEX_VIEW, face]
     rng = np.random.default_rng(1)
     crops = [rng.integers(0, 255, (4, *v.size_px[::-1], 3), dtype=np.uint8) for v in combined.views]
-    product = CornerClassifier(SHIPPED_CORNERS).probabilities(crops[0]) * trained.probabilities(crops[1])
+    product = CornerClassifier(index_only).probabilities(crops[0]) * trained.probabilities(crops[1])
     assert np.allclose(combined.probabilities(crops), product / product.sum(1, keepdims=True), atol=1e-4)
     with pytest.raises(ConfigError, match="a second classifier of the face view"):
         combine_corners([first["onnx"], first["onnx"]], tmp_path / "twice.onnx")
@@ -214,8 +224,8 @@ def test_a_short_training_run_learns_writes_its_curves_combines_with_another_vie
 
 def test_a_deck_held_out_of_training_is_read_right_where_the_detector_alone_misreads_it():
     """warwick is held out of every training stage: on these twin photos the real-deck detector
-    alone accepts wrong reads, and with the corner check every card is read right (most slots by
-    the classifier alone, the detector's card being another)."""
+    alone accepts wrong reads, and with the corner check no wrong read is accepted and nearly every
+    photo is read right (most slots by the classifier alone, the detector's card being another)."""
     from services.detector.inference import SHIPPED_DECKS_RACK_MODEL, Model
     from tests.test_decks import SHARED_DECKS
 
@@ -223,12 +233,14 @@ def test_a_deck_held_out_of_training_is_read_right_where_the_detector_alone_misr
     model = Model(SHIPPED_DECKS_RACK_MODEL)
     alone = RackReader(replace(config, detector=replace(config.detector, corners="off")), model)
     checked = RackReader(config, model)
-    deck, wrong_alone = resolve_deck(str(SHARED_DECKS / "warwick")), 0
+    deck, wrong_alone, read = resolve_deck(str(SHARED_DECKS / "warwick")), 0, 0
     for seed in range(49, 54):
         photo, cards = twin_rack_photo(seed, deck=deck)
         truth = [str(c) for c in cards]
         reply = alone.read(photo)[0]
         wrong_alone += reply["ok"] and [c["card"] for c in reply["cards"]] != truth
         reply = checked.read(photo)[0]
-        assert reply["ok"] and [c["card"] for c in reply["cards"]] == truth, (seed, reply["problem"])
-    assert wrong_alone >= 3
+        assert not reply["ok"] or [c["card"] for c in reply["cards"]] == truth, seed
+        assert reply["ok"] or reply["problem"].startswith("slot "), reply["problem"]
+        read += reply["ok"]
+    assert wrong_alone >= 3 and read >= 4

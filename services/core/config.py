@@ -171,12 +171,14 @@ class DetectorConfig:
     # unsure card costs another photo, never a wrong card played
     accept_confidence: Fraction = 0.5
     # The second look (services/detector/corners.py): each slot's card is the corner classifier's
-    # read of its corner crop: at least ``corner_alone`` probable, or, where the detector found an
-    # index, at least ``corner_sure`` and the detector's own card there (``corner_alone`` 1:
-    # always the detector's too); "" = the shipped classifier, "off" = the detector alone (the paper's rule)
+    # read of its crops: at least ``corner_sure`` probable and the detector's own card there, or
+    # alone at least ``corner_alone`` probable, giving the detector's other card there at most
+    # ``corner_veto`` (``corner_alone`` 1: always the detector's too); "" = the shipped
+    # classifier, "off" = the detector alone (the paper's rule)
     corners: str = ""
     corner_sure: Fraction = 0.3
     corner_alone: Fraction = 0.85
+    corner_veto: Fraction = 0.02
     # The rows of the rack's visible corner indices in the photo, as [y_min, y_max] pixel bands.
     y_bands: tuple[tuple[float, float], ...] = ()
     annotated_dir: str = "runs/detector"

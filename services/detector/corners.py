@@ -138,13 +138,15 @@ class CornerClassifier:
 
 
 def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure: float,
-              alone: float = 1.0) -> tuple[np.ndarray, np.ndarray, str | None]:
-    """The corner classifier reads each slot: its best card, taken when it is at least ``alone``
-    probable, or, where the detector found an index, at least ``sure`` and the detector's own (most
-    confident) card at that corner too (``alone`` 1: never without the detector). A slot with no
-    index found is read only where the crops are registered on the indices of most slots
-    (REGISTERED_SLOTS). Returns per slot (13, slot order) the card and the detector's most
-    confident box there (-1 where it found none), and None, or what was wrong."""
+              alone: float = 1.0, veto: float = 1.0) -> tuple[np.ndarray, np.ndarray, str | None]:
+    """The corner classifier reads each slot: its best card, taken where the detector's own (most
+    confident) card at that corner is the same and the classifier at least ``sure``; else alone,
+    when at least ``alone`` probable (``alone`` 1: never) and, where the detector read another
+    card, giving that card at most ``veto`` (a detector sure of the right card is often there when
+    the classifier is wrong). A slot with no index found is read only where the crops are
+    registered on the indices of most slots (REGISTERED_SLOTS). Returns per slot (13, slot order)
+    the card and the detector's most confident box there (-1 where it found none), and None, or
+    what was wrong."""
     cards, boxes = probs.argmax(1), np.full(13, -1, np.int64)
     registered = len(np.unique(slots)) >= REGISTERED_SLOTS
     for slot in range(13):
@@ -152,17 +154,23 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
         p = float(probs[slot, best])
         if len(here):
             boxes[slot] = here[np.argmax(candidates.scores[here])]
-        if alone < 1 and p >= alone and (len(here) or registered):
+        seen = int(candidates.classes[boxes[slot]]) if len(here) else -1
+        sure_alone = alone < 1 and p >= alone
+        if seen == best and p >= sure:
             continue
-        if not len(here):
+        if not len(here) and not (registered and sure_alone):
             return cards, boxes, f"slot {slot}: no corner index found"
-        seen = int(candidates.classes[boxes[slot]])
-        if p >= sure and seen == best:
-            continue
         if p < sure:
             return cards, boxes, f"slot {slot}: the corner check is unsure ({DETECTOR_CLASSES[best]} {p:.2f} < {sure:.2f})"
-        return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
-                              f"{DETECTOR_CLASSES[best]} ({p:.2f} < {alone:.2f} to read it alone)")
+        if seen < 0:
+            continue  # sure enough alone where no index was found
+        if not sure_alone:
+            return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
+                                  f"{DETECTOR_CLASSES[best]} ({p:.2f} < {alone:.2f} to read it alone)")
+        if probs[slot, seen] > veto:
+            return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
+                                  f"{DETECTOR_CLASSES[best]} ({p:.2f}) but gives {DETECTOR_CLASSES[seen]} "
+                                  f"{probs[slot, seen]:.3f} > {veto:.3f}")
     for card in np.unique(cards):
         twice = np.flatnonzero(cards == card)
         if len(twice) > 1:

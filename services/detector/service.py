@@ -97,7 +97,8 @@ class RackReader:
         offset = registration(centres, assign_slots(corners, self.slot_pixels), self.slot_pixels)
         probs = self.corner_classifier.probabilities([view.crops(image, offset) for view in self.views])
         settings = self.config.detector
-        cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, settings.corner_alone)
+        cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, settings.corner_alone,
+                                         settings.corner_veto)
         if problem is None:  # each card in the detector's box, or the crop's where it found none
             read = Detections(np.zeros((13, 4), np.float32), probs[np.arange(13), cards], cards)
             seen = np.flatnonzero(boxes >= 0)
