@@ -73,9 +73,10 @@ def sample_photo(deck: str) -> np.ndarray:
         twin.close()
 
 
-def read_times(path: Path, photo: np.ndarray, runs: int = 60) -> dict[str, dict[str, float]]:
+def read_times(path: Path, photo: np.ndarray, runs: int = 60, other: str = "") -> dict[str, dict[str, float]]:
     """Per runtime, on the same files: median ms of a whole rack read with the corner check and
-    without, of the detector's bare forward, and of the corner classifier on the 13 crops."""
+    without, of the detector's bare forward, and of the corner classifier on the 13 crops (and of
+    a read checked by ``other``, another classifier, where given)."""
     from services.detector.corners import SHIPPED_CORNERS, CornerClassifier
 
     config = CellConfig()
@@ -85,11 +86,14 @@ def read_times(path: Path, photo: np.ndarray, runs: int = 60) -> dict[str, dict[
         model = Model(path, runtime=runtime)
         corners = CornerClassifier(SHIPPED_CORNERS, runtime)
         checked, alone = RackReader(config, model, corners), RackReader(off, model)
+        peer = RackReader(config, model, CornerClassifier(other, runtime)) if other else None
         blob = cv2.dnn.blobFromImage(np.zeros((*model.input_hw, 3), np.uint8), 1 / 255.0, swapRB=True)
         crops = [np.zeros((13, *view.size_px[::-1], 3), np.uint8) for view in corners.views]
-        times: dict[str, list] = {"checked": [], "alone": [], "bare": [], "corners": []}
+        times: dict[str, list] = {"checked": [], "alone": [], "bare": [], "corners": [], "other": []}
         for _ in range(runs):
             times["checked"].append(checked.read(photo)[0]["ms"])
+            if peer:
+                times["other"].append(peer.read(photo)[0]["ms"])
             times["alone"].append(alone.read(photo)[0]["ms"])
             t = time.perf_counter()
             model.net.run(blob)
@@ -97,7 +101,7 @@ def read_times(path: Path, photo: np.ndarray, runs: int = 60) -> dict[str, dict[
             t = time.perf_counter()
             corners.probabilities(crops)
             times["corners"].append((time.perf_counter() - t) * 1e3)
-        out[runtime] = {k: float(np.median(v)) for k, v in times.items()}
+        out[runtime] = {k: float(np.median(v)) for k, v in times.items() if v}
     return out
 
 
@@ -141,6 +145,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=2026)
     parser.add_argument("--table-photos", type=int, default=200, help="twin photos of the default table")
     parser.add_argument("--corners", default="", help="the corner classifier (default: the shipped one)")
+    parser.add_argument("--time-also", default="", metavar="ONNX", help="time a read checked by this classifier too")
     parser.add_argument("--skip-map", action="store_true", help="only the rack reads and the times")
     parser.add_argument("--skip-times", action="store_true", help="leave the runtime and service timings out")
     args = parser.parse_args()
@@ -149,10 +154,11 @@ def main() -> None:
 
     if not args.skip_times:
         photo = sample_photo(deck_spec(HELD_OUT_DECKS[0], decks_dir))
-        for runtime, t in read_times(rack_model.path, photo).items():
+        for runtime, t in read_times(rack_model.path, photo, other=args.time_also).items():
             print(f"rack read, {runtime}, input {rack_model.input_hw[1]}x{rack_model.input_hw[0]}: {t['checked']:.1f} ms p50 "
                   f"with the corner check, {t['alone']:.1f} ms without (strips, letterbox, forward, NMS, filters, slots); "
-                  f"bare forward {t['bare']:.1f} ms; the corner classifier on 13 crops {t['corners']:.1f} ms")
+                  f"bare forward {t['bare']:.1f} ms; the corner classifier on 13 crops {t['corners']:.1f} ms"
+                  + (f"; checked by {Path(args.time_also).name} instead {t['other']:.1f} ms" if args.time_also else ""))
         print(f"the service's detect verb through Zenoh (decode, read, annotate, encode, write, publish): "
               f"{service_ms(photo):.1f} ms p50 with {CellConfig().detector.runtime}")
 
