@@ -155,7 +155,7 @@ def test_a_start_while_the_journals_round_resumes_begins_no_second_round(tmp_pat
     assert resuming.wait(20) and wait_until(lambda: client.alive("conductor"), 10)
     with pytest.raises(RemoteError) as err:
         client.call("conductor", "start", {"seed": 2}, timeout=2)
-    assert err.value.code == "unknown_command"  # not yet open for commands
+    assert err.value.code == "not_ready" and "is starting" in err.value.message  # alive, not yet open for commands
     go_on.set()
     builder.join()
     conductor = started[0]

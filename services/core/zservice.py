@@ -16,7 +16,7 @@ from typing import Any, Callable
 import zenoh
 
 from .config import ZenohConfig
-from .errors import NoSuchService, PokerError, RemoteError, Timeout, UnknownCommand
+from .errors import NoSuchService, NotReady, PokerError, RemoteError, Timeout, UnknownCommand
 from .typed import Invalid, build
 
 JSON = zenoh.Encoding.APPLICATION_JSON
@@ -137,8 +137,11 @@ class Service:
             verb = str(query.key_expr).rsplit("/", 1)[-1]
             if verb in self._verbs:
                 return
-            there = ", ".join(sorted(self._verbs)) or "none yet"
-            error = UnknownCommand(f"{self.name} has no command {verb[:40]!r}; its commands: {there}")
+            if self._verbs:
+                error = UnknownCommand(f"{self.name} has no command {verb[:40]!r}; its commands: "
+                                       f"{', '.join(sorted(self._verbs))}")
+            else:  # alive but still starting (a restarted service): a caller waits, as for one not there
+                error = NotReady(f"{self.name} is starting: it serves no command yet")
             query.reply_err(_dumps(error.to_wire()), encoding=JSON)
 
     def event(self, name: str, body: dict) -> None:
