@@ -1,13 +1,14 @@
-"""The second look at a rack photo: each slot's upper-left corner, cut out with the cell geometry
-and read by a small classifier (``cards-corners.onnx``), independently of the detector.
+"""The second look at a rack photo: each slot's card cut out with the cell geometry in the views
+of a small classifier (``cards-corners.onnx``: the upper-left index, the card's upper half), and
+read by it independently of the detector.
 
 The detector is confidently wrong on glyphs it has never seen (MODEL_CARD.md); the classifier,
 trained on the crops alone, is far surer of them. A read of a printed deck is the classifier's,
 slot by slot, each card either very probable or the detector's own card at that corner too
-(:func:`arbitrate`); on empty slots the classifier was far from sure (MODEL_CARD.md). The cut is
+(:func:`arbitrate`); on empty slots the classifier was far from sure (MODEL_CARD.md). The cuts are
 placed by the geometry, registered on the photo by the detector's own boxes (their median offset
 from where the slots' indices should appear), so a nudged photo pose or a deck whose index sits a
-little off the nominal place still gives the classifier the index in the middle of its crop.
+little off the nominal place still gives the index view its index in the middle of its crop.
 """
 from __future__ import annotations
 
@@ -23,7 +24,6 @@ from services.core.cell import CARD_H, INDEX_CENTRE, Geometry
 from services.core.config import Intrinsics
 from services.core.errors import ConfigError
 from .decode import Detections
-
 
 
 @dataclass(frozen=True)
