@@ -91,8 +91,7 @@ def export_corners(nets: dict[str, CornerNet], path: Path, extra: dict | None = 
     torch.onnx.export(exported, tuple(torch.zeros(13, 3, v.size_px[1], v.size_px[0]) for v in views), str(path),
                       dynamo=False, opset_version=17, input_names=[v.name for v in views], output_names=["cards"],
                       dynamic_axes={**{v.name: {0: "n"} for v in views}, "cards": {0: "n"}})
-    torch.save({"views": {name: net.state_dict() for name, net in nets.items()},
-                "width": next(iter(nets.values())).width, **(extra or {})}, path.with_suffix(".pt"))
+    torch.save({"views": {name: net.state_dict() for name, net in nets.items()}, **(extra or {})}, path.with_suffix(".pt"))
     names = ",".join(v.name for v in views)
     return write_metadata(path, {"task": "card-corners", "names": str({i: n for i, n in enumerate(DETECTOR_CLASSES)}),
                                  "imgsz": str([list(v.size_px[::-1]) for v in views] if len(views) > 1 else
@@ -113,6 +112,11 @@ def corner_nets(path: str | Path) -> dict[str, dict]:
     return {INDEX_VIEW.name: state["ema"] if "ema" in state else state}  # written before views were named
 
 
+def net_width(weights: dict) -> int:
+    """The width of the CornerNet whose weights these are."""
+    return weights["head.3.weight"].shape[1] // 6
+
+
 def combine_corners(paths, out: str | Path) -> Path:
     """One classifier reading every view of the classifiers at ``paths`` (each view once)."""
     nets: dict[str, CornerNet] = {}
@@ -120,7 +124,7 @@ def combine_corners(paths, out: str | Path) -> Path:
         for name, weights in corner_nets(path).items():
             if name in nets:
                 raise ConfigError(f"{path}: a second classifier of the {name} view")
-            nets[name] = CornerNet(weights["head.3.weight"].shape[1] // 6)
+            nets[name] = CornerNet(net_width(weights))
             nets[name].load_state_dict(weights)
     return export_corners(nets, Path(out), {"combined": ",".join(map(str, paths))})
 
@@ -179,7 +183,7 @@ def train_corners(s: CornerSettings, log=print) -> dict:
         weights = corner_nets(s.init).get(view.name)
         if weights is None:
             raise ConfigError(f"{s.init}: no net of the {view.name} view the crops show")
-        if weights["head.3.weight"].shape[1] != 6 * s.width:
+        if net_width(weights) != s.width:
             raise ConfigError(f"{s.init}: a classifier of another width than --width {s.width}")
         net.load_state_dict(weights)
     ema = copy.deepcopy(net).eval()
