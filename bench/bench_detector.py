@@ -39,6 +39,7 @@ TRAINED_DECKS = ("aisleriot", "flying-high", "gdkcard-bonded", "gdkcard-bonded-f
 TRAINED_STYLES = ("classic", "modern", "serif", "bold")
 HELD_OUT_STYLES = ("complex",)
 SCENE_SEED = 880_000  # + the deck's position: seeds no training set used
+WRONG_READS_SHOWN = 5  # per deck and reader: the detector alone accepts dozens
 
 
 def deck_spec(name: str, decks_dir: Path) -> str:
@@ -73,35 +74,39 @@ def sample_photo(deck: str) -> np.ndarray:
         twin.close()
 
 
-def read_times(path: Path, photo: np.ndarray, runs: int = 60, other: str = "") -> dict[str, dict[str, float]]:
-    """Per runtime, on the same files: median ms of a whole rack read with the corner check and
-    without, of the detector's bare forward, and of the corner classifier on the 13 crops (and of
-    a read checked by ``other``, another classifier, where given)."""
+def read_times(path: Path, photo: np.ndarray, runs: int = 60, other: str = "") -> dict:
+    """Median ms on the same files, the runs interleaved: a whole rack read with the corner check
+    for each pair of runtimes (detector, classifier) and without it for each detector runtime; the
+    detector's bare forward and the classifier on 13 crops in each runtime; and a read checked by
+    ``other``, another classifier, in the configured runtimes (where given)."""
     from services.detector.corners import SHIPPED_CORNERS, CornerClassifier
 
     config = CellConfig()
     off = replace(config, detector=replace(config.detector, corners="off"))
-    out = {}
-    for runtime in RUNTIMES:
-        model = Model(path, runtime=runtime)
-        corners = CornerClassifier(SHIPPED_CORNERS, runtime)
-        checked, alone = RackReader(config, model, corners), RackReader(off, model)
-        peer = RackReader(config, model, CornerClassifier(other, runtime)) if other else None
-        blob = cv2.dnn.blobFromImage(np.zeros((*model.input_hw, 3), np.uint8), 1 / 255.0, swapRB=True)
-        crops = [np.zeros((13, *view.size_px[::-1], 3), np.uint8) for view in corners.views]
-        times: dict[str, list] = {"checked": [], "alone": [], "bare": [], "corners": [], "other": []}
-        for _ in range(runs):
-            times["checked"].append(checked.read(photo)[0]["ms"])
-            if peer:
-                times["other"].append(peer.read(photo)[0]["ms"])
-            times["alone"].append(alone.read(photo)[0]["ms"])
-            t = time.perf_counter()
-            model.net.run(blob)
-            times["bare"].append((time.perf_counter() - t) * 1e3)
-            t = time.perf_counter()
-            corners.probabilities(crops)
-            times["corners"].append((time.perf_counter() - t) * 1e3)
-        out[runtime] = {k: float(np.median(v)) for k, v in times.items() if v}
+    models = {r: Model(path, runtime=r) for r in RUNTIMES}
+    classifiers = {r: CornerClassifier(SHIPPED_CORNERS, r) for r in RUNTIMES}
+    readers = {("checked", (rd, rc)): RackReader(config, models[rd], classifiers[rc]) for rd in RUNTIMES for rc in RUNTIMES}
+    readers |= {("alone", rd): RackReader(off, models[rd]) for rd in RUNTIMES}
+    if other:
+        settings = config.detector
+        readers[("other", "")] = RackReader(config, models[settings.runtime], CornerClassifier(other, settings.corner_runtime))
+    blob = cv2.dnn.blobFromImage(np.zeros((*models[RUNTIMES[0]].input_hw, 3), np.uint8), 1 / 255.0, swapRB=True)
+    crops = [np.zeros((13, *view.size_px[::-1], 3), np.uint8) for view in classifiers[RUNTIMES[0]].views]
+    def timed(step) -> float:
+        t = time.perf_counter()
+        step()
+        return (time.perf_counter() - t) * 1e3
+
+    steps = {**{key: (lambda r=reader: r.read(photo)[0]["ms"]) for key, reader in readers.items()},  # the read, not its picture
+             **{("bare", r): (lambda m=m: timed(lambda: m.net.run(blob))) for r, m in models.items()},
+             **{("corners", r): (lambda c=c: timed(lambda: c.probabilities(crops))) for r, c in classifiers.items()}}
+    times: dict = {key: [] for key in steps}
+    for _ in range(runs):
+        for key, step in steps.items():
+            times[key].append(step())
+    out: dict = {}
+    for (kind, runtimes), values in times.items():
+        out.setdefault(kind, {})[runtimes] = float(np.median(values))
     return out
 
 
@@ -154,13 +159,19 @@ def main() -> None:
 
     if not args.skip_times:
         photo = sample_photo(deck_spec(HELD_OUT_DECKS[0], decks_dir))
-        for runtime, t in read_times(rack_model.path, photo, other=args.time_also).items():
-            print(f"rack read, {runtime}, input {rack_model.input_hw[1]}x{rack_model.input_hw[0]}: {t['checked']:.1f} ms p50 "
-                  f"with the corner check, {t['alone']:.1f} ms without (strips, letterbox, forward, NMS, filters, slots); "
-                  f"bare forward {t['bare']:.1f} ms; the corner classifier on 13 crops {t['corners']:.1f} ms"
-                  + (f"; checked by {Path(args.time_also).name} instead {t['other']:.1f} ms" if args.time_also else ""))
+        t = read_times(rack_model.path, photo, other=args.time_also)
+        settings = CellConfig().detector
+        print(f"rack read (input {rack_model.input_hw[1]}x{rack_model.input_hw[0]}; strips, letterbox, forward, NMS, "
+              f"filters, slots, crops, classifier), ms p50 with the corner check by runtime of the detector / "
+              f"the classifier: " + ", ".join(f"{rd} / {rc} {ms:.1f}" for (rd, rc), ms in t["checked"].items())
+              + f"; configured ({settings.runtime} / {settings.corner_runtime}) "
+              f"{t['checked'][(settings.runtime, settings.corner_runtime)]:.1f}")
+        print("  without the check: " + ", ".join(f"{r} {ms:.1f}" for r, ms in t["alone"].items())
+              + "; the detector's bare forward: " + ", ".join(f"{r} {ms:.1f}" for r, ms in t["bare"].items())
+              + "; the classifier on 13 crops: " + ", ".join(f"{r} {ms:.1f}" for r, ms in t["corners"].items())
+              + (f"; checked by {Path(args.time_also).name} instead {t['other']['']:.1f}" if args.time_also else ""))
         print(f"the service's detect verb through Zenoh (decode, read, annotate, encode, write, publish): "
-              f"{service_ms(photo):.1f} ms p50 with {CellConfig().detector.runtime}")
+              f"{service_ms(photo):.1f} ms p50 with {settings.runtime} / {settings.corner_runtime}")
 
     if not args.skip_map:
         print_table(f"held-out decks ({args.scenes} scenes each)", map_per_deck(model, HELD_OUT_DECKS, decks_dir, args.scenes))
@@ -205,7 +216,8 @@ def rack_reads(rack_model: Model, photos: int, seed: int, decks_dir: Path, corne
         for reader, r in rates.items():
             print(f"  twin rack photos of {name} ({per_deck}, random light), {reader}: first photo "
                   f"{r['first_photo_rate']:.1%}, within 3 {r['within_3_rate']:.1%}, wrong accepted {r['wrong_accepted']}"
-                  + (f"; e.g. {r['failures'][0]}" if r["failures"] else ""))
+                  + (f"; e.g. {r['failures'][0]}" if r["failures"] else "")
+                  + "".join(f"\n    accepted a wrong read: {w}" for w in r["wrong_reads"][:WRONG_READS_SHOWN]))
             totals[reader] += [r["first_photo_rate"] * per_deck, r["within_3_rate"] * per_deck, r["wrong_accepted"]]
     n = per_deck * len(HELD_OUT_DECKS)
     for reader, (first, within, wrong) in totals.items():

@@ -44,6 +44,9 @@ def test_missing_key(tmp_path):
 def test_bad_enum_value_lists_allowed(tmp_path):
     msg = bad(tmp_path, '[arm]\nbackend = "ros"\n')
     assert "arm.backend" in msg and "'sim'" in msg and "'modbus'" in msg
+    for key in ("runtime", "corner_runtime"):
+        msg = bad(tmp_path, f'[arm]\nbackend = "sim"\n[detector]\n{key} = "tensorrt"\n')
+        assert f"detector.{key}" in msg and "onnxruntime or opencv" in msg and "'tensorrt'" in msg
 
 
 def test_bad_type(tmp_path):

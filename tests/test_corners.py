@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from services.core.cards import DETECTOR_CLASSES
+from services.core.cards import DETECTOR_CLASSES, parse_card
 from services.core.cell import Geometry
 from services.core.config import CellConfig
 from services.core.decks import resolve_deck
@@ -80,6 +80,7 @@ def test_the_corner_check_reads_each_slot_alone_or_with_the_detectors_own_card_a
     twice = probs.copy()
     twice[2] = probs[5]
     both = candidates.take(np.concatenate([np.arange(len(candidates)), np.flatnonzero(slots == 5)]))
+    both.scores[len(candidates):] = 1.0  # the detector's best at slot 2 is slot 5's card too
     problem = arbitrate(both, np.concatenate([slots, np.full((slots == 5).sum(), 2)]), twice, 0.5)[2]
     assert problem == f"{cards[5]} read in slots 2 and 5"
 
@@ -212,7 +213,14 @@ def test_a_short_training_run_learns_writes_its_curves_combines_with_another_vie
     assert combined.views == [INDEX_VIEW, face]
     rng = np.random.default_rng(1)
     crops = [rng.integers(0, 255, (4, *v.size_px[::-1], 3), dtype=np.uint8) for v in combined.views]
-    product = CornerClassifier(index_only).probabilities(crops[0]) * trained.probabilities(crops[1])
+    # the product of the two, the face net's ranks counting face.rank_weight
+    cards = [parse_card(c) for c in DETECTOR_CLASSES]
+    by_rank, by_suit = (np.array([[getattr(c, key) == v for v in sorted({getattr(c, key) for c in cards})] for c in cards], float)
+                        for key in ("rank", "suit"))
+    seen = trained.probabilities(crops[1])  # P(rank) x P(suit): the marginals give each back
+    tempered = ((seen @ by_rank) ** face.rank_weight) @ by_rank.T * ((seen @ by_suit) @ by_suit.T)
+    product = CornerClassifier(index_only).probabilities(crops[0]) * tempered
+    assert face.rank_weight < 1
     assert np.allclose(combined.probabilities(crops), product / product.sum(1, keepdims=True), atol=1e-4)
     with pytest.raises(ConfigError, match="a second classifier of the face view"):
         combine_corners([first["onnx"], first["onnx"]], tmp_path / "twice.onnx")

@@ -60,9 +60,9 @@ def test_index_finder_agrees_with_the_measured_boxes():
         deck_means[folder.name] = float(np.mean(scores))
         agree += sum(s >= 0.7 for s in scores)
         total += len(scores)
-    assert agree / total >= 0.85, deck_means
-    good = [name for name, mean in deck_means.items() if mean >= 0.8]
-    assert len(good) >= 0.85 * len(deck_means), deck_means
+    assert agree / total >= 0.93, deck_means
+    # every deck, those whose suit sign touches a printed frame (nicu) included
+    assert min(deck_means.values()) >= 0.8, deck_means
 
 
 def test_boxes_come_from_the_finder_when_index_json_has_none(tmp_path):

@@ -291,7 +291,8 @@ def test_fine_tuning_keeps_the_models_width_and_refuses_to_narrow_it(tmp_path, c
 
 def test_onnx_runtime_and_opencv_dnn_read_the_same_model_alike(tmp_path):
     """The runtime switch: the same ONNX file through both runtimes gives the same detections, and
-    the service's reader uses the runtime the config names."""
+    the service's reader runs the detector and the corner classifier each in the runtime the
+    config names for it."""
     from dataclasses import replace
 
     from services.core.config import CellConfig
@@ -301,11 +302,11 @@ def test_onnx_runtime_and_opencv_dnn_read_the_same_model_alike(tmp_path):
 
     photo, cards = twin_rack_photo(5)
     reads = {}
-    for runtime in ("onnxruntime", "opencv"):
+    for runtime, other in (("onnxruntime", "opencv"), ("opencv", "onnxruntime")):
         config = CellConfig()
-        config = replace(config, detector=replace(config.detector, runtime=runtime))
+        config = replace(config, detector=replace(config.detector, runtime=runtime, corner_runtime=other))
         reader = RackReader(config)
-        assert reader.model.runtime == runtime
+        assert (reader.model.runtime, reader.corner_classifier.runtime) == (runtime, other)
         reads[runtime] = reader.read(photo)[0]
     a, b = reads["onnxruntime"], reads["opencv"]
     assert a["ok"] and [c["card"] for c in a["cards"]] == [c["card"] for c in b["cards"]] == [str(c) for c in cards]

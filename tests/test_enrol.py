@@ -49,8 +49,20 @@ def test_a_deck_with_a_bold_index_under_uneven_light_is_enrolled(tmp_path):
     faces = extract_faces(tmp_path / "photos", progress=False)
     assert len(faces) == 52 and _corner_error(faces["6H"][2], truth["6H"]) <= 2.0
     deck = load_deck_folder(enrol_photos(tmp_path / "photos", tmp_path / "deck", progress=False))
-    x0, y0, x1, y1 = deck.index_box_fraction(parse_card("KC"))
-    assert x0 < 0.1 and y0 < 0.1 and 0.1 < x1 < 0.3 and 0.15 < y1 < 0.4, (x0, y0, x1, y1)
+    assert len(deck.faces) == 52
+    # its suit signs touch a printed frame, and the table shows beyond its rounded corners: the
+    # finder took the frame with the suit, or the table's corner for the rank (127 px median, 3.9 now)
+    errors = _index_box_errors(tmp_path / "deck", SHARED_DECKS / "nicu")
+    assert errors["KC"] <= 5.0 and np.median(list(errors.values())) <= 5.0, sorted(errors.items(), key=lambda e: -e[1])[:8]
+
+
+def _index_box_errors(enrolled: Path, measured: Path) -> dict[str, float]:
+    """By card, the largest edge distance (face pixels) of the enrolled index box from the measured one."""
+    mine = json.loads((enrolled / "index.json").read_text())["index_boxes"]
+    theirs = json.loads((measured / "index.json").read_text())["index_boxes"]
+    w, h = FACE_PX
+    return {card: max(abs(a[0] - b[0]) * w, abs(a[2] - b[2]) * w, abs(a[1] - b[1]) * h, abs(a[3] - b[3]) * h)
+            for card, a, b in ((card, mine[card], theirs[card]) for card in mine)}
 
 
 def test_enrolled_deck_folder_loads_and_its_index_boxes_match_the_measured_ones(photos, tmp_path):
@@ -60,13 +72,8 @@ def test_enrolled_deck_folder_loads_and_its_index_boxes_match_the_measured_ones(
     assert len(deck.faces) == 52 and deck.face(full_deck()[0]).size == FACE_PX
     meta = json.loads((out / "index.json").read_text())
     assert meta["enrolled_from"]["AS"]["photo"] == "AS.jpg"
-    measured = json.loads((Path(resolve_deck("knoll").source) / "index.json").read_text())
-    w, h = FACE_PX
-    errors = []
-    for card, (x0, y0, x1, y1) in meta["index_boxes"].items():
-        m = measured["index_boxes"][card]
-        errors.append(max(abs(x0 - m[0]) * w, abs(x1 - m[2]) * w, abs(y0 - m[1]) * h, abs(y1 - m[3]) * h))
-    assert np.median(errors) <= 4.0 and np.mean(np.array(errors) <= 8.0) >= 0.85, sorted(errors)[-8:]  # 0.88 measured
+    errors = list(_index_box_errors(out, Path(resolve_deck("knoll").source)).values())
+    assert np.median(errors) <= 3.0 and np.mean(np.array(errors) <= 8.0) >= 0.85, sorted(errors)[-8:]  # 2.2 measured
     sheet = cv2.imread(str(out / "contact-sheet.png"))
     assert sheet is not None and sheet.shape[1] >= 13 * FACE_PX[0] // 2
 

@@ -161,10 +161,16 @@ class CameraConfig:
     stream_hz: Annotated[float, Range(0, 60)] = 0.0
 
 
+RUNTIMES = ("onnxruntime", "opencv")  # the ONNX runtimes a model can run in
+
+
 @dataclass(frozen=True)
 class DetectorConfig:
     model: str = ""  # an ONNX file or a shipped model's name; empty: the shipped real-deck rack model (cards-decks-rack)
-    runtime: str = "opencv"  # or "onnxruntime"; bench/bench_detector.py compares them (OpenCV DNN measured faster)
+    # the detector's and the corner classifier's runtimes, "opencv" (DNN) or "onnxruntime": each the
+    # one bench/bench_detector.py measured faster on its own model on a 2-core CPU
+    runtime: str = "opencv"
+    corner_runtime: str = "onnxruntime"
     confidence: Annotated[float, Range(0, 1, above=True)] = 0.1
     nms_iou: Annotated[float, Range(0, 1, above=True)] = 0.45
     # a read is accepted only when every one of its 13 cards is at least this confident: an
@@ -185,8 +191,9 @@ class DetectorConfig:
     max_image_pixels: Annotated[int, Range(1024, 400_000_000)] = 50_000_000  # a bigger photo is refused unread
 
     def check(self) -> None:
-        if self.runtime not in ("onnxruntime", "opencv"):
-            raise Invalid("runtime", f"expected onnxruntime or opencv, got {self.runtime!r}")
+        for key in ("runtime", "corner_runtime"):
+            if getattr(self, key) not in RUNTIMES:
+                raise Invalid(key, f"expected {' or '.join(RUNTIMES)}, got {getattr(self, key)!r}")
 
 
 class StrategyName(enum.Enum):

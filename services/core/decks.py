@@ -95,6 +95,9 @@ def _paper_colour(image: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     return np.median(paper, 0)
 
 
+ROUNDED_CORNER = 0.12  # of the card's width: the largest corner radius printed decks have
+
+
 def _ink(image: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     """Pixels of the top-left zone far from the paper colour, without the card's outline and
     frame lines (blobs lying mostly along the card's edge or spanning the zone)."""
@@ -103,14 +106,28 @@ def _ink(image: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     paper = _paper_colour(image, alpha)
     diff = np.abs(image[:zh, :zw].astype(np.int32) - paper).max(2)
     ink = ((diff > 70) & (alpha[:zh, :zw] > 127)).astype(np.uint8)
+    ink &= ~_frame_lines(ink)  # a suit sign touching a printed frame would go with the frame
     inside = cv2.copyMakeBorder((alpha > 127).astype(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     edge = cv2.distanceTransform(inside, cv2.DIST_L2, 3)[1:zh + 1, 1:zw + 1] < max(2.5, 0.03 * w)
+    # beyond the rounded corner: the table, where a face cut from a photo has it (no glyph is printed there)
+    r = ROUNDED_CORNER * w
+    y, x = np.mgrid[:zh, :zw]
+    edge |= (x < r) & (y < r) & ((x - r) ** 2 + (y - r) ** 2 > (r - max(2.5, 0.03 * w)) ** 2)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(ink, connectivity=8)
     on_edge = np.bincount(labels[edge], minlength=n) / np.maximum(stats[:, 4], 1)
     spans = (stats[:, 2] > 0.8 * zw) | (stats[:, 3] > 0.8 * zh)
     drop = (on_edge > 0.4) | spans
     drop[0] = True
     return ~drop[labels] & (ink > 0)
+
+
+def _frame_lines(ink: np.ndarray) -> np.ndarray:
+    """The straight runs of ``ink`` (0/1) longer than any glyph's stroke: frame lines and the
+    card's outline, widened by a pixel (their antialiased sides), as 0/1."""
+    zh, zw = ink.shape
+    runs = [cv2.morphologyEx(ink, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, size))
+            for size in ((1, max(3, zh // 2)), (max(3, int(0.8 * zw)), 1))]
+    return cv2.dilate(runs[0] | runs[1], np.ones((3, 3), np.uint8))
 
 
 def find_index_box(image: np.ndarray, alpha: np.ndarray) -> Box | None:

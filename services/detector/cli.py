@@ -23,6 +23,7 @@ from pathlib import Path
 from services.core.cli import service_or_command
 from services.core.errors import PokerError
 
+from .corners import VIEWS
 from .inference import SHIPPED_DECKS_RACK_MODEL, SHIPPED_MODEL as DEFAULT_MODEL
 
 
@@ -126,8 +127,6 @@ def _corners(args) -> int:
     if args.action == "synth":
         from .cornerdata import write_corner_crops, write_face_crops
 
-        from .corners import VIEWS
-
         view = VIEWS[args.view]
         if args.fonts:
             from .fontcorners import write_font_crops
@@ -164,7 +163,7 @@ def _corners(args) -> int:
     else:
         settings = CornerSettings(train=args.data, val=args.val or [], out=args.out, epochs=args.epochs, lr=args.lr,
                                   seed=args.seed, width=args.width, init=args.init, minutes=args.minutes or 0.0,
-                                  extra={"command": " ".join(sys.argv)})
+                                  zoom=args.zoom, extra={"command": " ".join(sys.argv)})
     return _report(train_corners(settings))
 
 
@@ -241,7 +240,7 @@ def _command(argv: list) -> int:
     p.add_argument("--faces", type=int, default=0, help="synth: this many crops made straight from the faces instead")
     p.add_argument("--fonts", type=int, default=0,
                    help="synth: this many crops of indices typeset with the machine's fonts instead (no --decks)")
-    p.add_argument("--view", choices=("index", "face"), default="index",
+    p.add_argument("--view", choices=tuple(VIEWS), default="index",
                    help="synth: what each crop shows: the top-left index, or the card's upper half (index and pips)")
     p.add_argument("--out", default="runs/train-corners", help="synth: the crops' folder; train: the run's folder")
     p.add_argument("--data", nargs="+", help="train: crop folders to train on")
@@ -253,6 +252,7 @@ def _command(argv: list) -> int:
     p.add_argument("--from", dest="init", help="train: fine-tune from this classifier (.onnx with its .pt, or .pt)")
     p.add_argument("--resume", metavar="LAST_PT", help="train: go on with a stopped run")
     p.add_argument("--minutes", type=float, help="train: wall-time budget of the steps")
+    p.add_argument("--zoom", type=float, default=1.1, help="train: scale the crops by up to this much either way")
     args = parser.parse_args(argv)
     try:
         return {"synth": _synth, "enrol": _enrol, "train": _train, "eval": _eval, "export": _export,

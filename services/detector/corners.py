@@ -29,11 +29,13 @@ from .decode import Detections
 @dataclass(frozen=True)
 class View:
     """Where a classifier looks on each rack card: a rectangle of the card's face (mm in the
-    card's frame: x right, y up, from its centre) and the crop's pixels (w, h)."""
+    card's frame: x right, y up, from its centre) and the crop's pixels (w, h); and how much its
+    net's rank counts where views are combined (its rank probabilities raised to this power)."""
     name: str
     centre_mm: tuple[float, float]
     size_mm: tuple[float, float]
     size_px: tuple[int, int]
+    rank_weight: float = 1.0
 
     @property
     def px_per_mm(self) -> float:
@@ -43,8 +45,10 @@ class View:
 VIEWS = {v.name: v for v in (
     # the top-left index (rank and suit) with room, at about 2.2 px/mm: the rack photo's own scale
     View("index", INDEX_CENTRE, (22.0, 33.0), (48, 72)),
-    # the card's upper half with room, above any rack's board: the index and the pips, at 1.14 px/mm
-    View("face", (0.0, CARD_H / 2 + 3 - 26), (70.0, 52.0), (80, 60)),
+    # the card's upper half with room, above any rack's board: the index and the pips, at 1.14 px/mm.
+    # Half the pips show: its ranks count half (held-out crops: a 9 read as a 10 at 0.93 outvoted
+    # the index; 2 of 2,600 then sure and wrong, none at half)
+    View("face", (0.0, CARD_H / 2 + 3 - 26), (70.0, 52.0), (80, 60), rank_weight=0.5),
 )}
 INDEX_VIEW = VIEWS["index"]
 SHIPPED_CORNERS = Path(__file__).with_name("weights") / "cards-corners.onnx"
@@ -124,6 +128,7 @@ class CornerClassifier:
                 v.size_px[::-1] for v in self.views]:
             raise ConfigError(f"{self.path}: not a card-corner classifier (task card-corners, views of "
                               f"{', '.join(VIEWS)} with their input sizes)")
+        self.runtime = runtime
         self.net = open_net(self.path, runtime)
         self._lock = threading.Lock()
 

@@ -49,6 +49,7 @@ class CornerSettings:
     init: str | None = None  # fine-tune from this classifier (.pt, or .onnx with a .pt beside it)
     resume: str | None = None
     minutes: float = 0.0  # wall-time budget of the steps
+    zoom: float = 1.1  # crops are scaled by up to this much either way (a deck's index larger or smaller)
     extra: dict = field(default_factory=dict)
 
 
@@ -70,14 +71,17 @@ class CornerNet(nn.Module):
 
 
 class _Exported(nn.Module):
-    """Each view's net on its own input; the normalised product of their card probabilities."""
+    """Each view's net on its own input; the normalised product of their card probabilities
+    (with several views, each view's rank probabilities raised to its ``rank_weight``)."""
 
     def __init__(self, nets: dict[str, CornerNet]):
         super().__init__()
         self.nets = nn.ModuleDict(nets)
+        self.rank_weights = [VIEWS[name].rank_weight if len(nets) > 1 else 1.0 for name in nets]
 
     def forward(self, *crops):
-        p = torch.stack([card_probabilities(*net(x)) for net, x in zip(self.nets.values(), crops)]).prod(0)
+        p = torch.stack([card_probabilities(rank * weight, suit) for (rank, suit), weight in
+                         zip((net(x) for net, x in zip(self.nets.values(), crops)), self.rank_weights)]).prod(0)
         return p / p.sum(1, keepdim=True)
 
 
@@ -96,6 +100,7 @@ def export_corners(nets: dict[str, CornerNet], path: Path, extra: dict | None = 
     return write_metadata(path, {"task": "card-corners", "names": str({i: n for i, n in enumerate(DETECTOR_CLASSES)}),
                                  "imgsz": str([list(v.size_px[::-1]) for v in views] if len(views) > 1 else
                                               list(views[0].size_px[::-1])), "view": names,
+                                 "rank_weights": ",".join(f"{w:g}" for w in exported.rank_weights),
                                  "description": f"rack slot crops ({names}) -> 52 card probabilities (DETECTOR_CLASSES order)"},
                           extra)
 
@@ -130,12 +135,13 @@ def combine_corners(paths, out: str | Path) -> Path:
 
 
 # --- data ------------------------------------------------------------------------------------
-def augment(crops: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
-    """A batch of uint8 BGR crops as RGB tensors in [0, 1], each shifted, scaled, lit and noised."""
+def augment(crops: np.ndarray, rng: np.random.Generator, zoom: float = 1.1) -> torch.Tensor:
+    """A batch of uint8 BGR crops as RGB tensors in [0, 1], each shifted, scaled (by up to
+    ``zoom`` either way), lit and noised."""
     h, w = crops.shape[1:3]
     out = np.empty((len(crops), h, w, 3), np.float32)
     for k, crop in enumerate(crops):
-        scale = rng.uniform(0.9, 1.1)
+        scale = np.exp(rng.uniform(-np.log(zoom), np.log(zoom)))
         matrix = cv2.getRotationMatrix2D((w / 2, h / 2), rng.uniform(-3, 3), scale)
         matrix[:, 2] += rng.uniform(-3, 3, 2)
         img = cv2.warpAffine(crop, matrix, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
@@ -211,7 +217,7 @@ def train_corners(s: CornerSettings, log=print) -> dict:
             progress = max(step / total, (time.time() - started) / budget_s if budget_s else 0.0)
             for g in opt.param_groups:
                 g["lr"] = _lr_at(step, progress, s.lr, warmup=FINETUNE_WARMUP if s.init else min(200, total // 10))
-            rank, suit = net(augment(crops[idx], rng))
+            rank, suit = net(augment(crops[idx], rng, s.zoom))
             y = labels[idx]
             loss = F.cross_entropy(rank, y[:, 0], label_smoothing=0.05) + F.cross_entropy(suit, y[:, 1], label_smoothing=0.05)
             opt.zero_grad()

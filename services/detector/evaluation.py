@@ -63,7 +63,7 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
     config's; cards sitting as real ones do; random light and optics with ``light``): how often
     each of ``readers`` (name -> RackReader) reads the 13 cards exactly right from the first
     photo, and within ``attempts`` photos (nudging the camera as the conductor does), and how often
-    it accepted a wrong read. Every reader sees the same photos."""
+    it accepted a wrong read (each named: slot, card read, card there). Every reader sees the same photos."""
     from services.core.cell import NUDGES
     from sim.photos import nudged_camera
     from services.core import optics
@@ -74,7 +74,7 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
     faces = resolve_deck(deck or config.sim.deck)
     twin = Twin(config)
     rng = np.random.default_rng(seed)
-    tallies = {name: {"first": 0, "within": 0, "wrong": 0, "times": [], "failures": []} for name in readers}
+    tallies = {name: {"first": 0, "within": 0, "wrong": 0, "times": [], "failures": [], "wrong_reads": []} for name in readers}
     try:
         for k in range(photos):
             cards = twin.deal(seed=int(rng.integers(1 << 31)), deck=faces)
@@ -100,7 +100,8 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
         print(file=sys.stderr)
     return {name: {"photos": photos, "deck": faces.name, "first_photo_rate": t["first"] / photos,
                    f"within_{attempts}_rate": t["within"] / photos, "wrong_accepted": t["wrong"],
-                   "read_ms_median": round(float(np.median(t["times"])) * 1e3, 1), "failures": t["failures"][:10]}
+                   "read_ms_median": round(float(np.median(t["times"])) * 1e3, 1), "failures": t["failures"][:10],
+                   "wrong_reads": t["wrong_reads"]}
             for name, t in tallies.items()}
 
 
@@ -116,7 +117,8 @@ def _score_deal(reader, shot, truth: dict, attempts: int, tally: dict) -> None:
         read = {c["slot"]: c["card"] for c in reply["cards"]}
         if read != truth:
             tally["wrong"] += 1
-            tally["failures"].append(f"accepted a wrong read: {sorted(set(read.values()) - set(truth.values()))}")
+            tally["wrong_reads"].append(", ".join(f"slot {slot} read {card}, is {truth.get(slot)}"
+                                                  for slot, card in sorted(read.items()) if truth.get(slot) != card))
             return
         tally["first"] += attempt == 0
         tally["within"] += 1

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from services.core.cards import DETECTOR_CLASSES, card_from_class_name, class_index
+from services.core.config import RUNTIMES
 from services.core.errors import CardError, ConfigError
 from .decode import Detections, Letterbox, Layout, decode, detect_layout, nms, to_blob
 
@@ -69,9 +70,6 @@ def parse_names(text: str) -> list[str]:
     return [line.strip() for line in text.splitlines() if line.strip()]
 
 
-RUNTIMES = ("onnxruntime", "opencv")
-
-
 class _OpenCVNet:
     def __init__(self, path: Path):
         self.net = cv2.dnn.readNetFromONNX(str(path))
@@ -89,6 +87,9 @@ class _OrtNet:
 
         options = onnxruntime.SessionOptions()
         options.log_severity_level = 3
+        # no busy-waiting for more work after a run: it took the cores from the OpenCV DNN net
+        # running next (a detector + classifier read took 32 ms with it, 22 ms without)
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         self.input = self.session.get_inputs()[0].name
 

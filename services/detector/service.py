@@ -52,7 +52,7 @@ class RackReader:
         settings = config.detector
         self.model = model or Model(settings.model or SHIPPED_DECKS_RACK_MODEL, runtime=settings.runtime)
         self.corner_classifier = corners or (None if settings.corners == "off" else
-                                             CornerClassifier(settings.corners or SHIPPED_CORNERS, settings.runtime))
+                                             CornerClassifier(settings.corners or SHIPPED_CORNERS, settings.corner_runtime))
         geometry = Geometry(config.cell)
         intrinsics = config.camera.intrinsics
         self.corners = RackCorners(geometry, intrinsics)  # where an index unseen is shown
@@ -74,7 +74,10 @@ class RackReader:
     def _detect_strips(self, image: np.ndarray) -> Detections:
         """Detections in the photo's pixels from the stacked strips of ``image``."""
         sy = image.shape[0] / self.intrinsics.height
-        spans = [(int(top * sy), int(np.ceil(bottom * sy))) for top, bottom in self.strips]
+        # whole strips of whole pixels: two 192-pixel strips stack to 384 rows, which the letterbox
+        # halves exactly for the 192 x 640 rack model (an exact halving resizes about 15x faster)
+        spans = [(a, min(image.shape[0], a + round((bottom - top) * sy)))
+                 for a, (top, bottom) in ((round(top * sy), (top, bottom)) for top, bottom in self.strips)]
         dets = self.model.detect(np.vstack([image[a:b] for a, b in spans]), self.config.detector.confidence,
                                  self.config.detector.nms_iou)
         starts = np.cumsum([0] + [b - a for a, b in spans])  # where each strip begins in the stack
@@ -185,9 +188,10 @@ class DetectorService:
         if not request.model and not request.corners:
             raise BadRequest("load needs a model (a detector ONNX file) or corners (a corner classifier ONNX file)")
         photos = self._check_photos(request)
-        runtime = self.config.detector.runtime  # a bad file below: bad_config, nothing changed
-        model = Model(request.model, runtime=runtime) if request.model else self.reader.model
-        corners = CornerClassifier(request.corners, runtime) if request.corners else self.reader.corner_classifier
+        settings = self.config.detector  # a bad file below: bad_config, nothing changed
+        model = Model(request.model, runtime=settings.runtime) if request.model else self.reader.model
+        corners = (CornerClassifier(request.corners, settings.corner_runtime) if request.corners
+                   else self.reader.corner_classifier)
         reader = RackReader(self.config, model, corners)
         blank = np.zeros((self.config.camera.intrinsics.height, self.config.camera.intrinsics.width, 3), np.uint8)
         checks = [reader.read(photo)[0] for photo in photos] or [reader.read(blank)[0]]
