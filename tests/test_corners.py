@@ -242,7 +242,7 @@ def test_a_deck_held_out_of_training_is_read_right_where_the_detector_alone_misr
     alone = RackReader(replace(config, detector=replace(config.detector, corners="off")), model)
     checked = RackReader(config, model)
     deck, wrong_alone, read = resolve_deck(str(SHARED_DECKS / "warwick")), 0, 0
-    for seed in range(49, 54):
+    for seed in range(49, 59):
         photo, cards = twin_rack_photo(seed, deck=deck)
         truth = [str(c) for c in cards]
         reply = alone.read(photo)[0]
@@ -251,4 +251,4 @@ def test_a_deck_held_out_of_training_is_read_right_where_the_detector_alone_misr
         assert not reply["ok"] or [c["card"] for c in reply["cards"]] == truth, seed
         assert reply["ok"] or reply["problem"].startswith("slot "), reply["problem"]
         read += reply["ok"]
-    assert wrong_alone >= 3 and read >= 4
+    assert wrong_alone >= 5 and read >= 7, (wrong_alone, read)  # 3 refused: a club the detector takes for a spade
