@@ -89,8 +89,9 @@ class CameraService:
 
     def _stream_loop(self) -> None:
         while not self._stop.is_set():
-            if self._hz <= 0 or self._asked:
-                self._stop.wait(0.1 if self._hz <= 0 else 0.005)
+            hz = self._hz  # once per frame: a stream verb may set 0 while a frame is made
+            if hz <= 0 or self._asked:
+                self._stop.wait(0.1 if hz <= 0 else 0.005)
                 continue
             started = time.monotonic()
             try:
@@ -100,7 +101,7 @@ class CameraService:
                 self.service.log.warning("stream frame failed: %s", exc)
                 self.service.update_state(stream_error=f"{type(exc).__name__}: {exc}")
             cost = time.monotonic() - started
-            self._stop.wait(max(1.0 / self._hz - cost, cost * (1 / STREAM_SHARE - 1)))
+            self._stop.wait(max(1.0 / hz - cost, cost * (1 / STREAM_SHARE - 1)))
 
     def close(self) -> None:
         self._stop.set()
