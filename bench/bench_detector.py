@@ -92,6 +92,7 @@ def read_times(path: Path, photo: np.ndarray, runs: int = 60, other: str = "") -
         readers[("other", "")] = RackReader(config, models[settings.runtime], CornerClassifier(other, settings.corner_runtime))
     blob = cv2.dnn.blobFromImage(np.zeros((*models[RUNTIMES[0]].input_hw, 3), np.uint8), 1 / 255.0, swapRB=True)
     crops = [np.zeros((13, *view.size_px[::-1], 3), np.uint8) for view in classifiers[RUNTIMES[0]].views]
+
     def timed(step) -> float:
         t = time.perf_counter()
         step()

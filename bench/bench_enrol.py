@@ -10,7 +10,6 @@ after the swap (the same photos).
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from dataclasses import replace
@@ -18,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.core.decks import FACE_PX, resolve_deck
-from services.detector.enrol import enrol_photos, extract_faces
+from services.core.decks import resolve_deck
+from services.detector.enrol import corner_error, enrol_photos, extract_faces, index_box_errors
 from services.core.config import CellConfig
 from services.detector.evaluation import rack_read_rates
 from services.detector.finetune import finetune_on_deck
@@ -34,14 +33,8 @@ HELD_OUT_DECKS = ("bellot", "nicu", "penguins", "spider", "warwick")
 def enrolment_errors(photos: Path, truth: dict, deck_dir: Path, measured: Path) -> tuple[float, float]:
     """(worst face corner error px, median index-box edge error px at the enrolled faces' scale)."""
     faces = extract_faces(photos, progress=False)
-    corners = max(min(float(np.linalg.norm(quad - np.roll(truth[name], k, 0), axis=1).max()) for k in (0, 2))
-                  for name, (_, _, quad) in faces.items())
-    mine = json.loads((deck_dir / "index.json").read_text())["index_boxes"]
-    theirs = json.loads((measured / "index.json").read_text())["index_boxes"]
-    w, h = FACE_PX
-    edges = [max(abs(a[0] - b[0]) * w, abs(a[2] - b[2]) * w, abs(a[1] - b[1]) * h, abs(a[3] - b[3]) * h)
-             for a, b in ((mine[c], theirs[c]) for c in mine)]
-    return corners, float(np.median(edges))
+    corners = max(corner_error(quad, truth[name]) for name, (_, _, quad) in faces.items())
+    return corners, float(np.median(list(index_box_errors(deck_dir, measured).values())))
 
 
 def main() -> None:

@@ -15,7 +15,7 @@ from services.core.cards import full_deck, parse_card, parse_cards
 from services.core.config import CellConfig
 from services.core.decks import DeckError, load_deck_folder, resolve_deck
 from services.core.decks import FACE_PX
-from services.detector.enrol import enrol_photos, extract_faces
+from services.detector.enrol import corner_error, enrol_photos, extract_faces, index_box_errors
 from sim.photos import table_photo, write_card_photos
 from sim.twin import Twin
 
@@ -27,15 +27,10 @@ def photos(tmp_path_factory):
     return folder, write_card_photos(folder, resolve_deck("knoll"), seed=21, progress=False)
 
 
-def _corner_error(quad: np.ndarray, truth: np.ndarray) -> float:
-    """Largest corner distance, the face read either way up (an index in both corners)."""
-    return min(float(np.linalg.norm(quad - np.roll(truth, k, 0), axis=1).max()) for k in (0, 2))
-
-
 def test_every_face_is_found_within_2_px_of_its_true_corners(photos):
     folder, truth = photos
     faces = extract_faces(folder, progress=False)
-    errors = {name: _corner_error(quad, truth[name]) for name, (_, _, quad) in faces.items()}
+    errors = {name: corner_error(quad, truth[name]) for name, (_, _, quad) in faces.items()}
     assert len(errors) == 52 and max(errors.values()) <= 2.0, sorted(errors.items(), key=lambda e: -e[1])[:5]
 
 
@@ -47,22 +42,13 @@ def test_a_deck_with_a_bold_index_under_uneven_light_is_enrolled(tmp_path):
 
     truth = write_card_photos(tmp_path / "photos", resolve_deck(str(SHARED_DECKS / "nicu")), seed=2027, progress=False)
     faces = extract_faces(tmp_path / "photos", progress=False)
-    assert len(faces) == 52 and _corner_error(faces["6H"][2], truth["6H"]) <= 2.0
+    assert len(faces) == 52 and corner_error(faces["6H"][2], truth["6H"]) <= 2.0
     deck = load_deck_folder(enrol_photos(tmp_path / "photos", tmp_path / "deck", progress=False))
     assert len(deck.faces) == 52
     # its suit signs touch a printed frame, and the table shows beyond its rounded corners: the
     # finder took the frame with the suit, or the table's corner for the rank (127 px median, 3.9 now)
-    errors = _index_box_errors(tmp_path / "deck", SHARED_DECKS / "nicu")
+    errors = index_box_errors(tmp_path / "deck", SHARED_DECKS / "nicu")
     assert errors["KC"] <= 5.0 and np.median(list(errors.values())) <= 5.0, sorted(errors.items(), key=lambda e: -e[1])[:8]
-
-
-def _index_box_errors(enrolled: Path, measured: Path) -> dict[str, float]:
-    """By card, the largest edge distance (face pixels) of the enrolled index box from the measured one."""
-    mine = json.loads((enrolled / "index.json").read_text())["index_boxes"]
-    theirs = json.loads((measured / "index.json").read_text())["index_boxes"]
-    w, h = FACE_PX
-    return {card: max(abs(a[0] - b[0]) * w, abs(a[2] - b[2]) * w, abs(a[1] - b[1]) * h, abs(a[3] - b[3]) * h)
-            for card, a, b in ((card, mine[card], theirs[card]) for card in mine)}
 
 
 def test_enrolled_deck_folder_loads_and_its_index_boxes_match_the_measured_ones(photos, tmp_path):
@@ -72,7 +58,7 @@ def test_enrolled_deck_folder_loads_and_its_index_boxes_match_the_measured_ones(
     assert len(deck.faces) == 52 and deck.face(full_deck()[0]).size == FACE_PX
     meta = json.loads((out / "index.json").read_text())
     assert meta["enrolled_from"]["AS"]["photo"] == "AS.jpg"
-    errors = list(_index_box_errors(out, Path(resolve_deck("knoll").source)).values())
+    errors = list(index_box_errors(out, Path(resolve_deck("knoll").source)).values())
     assert np.median(errors) <= 3.0 and np.mean(np.array(errors) <= 8.0) >= 0.85, sorted(errors)[-8:]  # 2.2 measured
     sheet = cv2.imread(str(out / "contact-sheet.png"))
     assert sheet is not None and sheet.shape[1] >= 13 * FACE_PX[0] // 2
@@ -90,7 +76,7 @@ def test_a_sheet_of_cards_is_read_in_reading_order(tmp_path):
     from services.detector.enrol import find_cards
 
     quads = find_cards(photo, 6)
-    errors = [_corner_error(q, t) for q, t in zip(quads, truth)]
+    errors = [corner_error(q, t) for q, t in zip(quads, truth)]
     assert max(errors) <= 2.5, errors  # smaller cards than the single-card photos: ~1.6-2.0 px measured
     with pytest.raises(DeckError, match="no photo of .*(2C|3C)"):  # the other 46 are missing
         extract_faces(tmp_path, progress=False)

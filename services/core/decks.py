@@ -108,11 +108,12 @@ def _ink(image: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     ink = ((diff > 70) & (alpha[:zh, :zw] > 127)).astype(np.uint8)
     ink &= ~_frame_lines(ink)  # a suit sign touching a printed frame would go with the frame
     inside = cv2.copyMakeBorder((alpha > 127).astype(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
-    edge = cv2.distanceTransform(inside, cv2.DIST_L2, 3)[1:zh + 1, 1:zw + 1] < max(2.5, 0.03 * w)
+    band = max(2.5, 0.03 * w)
+    edge = cv2.distanceTransform(inside, cv2.DIST_L2, 3)[1:zh + 1, 1:zw + 1] < band
     # beyond the rounded corner: the table, where a face cut from a photo has it (no glyph is printed there)
     r = ROUNDED_CORNER * w
     y, x = np.mgrid[:zh, :zw]
-    edge |= (x < r) & (y < r) & ((x - r) ** 2 + (y - r) ** 2 > (r - max(2.5, 0.03 * w)) ** 2)
+    edge |= (x < r) & (y < r) & ((x - r) ** 2 + (y - r) ** 2 > (r - band) ** 2)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(ink, connectivity=8)
     on_edge = np.bincount(labels[edge], minlength=n) / np.maximum(stats[:, 4], 1)
     spans = (stats[:, 2] > 0.8 * zw) | (stats[:, 3] > 0.8 * zh)

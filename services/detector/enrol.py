@@ -10,6 +10,7 @@ face came from and ``contact-sheet.png`` showing the 52 faces with their boxes.
 """
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -203,3 +204,19 @@ def enrol_photos(photos: Path, out: Path, progress: bool = True) -> Path:
     faces = {name: (face, {"photo": photo, "corners_px": np.round(quad, 1).tolist()})
              for name, (face, photo, quad) in extract_faces(photos, progress).items()}
     return write_deck(faces, out, f"photos in {Path(photos).resolve()}")
+
+
+# --- how close an enrolment came (tests, bench/bench_enrol.py) --------------------------------
+def corner_error(quad: np.ndarray, truth: np.ndarray) -> float:
+    """The largest distance (photo pixels) of a found card's corners from its true ones, the face
+    read either way up (an index in both corners)."""
+    return min(float(np.linalg.norm(quad - np.roll(truth, k, 0), axis=1).max()) for k in (0, 2))
+
+
+def index_box_errors(enrolled: Path, measured: Path) -> dict[str, float]:
+    """By card, the largest edge distance (face pixels) of the enrolled deck's index box from the
+    one in the measured deck's index.json."""
+    mine, theirs = (json.loads((Path(d) / "index.json").read_text())["index_boxes"] for d in (enrolled, measured))
+    w, h = FACE_PX
+    return {card: max(abs(a[0] - b[0]) * w, abs(a[2] - b[2]) * w, abs(a[1] - b[1]) * h, abs(a[3] - b[3]) * h)
+            for card, a, b in ((card, mine[card], theirs[card]) for card in mine)}

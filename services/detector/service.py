@@ -76,8 +76,10 @@ class RackReader:
         sy = image.shape[0] / self.intrinsics.height
         # whole strips of whole pixels: two 192-pixel strips stack to 384 rows, which the letterbox
         # halves exactly for the 192 x 640 rack model (an exact halving resizes about 15x faster)
-        spans = [(a, min(image.shape[0], a + round((bottom - top) * sy)))
-                 for a, (top, bottom) in ((round(top * sy), (top, bottom)) for top, bottom in self.strips)]
+        spans = []
+        for top, bottom in self.strips:
+            start = round(top * sy)
+            spans.append((start, min(image.shape[0], start + round((bottom - top) * sy))))
         dets = self.model.detect(np.vstack([image[a:b] for a, b in spans]), self.config.detector.confidence,
                                  self.config.detector.nms_iou)
         starts = np.cumsum([0] + [b - a for a, b in spans])  # where each strip begins in the stack
