@@ -135,13 +135,17 @@ def test_crops_are_written_in_whole_parts_and_a_stopped_run_goes_on_after_them(t
     from services.detector.cornerdata import PART_PHOTOS, load_corner_crops, write_corner_crops, write_face_crops
 
     deck = (resolve_deck("knoll"),)
-    out = write_corner_crops(tmp_path / "crops", 2, 5, deck, progress=False)
+    out = write_corner_crops({INDEX_VIEW: tmp_path / "crops"}, 2, 5, deck, progress=False)[INDEX_VIEW]
     first = (out / "part-0000.npz").read_bytes()
-    write_corner_crops(out, PART_PHOTOS + 1, 5, deck, progress=False)  # part 0 kept, part 1 added
+    write_corner_crops({INDEX_VIEW: out}, PART_PHOTOS + 1, 5, deck, progress=False)  # part 0 kept, part 1 added
     assert (out / "part-0000.npz").read_bytes() == first and (out / "part-0001.npz").exists()
     crops, classes, decks = load_corner_crops([out])
     assert crops.shape == (26 + 13, INDEX_VIEW.size_px[1], INDEX_VIEW.size_px[0], 3) and set(decks) == {"knoll"}
     assert (out / "samples.png").exists() and not list(out.glob("*.tmp.npz"))
+    both = write_corner_crops({INDEX_VIEW: tmp_path / "i", VIEWS["face"]: tmp_path / "f"}, 2, 5, deck, progress=False)
+    (index_crops, index_classes, _), (face_crops, face_classes, _) = (load_corner_crops([p]) for p in both.values())
+    assert np.array_equal(index_crops, crops[:26]) and np.array_equal(index_classes, face_classes)  # one render, both views
+    assert face_crops.shape == (26, VIEWS["face"].size_px[1], VIEWS["face"].size_px[0], 3)
     faces = write_face_crops(tmp_path / "faces", 40, 1, deck, progress=False)
     crops, classes, _ = load_corner_crops([faces])
     assert crops.shape[0] == 40 and classes.max() < 52
@@ -207,8 +211,8 @@ def test_a_short_training_run_learns_writes_its_curves_combines_with_another_vie
     trained = CornerClassifier(first["onnx"])  # it reads the view it was trained on
     assert trained.views == [face] and trained.probabilities(np.zeros((1, 60, 80, 3), np.uint8)).shape == (1, 52)
     index = CornerNet()
-    index.load_state_dict(corner_nets(SHIPPED_CORNERS)["index"])  # the shipped classifier's index net alone
-    index_only = export_corners({"index": index}, tmp_path / "index.onnx")
+    index.load_state_dict(corner_nets(SHIPPED_CORNERS)["index"][0])  # the shipped classifier's first index net alone
+    index_only = export_corners({"index": [index]}, tmp_path / "index.onnx")
     combined = CornerClassifier(combine_corners([index_only, first["onnx"]], tmp_path / "both.onnx"))
     assert combined.views == [INDEX_VIEW, face]
     rng = np.random.default_rng(1)
@@ -222,8 +226,22 @@ def test_a_short_training_run_learns_writes_its_curves_combines_with_another_vie
     product = CornerClassifier(index_only).probabilities(crops[0]) * tempered
     assert face.rank_weight < 1
     assert np.allclose(combined.probabilities(crops), product / product.sum(1, keepdims=True), atol=1e-4)
-    with pytest.raises(ConfigError, match="a second classifier of the face view"):
+    with pytest.raises(ConfigError, match="a net of the face view met twice"):
         combine_corners([first["onnx"], first["onnx"]], tmp_path / "twice.onnx")
+    import torch
+
+    torch.manual_seed(5)
+    other = export_corners({"index": [CornerNet(12)]}, tmp_path / "other.onnx")  # another net of the index view
+    ensemble = CornerClassifier(combine_corners([index_only, other, first["onnx"]], tmp_path / "ensemble.onnx"))
+    assert ensemble.views == [INDEX_VIEW, face] and ensemble.nets == {"index": 2, "face": 1}
+    product = combined.probabilities(crops) * CornerClassifier(other).probabilities(crops[0])
+    every = ensemble.probabilities(crops)
+    assert np.allclose(every, product / product.sum(1, keepdims=True), atol=1e-4)
+    # crops the first nets settle are not shown to the others: the first nets' product there
+    odd = ensemble.probabilities(crops, settled=lambda first: np.arange(len(first)) % 2 == 0)
+    assert np.allclose(odd[::2], combined.probabilities(crops)[::2], atol=1e-4) and np.allclose(odd[1::2], every[1::2], atol=1e-4)
+    assert [w.shape for w in corner_nets(tmp_path / "ensemble.onnx")["index"][1].values()] == [
+        w.shape for w in CornerNet(12).state_dict().values()]  # each member keeps its own width
     longer = replace(resume_corner_settings(tmp_path / "run" / "last.pt"), epochs=4)
     resumed = train_corners(longer, log=lambda *_: None)
     assert [r["epoch"] for r in resumed["history"]] == [1, 2, 3, 4]

@@ -185,6 +185,9 @@ class DetectorConfig:
     corner_sure: Fraction = 0.3
     corner_alone: Fraction = 0.85
     corner_veto: Fraction = 0.02
+    # a slot whose card the first net of each view and the detector agree on at least this sure is
+    # not shown to the classifier's other nets (an ensemble's; 1: every slot to every net)
+    corner_settled: Fraction = 0.97
     # The rows of the rack's visible corner indices in the photo, as [y_min, y_max] pixel bands.
     y_bands: tuple[tuple[float, float], ...] = ()
     annotated_dir: str = "runs/detector"

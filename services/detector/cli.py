@@ -11,7 +11,7 @@
     poker-detector corners synth --decks DIR ... --out DIR --photos N [--faces N] [--view V] --seed S  crops (twin rack photos, or faces)
     poker-detector corners synth --fonts N --out DIR --seed S                  corner crops typeset with the machine's fonts
     poker-detector corners train --data DIR ... [--val DIR ...] [--out DIR]   train the corner classifier (of the crops' view)
-    poker-detector corners combine --classifiers A.onnx B.onnx --out X.onnx   one classifier of their views (probabilities multiplied)
+    poker-detector corners combine --classifiers A.onnx B.onnx --out X.onnx   one classifier of all their nets (probabilities multiplied)
 """
 from __future__ import annotations
 
@@ -143,7 +143,7 @@ def _corners(args) -> int:
             out = write_face_crops(args.out, args.faces, args.seed, decks, view=view)
             print(f"wrote {args.faces} {view.name} crops made from the faces to {out} (samples: {out / 'samples.png'})")
         else:
-            out = write_corner_crops(args.out, args.photos, args.seed, decks, view=view)
+            out = write_corner_crops({view: args.out}, args.photos, args.seed, decks)[view]
             print(f"wrote the {view.name} crops of {args.photos} rack photos to {out} (samples: {out / 'samples.png'})")
         return 0
     from .cornertrain import CornerSettings, combine_corners, resume_corner_settings, train_corners
@@ -154,7 +154,7 @@ def _corners(args) -> int:
         out = combine_corners(args.classifiers, args.out)
         from .corners import CornerClassifier
 
-        print(f"wrote {out} (views: {', '.join(v.name for v in CornerClassifier(out).views)})")
+        print(f"wrote {out} (nets of each view: {CornerClassifier(out).nets})")
         return 0
     if args.resume:
         settings = resume_corner_settings(args.resume)
@@ -162,7 +162,8 @@ def _corners(args) -> int:
         raise PokerError("corners train needs --data DIR (corner crops from 'poker-detector corners synth')")
     else:
         settings = CornerSettings(train=args.data, val=args.val or [], out=args.out, epochs=args.epochs, lr=args.lr,
-                                  seed=args.seed, width=args.width, init=args.init, minutes=args.minutes or 0.0,
+                                  seed=args.seed, width=args.width, init=args.init, member=args.member,
+                                  minutes=args.minutes or 0.0,
                                   zoom=args.zoom, extra={"command": " ".join(sys.argv)})
     return _report(train_corners(settings))
 
@@ -250,6 +251,8 @@ def _command(argv: list) -> int:
     p.add_argument("--width", type=int, default=16)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--from", dest="init", help="train: fine-tune from this classifier (.onnx with its .pt, or .pt)")
+    p.add_argument("--member", type=int, default=0,
+                   help="train: with --from, the net of its view's ensemble to start from (0: the first)")
     p.add_argument("--resume", metavar="LAST_PT", help="train: go on with a stopped run")
     p.add_argument("--minutes", type=float, help="train: wall-time budget of the steps")
     p.add_argument("--zoom", type=float, default=1.1, help="train: scale the crops by up to this much either way")

@@ -33,14 +33,16 @@ def fine_px_per_mm(view: View) -> float:
     return FACE_OVERSAMPLE * view.px_per_mm
 
 
-def photo_crops(shot, corners: RackCorners, slot_pixels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """[13, h, w, 3] crops of a :class:`sim.photos.RackPhoto`, slot by slot."""
-    crops = []
+def photo_crops(shot, views: list[RackCorners], slot_pixels: np.ndarray, rng: np.random.Generator) -> list[np.ndarray]:
+    """Each view's [13, h, w, 3] crops of a :class:`sim.photos.RackPhoto`, slot by slot, every view
+    placed as the service places them: one offset a slot for all views."""
+    crops = [[] for _ in views]
     for slot, (_, box) in enumerate(shot.boxes):
         centre = np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])
         offset = centre - slot_pixels[slot] + rng.uniform(-REGISTRATION_ERROR_PX, REGISTRATION_ERROR_PX, 2)
-        crops.append(corners.crop(shot.photo, slot, offset))
-    return np.stack(crops)
+        for view_crops, corners in zip(crops, views):
+            view_crops.append(corners.crop(shot.photo, slot, offset))
+    return [np.stack(c) for c in crops]
 
 
 def face_crop(face: Face, rng: np.random.Generator, view: View = INDEX_VIEW) -> np.ndarray:
@@ -129,37 +131,40 @@ def _parts(out: Path) -> list[Path]:
     return sorted(out.glob("part-*.npz"))
 
 
-def write_corner_crops(out: str | Path, photos: int, seed: int, decks: tuple[Deck, ...],
-                       config: CellConfig | None = None, progress: bool = True, view: View = INDEX_VIEW) -> Path:
-    """``photos`` twin rack photos' crops of ``view`` (13 each) into ``out``; parts already there
-    are kept."""
+def write_corner_crops(outs: dict[View, Path], photos: int, seed: int, decks: tuple[Deck, ...],
+                       config: CellConfig | None = None, progress: bool = True) -> dict[View, Path]:
+    """``photos`` twin rack photos' crops (13 each) of each view into its folder of ``outs``: each
+    photo rendered once for all views; parts already there in every folder are kept."""
     from services.core.cell import Geometry
     from sim.photos import rack_photo
     from sim.twin import Twin
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    outs = {view: Path(out) for view, out in outs.items()}
+    for out in outs.values():
+        out.mkdir(parents=True, exist_ok=True)
     config = config or CellConfig()
     geometry, intrinsics = Geometry(config.cell), config.camera.intrinsics
-    corners, slot_pixels = RackCorners(geometry, intrinsics, view), geometry.slot_index_pixels(intrinsics)
+    views, slot_pixels = [RackCorners(geometry, intrinsics, v) for v in outs], geometry.slot_index_pixels(intrinsics)
     twin = Twin(config)
     try:
-        for part in range(len(_parts(out)), -(-photos // PART_PHOTOS)):
+        for part in range(min(len(_parts(out)) for out in outs.values()), -(-photos // PART_PHOTOS)):
             rng = np.random.default_rng([seed, part])
-            crops, classes, names = [], [], []
+            crops, classes, names = [[] for _ in views], [], []
             for k in range(min(PART_PHOTOS, photos - part * PART_PHOTOS)):
                 shot = rack_photo(twin, rng, decks)
-                crops.append(photo_crops(shot, corners, slot_pixels, rng))
+                for view_crops, c in zip(crops, photo_crops(shot, views, slot_pixels, rng)):
+                    view_crops.append(c)
                 classes += [c for c, _ in shot.boxes]
                 names += [shot.deck.name] * 13
                 if progress:
                     print(f"\rcorner crops: photo {part * PART_PHOTOS + k + 1}/{photos}", end="", file=sys.stderr, flush=True)
-            _write_part(out, part, crops, classes, names, view)
+            for (view, out), view_crops in zip(outs.items(), crops):
+                _write_part(out, part, view_crops, classes, names, view)
     finally:
         twin.close()
     if progress:
         print(file=sys.stderr)
-    return out
+    return outs
 
 
 def load_corner_crops(folders) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

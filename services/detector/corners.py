@@ -9,6 +9,10 @@ slot by slot, each card either very probable or the detector's own card at that 
 placed by the geometry, registered on the photo by the detector's own boxes (their median offset
 from where the slots' indices should appear), so a nudged photo pose or a deck whose index sits a
 little off the nominal place still gives the index view its index in the middle of its crop.
+
+Each view is read by an ensemble of nets trained apart (two in the shipped file). The first net of
+each view reads every slot; the others only the slots where those and the detector do not
+already agree surely (``detector.corner_settled``), which keeps the read within its time.
 """
 from __future__ import annotations
 
@@ -113,33 +117,73 @@ class RackCorners:
 class CornerClassifier:
     """``cards-corners.onnx``: for each of its views (metadata ``view``: names, comma-separated;
     none: the index) an input of [N, 3, h, w] RGB crops in [0, 1] named as the view, and [N, 52]
-    card probabilities out (DETECTOR_CLASSES order): with several views, the normalised product
-    of each view's net's probabilities."""
+    card probabilities out (DETECTOR_CLASSES order): the normalised product of every net's
+    probabilities (metadata ``nets``: how many read each view)."""
 
     def __init__(self, path: str | Path = SHIPPED_CORNERS, runtime: str = "opencv"):
         from .inference import existing, open_net, read_metadata
 
         self.path = existing(Path(path), "corner classifier")
-        meta = read_metadata(self.path)[0]
+        meta, inputs = read_metadata(self.path)
         names = meta.get("view", INDEX_VIEW.name).split(",")
         self.views = [VIEWS[n] for n in names if n in VIEWS]
-        sizes = list(meta["inputs"].values())
+        sizes = list(inputs.values())
         if meta.get("task") != "card-corners" or len(self.views) != len(names) or sizes != [
                 v.size_px[::-1] for v in self.views]:
             raise ConfigError(f"{self.path}: not a card-corner classifier (task card-corners, views of "
                               f"{', '.join(VIEWS)} with their input sizes)")
+        counts = meta.get("nets", ",".join("1" * len(names))).split(",")
+        self.nets = {v.name: int(n) for v, n in zip(self.views, counts)}  # each view's ensemble
         self.runtime = runtime
-        self.net = open_net(self.path, runtime)
+        self.stages = [open_net(self.path, runtime, part) for part in _stages(self.path, [v.name for v in self.views])]
         self._lock = threading.Lock()
 
-    def probabilities(self, crops) -> np.ndarray:
+    def probabilities(self, crops, settled=None) -> np.ndarray:
         """[N, 52] from the crops of each view (a list in the order of ``views``; one array for
-        one view)."""
+        one view): every net's product, except where ``settled`` (of the first nets' [N, 52]
+        probabilities: a mask of the crops they decide alone) spares the ensemble's other nets."""
         crops = [crops] if isinstance(crops, np.ndarray) else list(crops)
         blobs = {v.name: cv2.dnn.blobFromImages(list(c), 1 / 255.0, swapRB=True) for v, c in zip(self.views, crops)}
         with self._lock:
-            out = self.net.run(blobs if len(blobs) > 1 else next(iter(blobs.values())))
-        return np.asarray(out, np.float32).reshape(len(crops[0]), len(DETECTOR_CLASSES))
+            probs = self._run(self.stages[0], blobs, len(crops[0]))
+            more = np.ones(len(probs), bool) if settled is None else ~settled(probs)
+            if len(self.stages) > 1 and more.any():
+                product = probs[more] * self._run(self.stages[1], {k: b[more] for k, b in blobs.items()}, int(more.sum()))
+                probs[more] = product / product.sum(1, keepdims=True)
+        return probs
+
+    @staticmethod
+    def _run(net, blobs: dict, n: int) -> np.ndarray:
+        out = net.run(blobs if len(blobs) > 1 else next(iter(blobs.values())))
+        return np.array(out, np.float32).reshape(n, len(DETECTOR_CLASSES))
+
+
+def _stages(path: Path, inputs: list[str]) -> list[bytes | None]:
+    """The parts of a classifier's graph run one after the other: the whole file (None) when it
+    has one output; else the part answering ``cards`` (each view's first net) and the part
+    answering ``cards.more`` (the ensemble's other nets), each a serialised model."""
+    import onnx
+    from onnx.utils import Extractor
+
+    model = onnx.load(str(path))
+    outputs = [o.name for o in model.graph.output]
+    if len(outputs) == 1:
+        return [None]
+    if outputs != ["cards", "cards.more"]:
+        raise ConfigError(f"{path}: a corner classifier's outputs are cards and cards.more, not {', '.join(outputs)}")
+    extractor = Extractor(model)
+    return [extractor.extract_model(inputs, [name]).SerializeToString() for name in outputs]
+
+
+def slot_boxes(candidates: Detections, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per slot (13): the detector's most confident box there and its card (-1 where none)."""
+    boxes, cards = np.full(13, -1, np.int64), np.full(13, -1, np.int64)
+    for slot in range(13):
+        here = np.flatnonzero(slots == slot)
+        if len(here):
+            boxes[slot] = here[np.argmax(candidates.scores[here])]
+            cards[slot] = candidates.classes[boxes[slot]]
+    return boxes, cards
 
 
 def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure: float,
@@ -152,18 +196,15 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
     registered on the indices of most slots (REGISTERED_SLOTS). Returns per slot (13, slot order)
     the card and the detector's most confident box there (-1 where it found none), and None, or
     what was wrong."""
-    cards, boxes = probs.argmax(1), np.full(13, -1, np.int64)
+    cards, (boxes, detector_cards) = probs.argmax(1), slot_boxes(candidates, slots)
     registered = len(np.unique(slots)) >= REGISTERED_SLOTS
     for slot in range(13):
-        best, here = int(cards[slot]), np.flatnonzero(slots == slot)
+        best, seen = int(cards[slot]), int(detector_cards[slot])
         p = float(probs[slot, best])
-        if len(here):
-            boxes[slot] = here[np.argmax(candidates.scores[here])]
-        seen = int(candidates.classes[boxes[slot]]) if len(here) else -1
         sure_alone = alone < 1 and p >= alone
         if seen == best and p >= sure:
             continue
-        if not len(here) and not (registered and sure_alone):
+        if seen < 0 and not (registered and sure_alone):
             return cards, boxes, f"slot {slot}: no corner index found"
         if p < sure:
             return cards, boxes, f"slot {slot}: the corner check is unsure ({DETECTOR_CLASSES[best]} {p:.2f} < {sure:.2f})"

@@ -47,6 +47,7 @@ class CornerSettings:
     seed: int = 0
     threads: int = 2
     init: str | None = None  # fine-tune from this classifier (.pt, or .onnx with a .pt beside it)
+    member: int = 0  # ... from this net of its view's ensemble
     resume: str | None = None
     minutes: float = 0.0  # wall-time budget of the steps
     zoom: float = 1.1  # crops are scaled by up to this much either way (a deck's index larger or smaller)
@@ -71,50 +72,63 @@ class CornerNet(nn.Module):
 
 
 class _Exported(nn.Module):
-    """Each view's net on its own input; the normalised product of their card probabilities
-    (with several views, each view's rank probabilities raised to its ``rank_weight``)."""
+    """Each view's nets on its own input. Outputs ``cards``: the normalised product of the card
+    probabilities of each view's first net (with several views, each view's rank probabilities
+    raised to its ``rank_weight``); with an ensemble, ``cards.more``: the same of the views'
+    other nets. Nets of one view trained apart are seldom sure of the same wrong card."""
 
-    def __init__(self, nets: dict[str, CornerNet]):
+    def __init__(self, nets: dict[str, list[CornerNet]]):
         super().__init__()
-        self.nets = nn.ModuleDict(nets)
+        self.nets = nn.ModuleDict({name: nn.ModuleList(members) for name, members in nets.items()})
         self.rank_weights = [VIEWS[name].rank_weight if len(nets) > 1 else 1.0 for name in nets]
 
-    def forward(self, *crops):
-        p = torch.stack([card_probabilities(rank * weight, suit) for (rank, suit), weight in
-                         zip((net(x) for net, x in zip(self.nets.values(), crops)), self.rank_weights)]).prod(0)
+    def _product(self, crops, members: slice) -> torch.Tensor:
+        p = torch.stack([card_probabilities(rank * weight, suit) for nets, x, weight in
+                         zip(self.nets.values(), crops, self.rank_weights) for rank, suit in (net(x) for net in nets[members])]).prod(0)
         return p / p.sum(1, keepdim=True)
 
+    def forward(self, *crops):
+        if max(len(members) for members in self.nets.values()) == 1:
+            return self._product(crops, slice(0, 1))
+        return self._product(crops, slice(0, 1)), self._product(crops, slice(1, None))
 
-def export_corners(nets: dict[str, CornerNet], path: Path, extra: dict | None = None) -> Path:
-    """``path`` (.onnx) reading the crops of each view of ``nets`` (by view name), and the nets'
-    weights beside it (.pt) for fine-tuning."""
+
+def export_corners(nets: dict[str, list[CornerNet]], path: Path, extra: dict | None = None) -> Path:
+    """``path`` (.onnx) reading the crops of each view of ``nets`` (by view name: that view's
+    nets, the first of each answering ``cards``, the others ``cards.more``), and the nets' weights
+    beside it (.pt) for fine-tuning."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     views = [VIEWS[name] for name in nets]
-    exported = _Exported({name: copy.deepcopy(net).eval() for name, net in nets.items()})
+    exported = _Exported({name: [copy.deepcopy(net).eval() for net in members] for name, members in nets.items()})
+    outputs = ["cards", "cards.more"][:1 + (max(len(m) for m in nets.values()) > 1)]
     torch.onnx.export(exported, tuple(torch.zeros(13, 3, v.size_px[1], v.size_px[0]) for v in views), str(path),
-                      dynamo=False, opset_version=17, input_names=[v.name for v in views], output_names=["cards"],
-                      dynamic_axes={**{v.name: {0: "n"} for v in views}, "cards": {0: "n"}})
-    torch.save({"views": {name: net.state_dict() for name, net in nets.items()}, **(extra or {})}, path.with_suffix(".pt"))
+                      dynamo=False, opset_version=17, input_names=[v.name for v in views], output_names=outputs,
+                      dynamic_axes={**{v.name: {0: "n"} for v in views}, **{o: {0: "n"} for o in outputs}})
+    torch.save({"views": {name: [net.state_dict() for net in members] for name, members in nets.items()}, **(extra or {})},
+               path.with_suffix(".pt"))
     names = ",".join(v.name for v in views)
     return write_metadata(path, {"task": "card-corners", "names": str({i: n for i, n in enumerate(DETECTOR_CLASSES)}),
                                  "imgsz": str([list(v.size_px[::-1]) for v in views] if len(views) > 1 else
                                               list(views[0].size_px[::-1])), "view": names,
+                                 "nets": ",".join(str(len(members)) for members in nets.values()),
                                  "rank_weights": ",".join(f"{w:g}" for w in exported.rank_weights),
-                                 "description": f"rack slot crops ({names}) -> 52 card probabilities (DETECTOR_CLASSES order)"},
+                                 "description": f"rack slot crops ({names}) -> 52 card probabilities (DETECTOR_CLASSES "
+                                                f"order): cards of each view's first net, cards.more of the others"},
                           extra)
 
 
-def corner_nets(path: str | Path) -> dict[str, dict]:
-    """The weights by view name of a corner classifier (its .pt, or the .onnx with its .pt beside)."""
+def corner_nets(path: str | Path) -> dict[str, list[dict]]:
+    """The weights of each net by view name of a corner classifier (its .pt, or the .onnx with
+    its .pt beside)."""
     path = Path(path)
     pt = path.with_suffix(".pt") if path.suffix == ".onnx" else path
     if not pt.exists():
         raise ConfigError(f"{path}: no corner-classifier weights (expected {pt})")
     state = torch.load(pt, map_location="cpu", weights_only=False)
-    if "views" in state:
-        return state["views"]
-    return {INDEX_VIEW.name: state["ema"] if "ema" in state else state}  # written before views were named
+    if "views" not in state:  # written before views were named
+        return {INDEX_VIEW.name: [state["ema"] if "ema" in state else state]}
+    return {name: members if isinstance(members, list) else [members] for name, members in state["views"].items()}
 
 
 def net_width(weights: dict) -> int:
@@ -122,16 +136,28 @@ def net_width(weights: dict) -> int:
     return weights["head.3.weight"].shape[1] // 6
 
 
+def _net(weights: dict) -> CornerNet:
+    net = CornerNet(net_width(weights))
+    net.load_state_dict(weights)
+    return net
+
+
+def _same_weights(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(a[k].shape == b[k].shape and torch.equal(a[k], b[k]) for k in a)
+
+
 def combine_corners(paths, out: str | Path) -> Path:
-    """One classifier reading every view of the classifiers at ``paths`` (each view once)."""
-    nets: dict[str, CornerNet] = {}
+    """One classifier reading every net of the classifiers at ``paths``: nets of one view become
+    an ensemble; a net met twice is refused (it would only double its own certainty)."""
+    weights: dict[str, list[dict]] = {}
     for path in paths:
-        for name, weights in corner_nets(path).items():
-            if name in nets:
-                raise ConfigError(f"{path}: a second classifier of the {name} view")
-            nets[name] = CornerNet(net_width(weights))
-            nets[name].load_state_dict(weights)
-    return export_corners(nets, Path(out), {"combined": ",".join(map(str, paths))})
+        for name, members in corner_nets(path).items():
+            for member in members:
+                if any(_same_weights(member, other) for other in weights.get(name, [])):
+                    raise ConfigError(f"{path}: a net of the {name} view met twice")
+                weights.setdefault(name, []).append(member)
+    return export_corners({name: [_net(w) for w in members] for name, members in weights.items()}, Path(out),
+                          {"combined": ",".join(map(str, paths))})
 
 
 # --- data ------------------------------------------------------------------------------------
@@ -186,12 +212,13 @@ def train_corners(s: CornerSettings, log=print) -> dict:
     vals = {Path(v).name: load_corner_crops([v])[:2] for v in s.val}
     net = CornerNet(s.width)
     if s.init:
-        weights = corner_nets(s.init).get(view.name)
-        if weights is None:
-            raise ConfigError(f"{s.init}: no net of the {view.name} view the crops show")
-        if net_width(weights) != s.width:
+        members = corner_nets(s.init).get(view.name, [])
+        if len(members) <= s.member:
+            raise ConfigError(f"{s.init}: no net {s.member} of the {view.name} view the crops show "
+                              f"({len(members)} of that view)")
+        if net_width(members[s.member]) != s.width:
             raise ConfigError(f"{s.init}: a classifier of another width than --width {s.width}")
-        net.load_state_dict(weights)
+        net.load_state_dict(members[s.member])
     ema = copy.deepcopy(net).eval()
     opt = torch.optim.AdamW(net.parameters(), lr=s.lr, weight_decay=5e-4)
     steps = max(1, len(crops) // s.batch)
@@ -244,7 +271,7 @@ def train_corners(s: CornerSettings, log=print) -> dict:
         if budget_s and time.time() - started >= budget_s:
             break
     wall_s = round(time.time() - started, 1)
-    onnx_path = export_corners({view.name: ema}, out / "cards-corners.onnx", {"train_wall_s": wall_s, "epochs": len(history),
+    onnx_path = export_corners({view.name: [ema]}, out / "cards-corners.onnx", {"train_wall_s": wall_s, "epochs": len(history),
                                                                             **s.extra})
     return {"onnx": str(onnx_path), "history": history, "train_wall_s": wall_s}
 

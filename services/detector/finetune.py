@@ -50,19 +50,27 @@ def _scores(model: Model, sets: dict[str, Path]) -> dict[str, float]:
             for name, path in sets.items()}
 
 
-def _corner_data(work: Path, deck, known: tuple, data: DeckData, seed: int, view) -> dict[str, Path]:
-    """Crops of one of the classifier's views: to train on (the new deck's faces and rack photos),
-    to replay (the known decks' faces), and fresh held-out rack photos of each for the figures
-    (the same seeds for every view: the same cards, photos and crops' places)."""
-    from functools import partial
+def _corner_data(work: Path, deck, known: tuple, data: DeckData, seed: int, views) -> dict[str, dict[str, Path]]:
+    """By view name, crops of each of the classifier's ``views``: to train on (the new deck's faces
+    and rack photos), to replay (the known decks' faces), and fresh held-out rack photos of each
+    for the figures (the rack crops of all views cut from the same photos)."""
     from .cornerdata import write_corner_crops, write_face_crops
 
-    faces, rack = partial(write_face_crops, progress=False, view=view), partial(write_corner_crops, progress=False, view=view)
-    return {"faces": faces(work / "corners-deck-faces", data.face_crops, seed + 5, (deck,)),
-            "rack": rack(work / "corners-deck-rack", data.twin_photos, seed + 6, (deck,)),
-            "replay": faces(work / "corners-replay", data.replay_crops, seed + 7, known),
-            deck.name: rack(work / "corners-held-out-deck", data.held_out_photos, seed + 8, (deck,)),
-            "known decks": rack(work / "corners-held-out-known", data.held_out_photos, seed + 9, known)}
+    def folder(view, name: str) -> Path:
+        return work / f"{view.name}-crops" / name
+
+    def rack(name: str, photos: int, seed: int, decks: tuple) -> dict:
+        return write_corner_crops({v: folder(v, name) for v in views}, photos, seed, decks, progress=False)
+
+    def faces(view, name: str, count: int, seed: int, decks: tuple) -> Path:
+        return write_face_crops(folder(view, name), count, seed, decks, progress=False, view=view)
+
+    racks = {"rack": rack("corners-deck-rack", data.twin_photos, seed + 6, (deck,)),
+             deck.name: rack("corners-held-out-deck", data.held_out_photos, seed + 8, (deck,)),
+             "known decks": rack("corners-held-out-known", data.held_out_photos, seed + 9, known)}
+    return {v.name: {"faces": faces(v, "corners-deck-faces", data.face_crops, seed + 5, (deck,)),
+                     "replay": faces(v, "corners-replay", data.replay_crops, seed + 7, known),
+                     **{name: folders[v] for name, folders in racks.items()}} for v in views}
 
 
 def _corner_scores(classifier: str | Path, crops: dict[str, dict[str, Path]]) -> dict[str, float]:
@@ -88,7 +96,7 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     in ``out``."""
     from sim.photos import write_twin_dataset
     from .corners import CornerClassifier
-    from .cornertrain import CornerSettings, combine_corners, train_corners
+    from .cornertrain import CornerSettings, combine_corners, corner_nets, net_width, train_corners
     from .train import TrainSettings, export_checkpoint, train
 
     started = time.time()
@@ -107,7 +115,7 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     write_yolo_dataset(held_out[deck.name], data.held_out, seed + 3, (deck,), progress=False)
     write_yolo_dataset(held_out["known decks"], data.held_out, seed + 4, known, progress=False)
     views = CornerClassifier(corners).views
-    crops = {v.name: _corner_data(work / f"{v.name}-crops", deck, known, data, seed, v) for v in views}
+    crops = _corner_data(work, deck, known, data, seed, views)
     before = _scores(Model(model), held_out)
     corners_before = _corner_scores(corners, crops)
     log(f"before: {json.dumps(before)}, corner accuracy {json.dumps(corners_before)}")
@@ -120,12 +128,14 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
                              model_name="cards-detector", freeze_norm=True, extra={"finetuned_on": deck.name})
     result = train(settings, log=lambda *_: None)
     rack = export_checkpoint(Path(out) / "last.pt", Path(out) / "cards-detector-rack.onnx", RACK_HW)
-    corner_runs = [train_corners(CornerSettings(train=[str(crops[v.name][k]) for k in TRAINING_CROPS], val=[],
-                                                out=str(Path(out) / f"corners-{v.name}"), epochs=1000, lr=1e-3, seed=seed,
-                                                init=corners, minutes=corner_min / len(views),
-                                                extra={"finetuned_on": deck.name}), log=lambda *_: None) for v in views]
+    members = [(name, k, net_width(weights)) for name, nets in corner_nets(corners).items() for k, weights in enumerate(nets)]
+    corner_runs = [train_corners(CornerSettings(train=[str(crops[name][c]) for c in TRAINING_CROPS], val=[],
+                                                out=str(Path(out) / f"corners-{name}-{k}"), epochs=1000, lr=1e-3, seed=seed,
+                                                width=width, init=corners, member=k, minutes=corner_min / len(members),
+                                                extra={"finetuned_on": deck.name}), log=lambda *_: None)
+                   for name, k, width in members]
     corners_onnx = combine_corners([r["onnx"] for r in corner_runs], Path(out) / "corners" / "cards-corners.onnx") \
-        if len(views) > 1 else Path(corner_runs[0]["onnx"])
+        if len(members) > 1 else Path(corner_runs[0]["onnx"])
     after = _scores(Model(result["onnx"]), held_out)
     report = {"onnx": result["onnx"], "rack_onnx": str(rack), "corners_onnx": str(corners_onnx), "deck": deck.name,
               "before": before, "after": after, "corners_before": corners_before,

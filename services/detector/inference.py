@@ -43,9 +43,8 @@ def existing(path: Path, what: str) -> Path:
     return path
 
 
-def read_metadata(path: Path) -> tuple[dict, tuple[int, int] | None]:
-    """(metadata_props and ``inputs``: each input's (h, w) by name, the first input's (h, w) when
-    fixed) of an ONNX file."""
+def read_metadata(path: Path) -> tuple[dict, dict[str, tuple[int, int] | None]]:
+    """(metadata_props, each input's (h, w) by name where fixed) of an ONNX file."""
     import onnx
 
     try:
@@ -57,8 +56,7 @@ def read_metadata(path: Path) -> tuple[dict, tuple[int, int] | None]:
     for graph_input in model.graph.input:
         dims = [d.dim_value for d in graph_input.type.tensor_type.shape.dim]
         sizes[graph_input.name] = (dims[2], dims[3]) if len(dims) == 4 and dims[2] > 0 and dims[3] > 0 else None
-    meta["inputs"] = sizes
-    return meta, next(iter(sizes.values()), None)
+    return meta, sizes
 
 
 def parse_names(text: str) -> list[str]:
@@ -71,8 +69,8 @@ def parse_names(text: str) -> list[str]:
 
 
 class _OpenCVNet:
-    def __init__(self, path: Path):
-        self.net = cv2.dnn.readNetFromONNX(str(path))
+    def __init__(self, source: Path | bytes):
+        self.net = cv2.dnn.readNetFromONNX(np.frombuffer(source, np.uint8) if isinstance(source, bytes) else str(source))
 
     def run(self, blob) -> np.ndarray:
         """The output for one input's ``blob``, or for a dict of blobs by input name."""
@@ -82,7 +80,7 @@ class _OpenCVNet:
 
 
 class _OrtNet:
-    def __init__(self, path: Path):
+    def __init__(self, source: Path | bytes):
         import onnxruntime
 
         options = onnxruntime.SessionOptions()
@@ -90,19 +88,21 @@ class _OrtNet:
         # no busy-waiting for more work after a run: it took the cores from the OpenCV DNN net
         # running next (a detector + classifier read took 32 ms with it, 22 ms without)
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        self.session = onnxruntime.InferenceSession(source if isinstance(source, bytes) else str(source), options,
+                                                    providers=["CPUExecutionProvider"])
         self.input = self.session.get_inputs()[0].name
 
     def run(self, blob) -> np.ndarray:
         return self.session.run(None, blob if isinstance(blob, dict) else {self.input: blob})[0]
 
 
-def open_net(path: Path, runtime: str):
-    """The model's network in ``runtime``; a file the runtime cannot load is a ConfigError naming it."""
+def open_net(path: Path, runtime: str, model: bytes | None = None):
+    """The model's network in ``runtime`` (``model``: a serialised part of the file at ``path``);
+    a file the runtime cannot load is a ConfigError naming it."""
     if runtime not in RUNTIMES:
         raise ConfigError(f"unknown detector runtime {runtime!r} (expected one of {', '.join(RUNTIMES)})")
     try:
-        return (_OrtNet if runtime == "onnxruntime" else _OpenCVNet)(path)
+        return (_OrtNet if runtime == "onnxruntime" else _OpenCVNet)(path if model is None else model)
     except Exception as exc:  # each runtime raises its own types for a broken file
         raise ConfigError(f"{path}: not a model {runtime} can load ({str(exc).splitlines()[0][:200]})") from None
 
@@ -114,7 +114,8 @@ class Model:
     def __init__(self, path: str | Path = "", names_file: str | Path | None = None,
                  input_hw: tuple[int, int] | None = None, runtime: str = "opencv"):
         path = existing(model_path(path) if path else SHIPPED_MODEL, "detector model")
-        meta, graph_hw = read_metadata(path)
+        meta, sizes = read_metadata(path)
+        graph_hw = next(iter(sizes.values()), None)
         if names_file:
             names = parse_names(Path(names_file).read_text())
         elif "names" in meta:

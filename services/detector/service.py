@@ -21,7 +21,7 @@ from services.core.config import CellConfig
 from services.core.errors import BadRequest, DetectionFailed
 from services.core.zservice import Binary, Client, Service
 from .annotate import annotate
-from .corners import SHIPPED_CORNERS, CornerClassifier, RackCorners, arbitrate, registration
+from .corners import SHIPPED_CORNERS, CornerClassifier, RackCorners, arbitrate, registration, slot_boxes
 from .decode import Detections
 from .filters import RackRead, assign_slots, in_bands, one_per_corner, read_rack
 from .inference import SHIPPED_DECKS_RACK_MODEL, Model
@@ -100,8 +100,11 @@ class RackReader:
         corners = one_per_corner(candidates)
         centres = (corners.boxes[:, :2] + corners.boxes[:, 2:]) / 2
         offset = registration(centres, assign_slots(corners, self.slot_pixels), self.slot_pixels)
-        probs = self.corner_classifier.probabilities([view.crops(image, offset) for view in self.views])
         settings = self.config.detector
+        detector_cards = slot_boxes(candidates, slots)[1]
+        probs = self.corner_classifier.probabilities(  # slots the first nets and the detector agree on, surely
+            [view.crops(image, offset) for view in self.views],
+            settled=lambda p: (p.max(1) >= settings.corner_settled) & (p.argmax(1) == detector_cards))
         cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, settings.corner_alone,
                                          settings.corner_veto)
         if problem is None:  # each card in the detector's box, or the crop's where it found none
