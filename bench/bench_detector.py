@@ -63,22 +63,24 @@ def print_table(title: str, maps: dict[str, float]) -> None:
     print("    " + ", ".join(f"{name} {value:.3f}" for name, value in maps.items()))
 
 
-def sample_photo(deck: str) -> np.ndarray:
+def sample_photos(decks: list[str]) -> list[np.ndarray]:
+    """A twin rack photo of each deck under random light."""
     from sim.photos import rack_photo
     from sim.twin import Twin
 
     twin = Twin(CellConfig())
     try:
-        return rack_photo(twin, np.random.default_rng(0), (resolve_deck(deck),)).photo
+        return [rack_photo(twin, np.random.default_rng(k), (resolve_deck(deck),)).photo for k, deck in enumerate(decks)]
     finally:
         twin.close()
 
 
-def read_times(path: Path, photo: np.ndarray, runs: int = 60, other: str = "") -> dict:
-    """Median ms on the same files, the runs interleaved: a whole rack read with the corner check
-    for each pair of runtimes (detector, classifier) and without it for each detector runtime; the
-    detector's bare forward and the classifier on 13 crops in each runtime; and a read checked by
-    ``other``, another classifier, in the configured runtimes (where given)."""
+def read_times(path: Path, photos: list[np.ndarray], runs: int = 60, other: str = "") -> dict:
+    """Median ms on the same files, the runs interleaved, each run on the next of ``photos``: a
+    whole rack read with the corner check for each pair of runtimes (detector, classifier) and
+    without it for each detector runtime; the detector's bare forward and the classifier (every
+    net) on 13 crops in each runtime; and a read checked by ``other``, another classifier, in the
+    configured runtimes (where given)."""
     from services.detector.corners import SHIPPED_CORNERS, CornerClassifier
 
     config = CellConfig()
@@ -98,13 +100,13 @@ def read_times(path: Path, photo: np.ndarray, runs: int = 60, other: str = "") -
         step()
         return (time.perf_counter() - t) * 1e3
 
-    steps = {**{key: (lambda r=reader: r.read(photo)[0]["ms"]) for key, reader in readers.items()},  # the read, not its picture
-             **{("bare", r): (lambda m=m: timed(lambda: m.net.run(blob))) for r, m in models.items()},
-             **{("corners", r): (lambda c=c: timed(lambda: c.probabilities(crops))) for r, c in classifiers.items()}}
+    steps = {**{key: (lambda photo, r=reader: r.read(photo)[0]["ms"]) for key, reader in readers.items()},  # not its picture
+             **{("bare", r): (lambda _, m=m: timed(lambda: m.net.run(blob))) for r, m in models.items()},
+             **{("corners", r): (lambda _, c=c: timed(lambda: c.probabilities(crops))) for r, c in classifiers.items()}}
     times: dict = {key: [] for key in steps}
-    for _ in range(runs):
+    for run in range(runs):
         for key, step in steps.items():
-            times[key].append(step())
+            times[key].append(step(photos[run % len(photos)]))
     out: dict = {}
     for (kind, runtimes), values in times.items():
         out.setdefault(kind, {})[runtimes] = float(np.median(values))
@@ -152,6 +154,8 @@ def main() -> None:
     parser.add_argument("--table-photos", type=int, default=200, help="twin photos of the default table")
     parser.add_argument("--corners", default="", help="the corner classifier (default: the shipped one)")
     parser.add_argument("--time-also", default="", metavar="ONNX", help="time a read checked by this classifier too")
+    parser.add_argument("--read-also", default="", metavar="ONNX",
+                        help="read the held-out decks' photos checked by this classifier too (the same photos)")
     parser.add_argument("--skip-map", action="store_true", help="only the rack reads and the times")
     parser.add_argument("--skip-times", action="store_true", help="leave the runtime and service timings out")
     args = parser.parse_args()
@@ -159,20 +163,21 @@ def main() -> None:
     model, rack_model = Model(args.model), Model(args.rack_model)
 
     if not args.skip_times:
-        photo = sample_photo(deck_spec(HELD_OUT_DECKS[0], decks_dir))
-        t = read_times(rack_model.path, photo, other=args.time_also)
+        photos = sample_photos([deck_spec(d, decks_dir) for d in HELD_OUT_DECKS])
+        t = read_times(rack_model.path, photos, other=args.time_also)
         settings = CellConfig().detector
-        print(f"rack read (input {rack_model.input_hw[1]}x{rack_model.input_hw[0]}; strips, letterbox, forward, NMS, "
+        print(f"rack read of a photo of each held-out deck (input {rack_model.input_hw[1]}x{rack_model.input_hw[0]}; "
+              f"strips, letterbox, forward, NMS, "
               f"filters, slots, crops, classifier), ms p50 with the corner check by runtime of the detector / "
               f"the classifier: " + ", ".join(f"{rd} / {rc} {ms:.1f}" for (rd, rc), ms in t["checked"].items())
               + f"; configured ({settings.runtime} / {settings.corner_runtime}) "
               f"{t['checked'][(settings.runtime, settings.corner_runtime)]:.1f}")
         print("  without the check: " + ", ".join(f"{r} {ms:.1f}" for r, ms in t["alone"].items())
               + "; the detector's bare forward: " + ", ".join(f"{r} {ms:.1f}" for r, ms in t["bare"].items())
-              + "; the classifier on 13 crops: " + ", ".join(f"{r} {ms:.1f}" for r, ms in t["corners"].items())
+              + "; the classifier (every net) on 13 crops: " + ", ".join(f"{r} {ms:.1f}" for r, ms in t["corners"].items())
               + (f"; checked by {Path(args.time_also).name} instead {t['other']['']:.1f}" if args.time_also else ""))
         print(f"the service's detect verb through Zenoh (decode, read, annotate, encode, write, publish): "
-              f"{service_ms(photo):.1f} ms p50 with {settings.runtime} / {settings.corner_runtime}")
+              f"{service_ms(photos[0]):.1f} ms p50 with {settings.runtime} / {settings.corner_runtime}")
 
     if not args.skip_map:
         print_table(f"held-out decks ({args.scenes} scenes each)", map_per_deck(model, HELD_OUT_DECKS, decks_dir, args.scenes))
@@ -183,7 +188,7 @@ def main() -> None:
     if args.table_photos:
         default_table(args.table_photos, args.seed)
     if args.photos:
-        rack_reads(rack_model, args.photos, args.seed, decks_dir, args.corners)
+        rack_reads(rack_model, args.photos, args.seed, decks_dir, args.corners, args.read_also)
     meta = model.meta
     if "train_wall_s" in meta:
         total = float(meta.get("train_wall_s_total", meta["train_wall_s"]))
@@ -204,12 +209,17 @@ def default_table(photos: int, seed: int) -> None:
               f"wrong accepted {r['wrong_accepted']}")
 
 
-def rack_reads(rack_model: Model, photos: int, seed: int, decks_dir: Path, corners: str = "") -> None:
-    """The held-out decks' rack reads by the detector alone and with the corner check, same photos."""
+def rack_reads(rack_model: Model, photos: int, seed: int, decks_dir: Path, corners: str = "", also: str = "") -> None:
+    """The held-out decks' rack reads by the detector alone, with the corner check and (where
+    given) with another classifier's check, same photos."""
     config = CellConfig()
-    alone = replace(config, detector=replace(config.detector, corners="off"))
-    checked = replace(config, detector=replace(config.detector, corners=corners))
-    readers = {"detector alone": RackReader(alone, rack_model), "with the corner check": RackReader(checked, rack_model)}
+
+    def checked(classifier: str) -> RackReader:
+        return RackReader(replace(config, detector=replace(config.detector, corners=classifier)), rack_model)
+
+    readers = {"detector alone": checked("off"), "with the corner check": checked(corners)}
+    if also:
+        readers[f"checked by {also}"] = checked(also)
     per_deck = max(1, photos // len(HELD_OUT_DECKS))
     totals = {name: np.zeros(3) for name in readers}
     for k, name in enumerate(HELD_OUT_DECKS):

@@ -114,11 +114,13 @@ def _score_deal(reader, shot, truth: dict, attempts: int, tally: dict) -> None:
             if attempt == attempts - 1:
                 tally["failures"].append(reply["problem"])
             continue
-        read = {c["slot"]: c["card"] for c in reply["cards"]}
-        if read != truth:
+        read = {c["slot"]: c for c in reply["cards"]}
+        if {slot: c["card"] for slot, c in read.items()} != truth:
             tally["wrong"] += 1
-            tally["wrong_reads"].append(", ".join(f"slot {slot} read {card}, is {truth.get(slot)}"
-                                                  for slot, card in sorted(read.items()) if truth.get(slot) != card))
+            tally["wrong_reads"].append(f"photo {attempt + 1}: " + ", ".join(
+                f"slot {slot} read {c['card']} (confidence {c['confidence']:.2f}"
+                + (f", corner check {c['corner']['p']:.2f}" if "corner" in c else "") + f"), is {truth.get(slot)}"
+                for slot, c in sorted(read.items()) if truth.get(slot) != c["card"]))
             return
         tally["first"] += attempt == 0
         tally["within"] += 1
