@@ -238,7 +238,7 @@ def test_a_short_training_run_learns_writes_its_curves_combines_with_another_vie
     every = ensemble.probabilities(crops)
     assert np.allclose(every, product / product.sum(1, keepdims=True), atol=1e-4)
     # crops the first nets settle are not shown to the others: the first nets' product there
-    odd = ensemble.probabilities(crops, settled=lambda first: np.arange(len(first)) % 2 == 0)
+    odd = ensemble.probabilities(crops, settled=lambda p: np.arange(len(p)) % 2 == 0)
     assert np.allclose(odd[::2], combined.probabilities(crops)[::2], atol=1e-4) and np.allclose(odd[1::2], every[1::2], atol=1e-4)
     assert [w.shape for w in corner_nets(tmp_path / "ensemble.onnx")["index"][1].values()] == [
         w.shape for w in CornerNet(12).state_dict().values()]  # each member keeps its own width
@@ -250,23 +250,27 @@ def test_a_short_training_run_learns_writes_its_curves_combines_with_another_vie
 
 def test_a_deck_held_out_of_training_is_read_right_where_the_detector_alone_misreads_it():
     """warwick is held out of every training stage: on these twin photos the real-deck detector
-    alone accepts wrong reads, and with the corner check no wrong read is accepted and nearly every
-    photo is read right (most slots by the classifier alone, the detector's card being another)."""
+    alone accepts wrong reads, and with the corner check (the shipped classifier, or the shipped
+    ensemble) no wrong read is accepted and nearly every photo is read right (most slots by the
+    classifier alone, the detector's card being another)."""
     from services.detector.inference import SHIPPED_DECKS_RACK_MODEL, Model
     from tests.test_decks import SHARED_DECKS
 
     config = CellConfig()
     model = Model(SHIPPED_DECKS_RACK_MODEL)
     alone = RackReader(replace(config, detector=replace(config.detector, corners="off")), model)
-    checked = RackReader(config, model)
-    deck, wrong_alone, read = resolve_deck(str(SHARED_DECKS / "warwick")), 0, 0
+    checked = {name: RackReader(replace(config, detector=replace(config.detector, corners=name)), model)
+               for name in ("", "cards-corners-ensemble")}
+    deck, wrong_alone, read = resolve_deck(str(SHARED_DECKS / "warwick")), 0, dict.fromkeys(checked, 0)
     for seed in range(49, 59):
         photo, cards = twin_rack_photo(seed, deck=deck)
         truth = [str(c) for c in cards]
         reply = alone.read(photo)[0]
         wrong_alone += reply["ok"] and [c["card"] for c in reply["cards"]] != truth
-        reply = checked.read(photo)[0]
-        assert not reply["ok"] or [c["card"] for c in reply["cards"]] == truth, seed
-        assert reply["ok"] or reply["problem"].startswith("slot "), reply["problem"]
-        read += reply["ok"]
-    assert wrong_alone >= 5 and read >= 7, (wrong_alone, read)  # 3 refused: a club the detector takes for a spade
+        for name, reader in checked.items():
+            reply = reader.read(photo)[0]
+            assert not reply["ok"] or [c["card"] for c in reply["cards"]] == truth, (name, seed)
+            assert reply["ok"] or reply["problem"].startswith("slot "), reply["problem"]
+            read[name] += reply["ok"]
+    # the shipped classifier refuses 3: a club the detector takes for a spade; the ensemble is surer
+    assert wrong_alone >= 5 and read[""] >= 7 and read["cards-corners-ensemble"] >= 9, (wrong_alone, read)

@@ -180,7 +180,8 @@ class DetectorConfig:
     # read of its crops: at least ``corner_sure`` probable and the detector's own card there, or
     # alone at least ``corner_alone`` probable, giving the detector's other card there at most
     # ``corner_veto`` (``corner_alone`` 1: always the detector's too); "" = the shipped
-    # classifier, "off" = the detector alone (the paper's rule)
+    # classifier, "cards-corners-ensemble" = the shipped ensemble (two nets a view), or a path;
+    # "off" = the detector alone (the paper's rule)
     corners: str = ""
     corner_sure: Fraction = 0.3
     corner_alone: Fraction = 0.85

@@ -56,6 +56,14 @@ VIEWS = {v.name: v for v in (
 )}
 INDEX_VIEW = VIEWS["index"]
 SHIPPED_CORNERS = Path(__file__).with_name("weights") / "cards-corners.onnx"
+# two nets a view: far more reads from the first photo, but 3 wrong reads in 1,000 held-out photos
+# where the default accepted none (MODEL_CARD.md); ``detector.corners = "cards-corners-ensemble"``
+SHIPPED_ENSEMBLE = SHIPPED_CORNERS.with_name("cards-corners-ensemble.onnx")
+
+
+def corners_path(spec: str | Path) -> Path:
+    """A corner classifier from a path, or the name of a shipped one (``cards-corners-ensemble``)."""
+    return {p.stem: p for p in (SHIPPED_CORNERS, SHIPPED_ENSEMBLE)}.get(str(spec), Path(spec))
 # A slot the detector found no index at is read by the classifier alone only when the crops are
 # registered on the detector's boxes of at least this many slots: without them a crop may sit off
 # its index, and a detector that sees nothing is a fault to show a person, not a read.
@@ -123,7 +131,7 @@ class CornerClassifier:
     def __init__(self, path: str | Path = SHIPPED_CORNERS, runtime: str = "opencv"):
         from .inference import existing, open_net, read_metadata
 
-        self.path = existing(Path(path), "corner classifier")
+        self.path = existing(corners_path(path), "corner classifier")
         meta, inputs = read_metadata(self.path)
         names = meta.get("view", INDEX_VIEW.name).split(",")
         self.views = [VIEWS[n] for n in names if n in VIEWS]
