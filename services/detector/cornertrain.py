@@ -83,8 +83,9 @@ class _Exported(nn.Module):
         self.rank_weights = [VIEWS[name].rank_weight if len(nets) > 1 else 1.0 for name in nets]
 
     def _product(self, crops, members: slice) -> torch.Tensor:
-        p = torch.stack([card_probabilities(rank * weight, suit) for nets, x, weight in
-                         zip(self.nets.values(), crops, self.rank_weights) for rank, suit in (net(x) for net in nets[members])]).prod(0)
+        outputs = [(net(x), weight) for nets, x, weight in zip(self.nets.values(), crops, self.rank_weights)
+                   for net in nets[members]]
+        p = torch.stack([card_probabilities(rank * weight, suit) for (rank, suit), weight in outputs]).prod(0)
         return p / p.sum(1, keepdim=True)
 
     def forward(self, *crops):
