@@ -12,7 +12,7 @@ from services.core.cell import Geometry
 from services.core.config import CellConfig
 from services.core.decks import resolve_deck
 from services.core.errors import ConfigError
-from services.detector.corners import INDEX_VIEW, SHIPPED_CORNERS, VIEWS, CornerClassifier, RackCorners
+from services.detector.corners import ALONE, INDEX_VIEW, SHIPPED_CORNERS, VIEWS, CornerClassifier, RackCorners
 from services.detector.filters import assign_slots
 from services.detector.service import RackReader
 from tests.conftest import twin_rack_photo
@@ -232,8 +232,23 @@ def test_a_short_training_run_learns_writes_its_curves_combines_with_another_vie
 
     torch.manual_seed(5)
     other = export_corners({"index": [CornerNet(12)]}, tmp_path / "other.onnx")  # another net of the index view
-    ensemble = CornerClassifier(combine_corners([index_only, other, first["onnx"]], tmp_path / "ensemble.onnx"))
+    ensemble = CornerClassifier(combine_corners([index_only, other, first["onnx"]], tmp_path / "ensemble.onnx", alone=0.97))
     assert ensemble.views == [INDEX_VIEW, face] and ensemble.nets == {"index": 2, "face": 1}
+    # the surer product of more nets carries its own bar for reading against the detector; the config can still set one
+    assert ensemble.alone == 0.97 and combined.alone == ALONE
+    config = CellConfig()
+    assert RackReader(config, corners=ensemble).corner_alone == 0.97
+    assert RackReader(replace(config, detector=replace(config.detector, corner_alone=0.9)), corners=ensemble).corner_alone == 0.9
+    with pytest.raises(ConfigError, match="--alone: expected a probability"):
+        combine_corners([index_only, other], tmp_path / "bad.onnx", alone=1.5)
+    assert not (tmp_path / "bad.onnx").exists()
+    from services.detector.inference import read_metadata
+    from services.detector.train import write_metadata
+
+    meta, _ = read_metadata(tmp_path / "ensemble.onnx")
+    write_metadata(tmp_path / "ensemble.onnx", {**meta, "corner_alone": "sure"})
+    with pytest.raises(ConfigError, match="ensemble.onnx: metadata corner_alone: expected a probability"):
+        CornerClassifier(tmp_path / "ensemble.onnx")
     product = combined.probabilities(crops) * CornerClassifier(other).probabilities(crops[0])
     every = ensemble.probabilities(crops)
     assert np.allclose(every, product / product.sum(1, keepdims=True), atol=1e-4)

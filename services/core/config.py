@@ -179,12 +179,13 @@ class DetectorConfig:
     # The second look (services/detector/corners.py): each slot's card is the corner classifier's
     # read of its crops: at least ``corner_sure`` probable and the detector's own card there, or
     # alone at least ``corner_alone`` probable, giving the detector's other card there at most
-    # ``corner_veto`` (``corner_alone`` 1: always the detector's too); "" = the shipped
+    # ``corner_veto`` (``corner_alone`` 1: always the detector's too; absent: the classifier's own,
+    # its metadata ``corner_alone``, as sure as its nets' product must be to be as safe); "" = the shipped
     # classifier, "cards-corners-ensemble" = the shipped ensemble (two nets a view), or a path;
     # "off" = the detector alone (the paper's rule)
     corners: str = ""
     corner_sure: Fraction = 0.3
-    corner_alone: Fraction = 0.85
+    corner_alone: Fraction | None = None
     corner_veto: Fraction = 0.02
     # a slot whose card the first net of each view and the detector agree on at least this sure is
     # not shown to the classifier's other nets (an ensemble's; 1: every slot to every net)

@@ -11,7 +11,7 @@
     poker-detector corners synth --decks DIR ... --out DIR --photos N [--faces N] [--view V] --seed S  crops (twin rack photos, or faces)
     poker-detector corners synth --fonts N --out DIR --seed S                  corner crops typeset with the machine's fonts
     poker-detector corners train --data DIR ... [--val DIR ...] [--out DIR]   train the corner classifier (of the crops' view)
-    poker-detector corners combine --classifiers A.onnx B.onnx --out X.onnx   one classifier of all their nets (probabilities multiplied)
+    poker-detector corners combine --classifiers A.onnx B.onnx --out X.onnx [--alone P]   one classifier of all their nets (probabilities multiplied)
 """
 from __future__ import annotations
 
@@ -151,7 +151,7 @@ def _corners(args) -> int:
     if args.action == "combine":
         if not args.classifiers or len(args.classifiers) < 2 or not args.out.endswith(".onnx"):
             raise PokerError("corners combine needs --classifiers A.onnx B.onnx ... and --out X.onnx")
-        out = combine_corners(args.classifiers, args.out)
+        out = combine_corners(args.classifiers, args.out, args.alone)
         from .corners import CornerClassifier
 
         print(f"wrote {out} (nets of each view: {CornerClassifier(out).nets})")
@@ -235,6 +235,9 @@ def _command(argv: list) -> int:
     p = sub.add_parser("corners", help="the corner classifier: its data and its training")
     p.add_argument("action", choices=("synth", "train", "combine"))
     p.add_argument("--classifiers", nargs="+", metavar="ONNX", help="combine: classifiers of different views")
+    p.add_argument("--alone", type=float, metavar="P",
+                   help="combine: how sure the combined classifier must be to read a card against the detector "
+                        "(calibrated on deals held out of its training; default 0.85)")
     p.add_argument("--decks", nargs="+", metavar="DECK", help="synth: deck folders or shipped deck names")
     p.add_argument("--styles", help="synth: comma-separated drawn card styles")
     p.add_argument("--photos", type=int, default=400, help="synth: twin rack photos (13 crops each)")

@@ -68,6 +68,10 @@ def corners_path(spec: str | Path) -> Path:
 # registered on the detector's boxes of at least this many slots: without them a crop may sit off
 # its index, and a detector that sees nothing is a fault to show a person, not a read.
 REGISTERED_SLOTS = 7
+# How sure a classifier must be to read a card against the detector where its metadata does not say
+# (``corner_alone``, written by ``corners combine --alone``): a product of more nets is surer, also
+# when wrong, and needs more (MODEL_CARD.md)
+ALONE = 0.85
 
 
 def corner_quad(card_pose: np.ndarray, geometry: Geometry, intrinsics: Intrinsics, view: View) -> np.ndarray:
@@ -142,6 +146,7 @@ class CornerClassifier:
                               f"{', '.join(VIEWS)} with their input sizes)")
         counts = meta.get("nets", ",".join("1" * len(names))).split(",")
         self.nets = {v.name: int(n) for v, n in zip(self.views, counts)}  # each view's ensemble
+        self.alone = probability(meta.get("corner_alone", ALONE), f"{self.path}: metadata corner_alone")
         self.runtime = runtime
         self.stages = [open_net(self.path, runtime, part) for part in _stages(self.path, [v.name for v in self.views])]
         self._lock = threading.Lock()
@@ -164,6 +169,17 @@ class CornerClassifier:
     def _run(net, blobs: dict, n: int) -> np.ndarray:
         out = net.run(blobs if len(blobs) > 1 else next(iter(blobs.values())))
         return np.array(out, np.float32).reshape(n, len(DETECTOR_CLASSES))
+
+
+def probability(value, what: str) -> float:
+    """``value`` as a probability in (0, 1], else a ConfigError naming ``what``."""
+    try:
+        number = float(value)
+    except ValueError:
+        number = -1.0
+    if not 0 < number <= 1:
+        raise ConfigError(f"{what}: expected a probability above 0 and at most 1, got {value!r}")
+    return number
 
 
 def _stages(path: Path, inputs: list[str]) -> list[bytes | None]:

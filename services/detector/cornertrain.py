@@ -25,7 +25,7 @@ from torch.nn import functional as F
 from services.core.cards import DETECTOR_CLASSES, parse_card
 from services.core.errors import ConfigError
 from .cornerdata import crops_view, load_corner_crops
-from .corners import INDEX_VIEW, VIEWS
+from .corners import INDEX_VIEW, VIEWS, probability
 from .model import card_probabilities, conv
 from .train import _lr_at, update_ema, write_logs, write_metadata
 
@@ -147,9 +147,13 @@ def _same_weights(a: dict, b: dict) -> bool:
     return a.keys() == b.keys() and all(a[k].shape == b[k].shape and torch.equal(a[k], b[k]) for k in a)
 
 
-def combine_corners(paths, out: str | Path) -> Path:
+def combine_corners(paths, out: str | Path, alone: float | None = None) -> Path:
     """One classifier reading every net of the classifiers at ``paths``: nets of one view become
-    an ensemble; a net met twice is refused (it would only double its own certainty)."""
+    an ensemble; a net met twice is refused (it would only double its own certainty). ``alone``:
+    how sure it must be to read a card against the detector (metadata ``corner_alone``; the
+    reader's ALONE when None)."""
+    if alone is not None:
+        probability(alone, "--alone")
     weights: dict[str, list[dict]] = {}
     for path in paths:
         for name, members in corner_nets(path).items():
@@ -157,8 +161,8 @@ def combine_corners(paths, out: str | Path) -> Path:
                 if any(_same_weights(member, other) for other in weights.get(name, [])):
                     raise ConfigError(f"{path}: a net of the {name} view met twice")
                 weights.setdefault(name, []).append(member)
-    return export_corners({name: [_net(w) for w in members] for name, members in weights.items()}, Path(out),
-                          {"combined": ",".join(map(str, paths))})
+    extra = {"combined": ",".join(map(str, paths)), **({} if alone is None else {"corner_alone": f"{alone:g}"})}
+    return export_corners({name: [_net(w) for w in members] for name, members in weights.items()}, Path(out), extra)
 
 
 # --- data ------------------------------------------------------------------------------------

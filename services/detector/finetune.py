@@ -114,7 +114,8 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     held_out = {deck.name: work / "held-out-deck", "known decks": work / "held-out-known"}
     write_yolo_dataset(held_out[deck.name], data.held_out, seed + 3, (deck,), progress=False)
     write_yolo_dataset(held_out["known decks"], data.held_out, seed + 4, known, progress=False)
-    views = CornerClassifier(corners).views
+    base_corners = CornerClassifier(corners)
+    views = base_corners.views
     crops = _corner_data(work, deck, known, data, seed, views)
     before = _scores(Model(model), held_out)
     corners_before = _corner_scores(corners, crops)
@@ -134,8 +135,8 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
                                                 width=width, init=corners, member=k, minutes=corner_min / len(members),
                                                 extra={"finetuned_on": deck.name}), log=lambda *_: None)
                    for name, k, width in members]
-    corners_onnx = combine_corners([r["onnx"] for r in corner_runs], Path(out) / "corners" / "cards-corners.onnx") \
-        if len(members) > 1 else Path(corner_runs[0]["onnx"])
+    corners_onnx = combine_corners([r["onnx"] for r in corner_runs], Path(out) / "corners" / "cards-corners.onnx",
+                                   base_corners.alone) if len(members) > 1 else Path(corner_runs[0]["onnx"])
     after = _scores(Model(result["onnx"]), held_out)
     report = {"onnx": result["onnx"], "rack_onnx": str(rack), "corners_onnx": str(corners_onnx), "deck": deck.name,
               "before": before, "after": after, "corners_before": corners_before,

@@ -53,6 +53,9 @@ class RackReader:
         self.model = model or Model(settings.model or SHIPPED_DECKS_RACK_MODEL, runtime=settings.runtime)
         self.corner_classifier = corners or (None if settings.corners == "off" else
                                              CornerClassifier(settings.corners or SHIPPED_CORNERS, settings.corner_runtime))
+        # how sure the classifier must be to read a card against the detector: the config's, or the classifier's own
+        self.corner_alone = None if self.corner_classifier is None else (
+            self.corner_classifier.alone if settings.corner_alone is None else settings.corner_alone)
         geometry = Geometry(config.cell)
         intrinsics = config.camera.intrinsics
         self.corners = RackCorners(geometry, intrinsics)  # where an index unseen is shown
@@ -105,7 +108,7 @@ class RackReader:
         probs = self.corner_classifier.probabilities(  # slots the first nets and the detector agree on, surely
             [view.crops(image, offset) for view in self.views],
             settled=lambda p: (p.max(1) >= settings.corner_settled) & (p.argmax(1) == detector_cards))
-        cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, settings.corner_alone,
+        cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, self.corner_alone,
                                          settings.corner_veto)
         if problem is None:  # each card in the detector's box, or the crop's where it found none
             read = Detections(np.zeros((13, 4), np.float32), probs[np.arange(13), cards], cards)
