@@ -222,7 +222,7 @@ def rack_reads(rack_model: Model, photos: int, seed: int, decks_dir: Path, corne
     if also:
         readers[f"checked by {also}"] = checked(also)
     per_deck = max(1, photos // len(HELD_OUT_DECKS))
-    totals = {name: np.zeros(4) for name in readers}
+    totals = {name: np.zeros(3) for name in readers}
     for k, name in enumerate(HELD_OUT_DECKS):
         rates = rack_read_rates(readers, per_deck, seed + k, deck=deck_spec(name, decks_dir), progress=False)
         for reader, r in rates.items():
