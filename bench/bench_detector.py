@@ -3,8 +3,7 @@
 - mAP@0.5 per deck on fresh scenes of the decks held out of every training stage, of the decks
   trained on, and of the drawn styles (and the drawn style never trained on);
 - the 13-card read rate on twin rack photos of the held-out decks under random light (first
-  photo, within three (their sure slots taken together, as the conductor does; and one read
-  whole), wrong reads accepted);
+  photo, within three, wrong reads accepted);
 - the time of one rack read on this CPU in OpenCV DNN and in ONNX Runtime on the same ONNX file
   (bare forward, and strips, letterbox, forward, NMS, filters and slots), and what the service
   pays per photo (JPEG decode, read, annotate, encode, write, publish);
@@ -227,17 +226,14 @@ def rack_reads(rack_model: Model, photos: int, seed: int, decks_dir: Path, corne
         rates = rack_read_rates(readers, per_deck, seed + k, deck=deck_spec(name, decks_dir), progress=False)
         for reader, r in rates.items():
             print(f"  twin rack photos of {name} ({per_deck}, random light), {reader}: first photo "
-                  f"{r['first_photo_rate']:.1%}, within 3 {r['within_3_rate']:.1%} (one photo whole "
-                  f"{r['within_3_whole_rate']:.1%}), wrong accepted {r['wrong_accepted']}"
+                  f"{r['first_photo_rate']:.1%}, within 3 {r['within_3_rate']:.1%}, wrong accepted {r['wrong_accepted']}"
                   + (f"; e.g. {r['failures'][0]}" if r["failures"] else "")
                   + "".join(f"\n    accepted a wrong read: {w}" for w in r["wrong_reads"][:WRONG_READS_SHOWN]))
-            totals[reader] += [r["first_photo_rate"] * per_deck, r["within_3_rate"] * per_deck,
-                               r["within_3_whole_rate"] * per_deck, r["wrong_accepted"]]
+            totals[reader] += [r["first_photo_rate"] * per_deck, r["within_3_rate"] * per_deck, r["wrong_accepted"]]
     n = per_deck * len(HELD_OUT_DECKS)
-    for reader, (first, within, whole, wrong) in totals.items():
+    for reader, (first, within, wrong) in totals.items():
         print(f"twin rack photos of the held-out decks ({n}), {reader}: 13 cards right from the first photo "
-              f"{first / n:.1%}, within 3 photos {within / n:.1%} (one of them read whole: {whole / n:.1%}), "
-              f"wrong reads accepted {int(wrong)}")
+              f"{first / n:.1%}, within 3 photos {within / n:.1%}, wrong reads accepted {int(wrong)}")
 
 
 if __name__ == "__main__":

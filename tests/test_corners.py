@@ -43,17 +43,15 @@ def test_the_corner_check_reads_each_slot_alone_or_with_the_detectors_own_card_a
                           reader.slot_pixels)
     probs = reader.corner_classifier.probabilities([RackCorners(Geometry(config.cell), config.camera.intrinsics, view).crops(photo, offset)
                                                     for view in reader.corner_classifier.views])
-    cards_read, boxes, problem, settled = arbitrate(candidates, slots, probs, 0.5)
+    cards_read, boxes, problem = arbitrate(candidates, slots, probs, 0.5)
     assert problem is None and cards_read.tolist() == candidates.classes[boxes].tolist() == truth.tolist()
-    assert settled == dict(enumerate(truth.tolist()))
 
     misread = candidates.classes.copy()
     other = next(c for c in range(52) if c not in truth)
     misread[(slots == 7) & (misread == truth[7])] = other  # the detector saw another card at slot 7
     wrong = Detections(candidates.boxes, candidates.scores, misread)
-    _, _, problem, settled = arbitrate(wrong, slots, probs, 0.5)
+    problem = arbitrate(wrong, slots, probs, 0.5)[2]
     assert problem.startswith(f"slot 7: the detector read {DETECTOR_CLASSES[other]}, the corner check reads {cards[7]}")
-    assert settled == {s: c for s, c in enumerate(truth.tolist()) if s != 7}  # for another photo to complete
     seven = np.flatnonzero(slots == 7)[:1]  # the card proposed there too, but not as the detector's best
     under = Detections(np.concatenate([wrong.boxes, wrong.boxes[seven]]), np.concatenate([wrong.scores, wrong.scores[seven] / 2]),
                        np.concatenate([misread, truth[7:8]]))
@@ -61,7 +59,7 @@ def test_the_corner_check_reads_each_slot_alone_or_with_the_detectors_own_card_a
     assert problem.startswith(f"slot 7: the detector read {DETECTOR_CLASSES[other]}")
     # a classifier sure enough reads the slot alone, in the box the detector drew there
     sure_of_7 = min(float(probs[7].max()), 0.999)  # (alone 1: never alone)
-    cards_read, boxes, problem, settled = arbitrate(wrong, slots, probs, 0.5, alone=sure_of_7)
+    cards_read, boxes, problem = arbitrate(wrong, slots, probs, 0.5, alone=sure_of_7)
     assert problem is None and cards_read[7] == truth[7] and slots[boxes[7]] == 7 and misread[boxes[7]] == other
     assert arbitrate(wrong, slots, probs, 0.5, alone=sure_of_7 + 1e-3)[2].startswith("slot 7: the detector read")
     # ... unless it gives the detector's card more than the veto
@@ -74,7 +72,7 @@ def test_the_corner_check_reads_each_slot_alone_or_with_the_detectors_own_card_a
     unseen = candidates.take(empty), slots[empty], probs, 0.5
     assert arbitrate(*unseen)[2] == "slot 3: no corner index found"
     assert arbitrate(*unseen, alone=float(probs[3].max()) + 1e-3)[2] == "slot 3: no corner index found"
-    cards_read, boxes, problem, settled = arbitrate(*unseen, alone=min(float(probs[3].max()), 0.999))
+    cards_read, boxes, problem = arbitrate(*unseen, alone=min(float(probs[3].max()), 0.999))
     assert problem is None and cards_read.tolist() == truth.tolist() and boxes[3] == -1 and (boxes >= 0).sum() == 12
     few = np.flatnonzero(slots >= 7)  # indices found in 6 slots only: the crops are not registered enough
     assert arbitrate(candidates.take(few), slots[few], probs, 0.5, alone=0.0)[2] == "slot 0: no corner index found"
@@ -83,8 +81,8 @@ def test_the_corner_check_reads_each_slot_alone_or_with_the_detectors_own_card_a
     twice[2] = probs[5]
     both = candidates.take(np.concatenate([np.arange(len(candidates)), np.flatnonzero(slots == 5)]))
     both.scores[len(candidates):] = 1.0  # the detector's best at slot 2 is slot 5's card too
-    _, _, problem, settled = arbitrate(both, np.concatenate([slots, np.full((slots == 5).sum(), 2)]), twice, 0.5)
-    assert problem == f"{cards[5]} read in slots 2 and 5" and 2 not in settled and 5 not in settled and len(settled) == 11
+    problem = arbitrate(both, np.concatenate([slots, np.full((slots == 5).sum(), 2)]), twice, 0.5)[2]
+    assert problem == f"{cards[5]} read in slots 2 and 5"
 
 
 def test_a_rack_with_an_empty_slot_is_refused_naming_it_and_an_index_the_detector_missed_is_read_in_its_crop():
@@ -93,7 +91,6 @@ def test_a_rack_with_an_empty_slot_is_refused_naming_it_and_an_index_the_detecto
     photo, cards = twin_rack_photo(24, racked=12)
     reply, _ = reader.read(photo)
     assert not reply["ok"] and reply["problem"].startswith("slot 12: ")
-    assert reply["settled"] == {str(slot): str(card) for slot, card in enumerate(cards[:12])}  # what it did read surely
     photo, cards = twin_rack_photo(24)
     dets = reader.detect(photo)
     box = assign_slots(dets, reader.slot_pixels) == 12
@@ -292,35 +289,3 @@ def test_a_deck_held_out_of_training_is_read_right_where_the_detector_alone_misr
             read[name] += reply["ok"]
     # the shipped classifier refuses 3: a club the detector takes for a spade; the ensemble is surer
     assert wrong_alone >= 5 and read[""] >= 7 and read["cards-corners-ensemble"] >= 9, (wrong_alone, read)
-
-
-def test_the_photos_of_one_look_complete_each_other_and_two_reads_of_a_slot_that_differ_take_nothing():
-    """Two photos of the same rack, each with one index the detector missed (and the classifier
-    not allowed to read alone): neither is read whole, together they give the 13 cards."""
-    from services.core.rackreads import RackReads
-
-    config = CellConfig()
-    never_alone = RackReader(replace(config, detector=replace(config.detector, corner_alone=1.0)))
-    photo, cards = twin_rack_photo(25)
-    dets = never_alone.detect(photo)
-    slots = assign_slots(dets, never_alone.slot_pixels)
-    reads, replies = RackReads(), []
-    for hidden in (3, 7):
-        never_alone.detect = lambda image, keep=slots != hidden: dets.take(keep)
-        reply, _ = never_alone.read(photo)
-        assert not reply["ok"] and reply["problem"] == f"slot {hidden}: no corner index found"
-        assert str(hidden) not in reply["settled"] and len(reply["settled"]) == 12
-        replies.append(reply)
-    assert reads.add(replies[0]) is None and reads.summary() == "12 of 13 slots read in the photos so far"
-    assert reads.add(replies[1]) == {slot: str(card) for slot, card in enumerate(cards)}
-    # a slot read as another card by a later photo: one of the two is wrong, so neither counts
-    torn = RackReads()
-    other = next(c for c in DETECTOR_CLASSES if c not in replies[0]["settled"].values())
-    assert torn.add({**replies[0], "settled": {**replies[0]["settled"], "5": other}}) is None
-    assert torn.add(replies[1]) is None
-    assert torn.summary() == "12 of 13 slots read in the photos so far; read differently by two photos: slot 5"
-    # one card in two slots is no read either, and a reply's stray keys are not slots
-    twice = RackReads()
-    whole = {str(slot): str(card) for slot, card in enumerate(cards)}
-    assert twice.add({"settled": {**whole, "12": whole["0"], "x": "AS", "13": "AS"}}) is None
-    assert twice.summary() == "13 of 13 slots read in the photos so far"

@@ -18,7 +18,6 @@ from typing import Callable, Protocol
 from services.core.cell import NUDGES, PLACES, PLACE_SIZES
 from services.core.config import ConductorConfig
 from services.core.errors import NoSuchService, NotReady, PokerError, RemoteError, Timeout
-from services.core.rackreads import RackReads
 from .journal import Journal
 
 # small shifts of the photo pose (mm, deg) for another look when a read fails
@@ -385,16 +384,15 @@ class Round:
         self.journal.start_step(self.round_id, "read", {})
         problem = None
         while True:
-            reads = RackReads()  # the photos of one look see the same cards
             for attempt in range(self.settings.photo_attempts):
                 self._phase("photo", "photo", lambda a=attempt: self._call(
                     f"photo {a}", lambda: self.cell.photo_pose(NUDGES[a % len(NUDGES)], self._op(f"photo {a} {time.time():.0f}"))))
                 result = self._phase("detecting", "detect", lambda: self._call("detect", self.cell.detect))
                 self.state["detection"] = {k: result.get(k) for k in ("ok", "problem", "annotated")}
-                read = reads.add(result)
-                if read is not None:
+                if result["ok"]:
+                    read = {c["slot"]: c["card"] for c in result["cards"]}
                     return self._finish_read(read, result)
-                problem = f"{result['problem']} ({reads.summary()})" if result["problem"] else reads.summary()
+                problem = result["problem"]
                 self._publish(last_error=f"photo {attempt + 1}: {problem}")
             self._manual_read = None
             self._wait(Hold(f"the cards could not be read after {self.settings.photo_attempts} photos ({problem}); "

@@ -210,61 +210,39 @@ def slot_boxes(candidates: Detections, slots: np.ndarray) -> tuple[np.ndarray, n
     return boxes, cards
 
 
-def _slot_reads(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure: float,
-               alone: float = 1.0, veto: float = 1.0) -> tuple[np.ndarray, np.ndarray, list[str | None]]:
+def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure: float,
+              alone: float = 1.0, veto: float = 1.0) -> tuple[np.ndarray, np.ndarray, str | None]:
     """The corner classifier reads each slot: its best card, taken where the detector's own (most
     confident) card at that corner is the same and the classifier at least ``sure``; else alone,
     when at least ``alone`` probable (``alone`` 1: never) and, where the detector read another
     card, giving that card at most ``veto`` (a detector sure of the right card is often there when
     the classifier is wrong). A slot with no index found is read only where the crops are
     registered on the indices of most slots (REGISTERED_SLOTS). Returns per slot (13, slot order)
-    the card, the detector's most confident box there (-1 where it found none), and None where the
-    card is taken, else what was wrong there."""
+    the card and the detector's most confident box there (-1 where it found none), and None, or
+    what was wrong."""
     cards, (boxes, detector_cards) = probs.argmax(1), slot_boxes(candidates, slots)
     registered = len(np.unique(slots)) >= REGISTERED_SLOTS
-    return cards, boxes, [_slot_problem(slot, int(cards[slot]), int(detector_cards[slot]), probs[slot], registered,
-                                        sure, alone, veto) for slot in range(13)]
-
-
-def _slot_problem(slot: int, best: int, seen: int, probs: np.ndarray, registered: bool, sure: float, alone: float,
-                  veto: float) -> str | None:
-    p = float(probs[best])
-    sure_alone = alone < 1 and p >= alone
-    if seen == best and p >= sure:
-        return None
-    if seen < 0 and not (registered and sure_alone):
-        return f"slot {slot}: no corner index found"
-    if p < sure:
-        return f"slot {slot}: the corner check is unsure ({DETECTOR_CLASSES[best]} {p:.2f} < {sure:.2f})"
-    if seen < 0:
-        return None  # sure enough alone where no index was found
-    if not sure_alone:
-        return (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
-                f"{DETECTOR_CLASSES[best]} ({p:.2f} < {alone:.2f} to read it alone)")
-    if probs[seen] > veto:
-        return (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
-                f"{DETECTOR_CLASSES[best]} ({p:.2f}) but gives {DETECTOR_CLASSES[seen]} {probs[seen]:.3f} > {veto:.3f}")
-    return None
-
-
-def _settled(cards: np.ndarray, problems: list[str | None]) -> dict[int, int]:
-    """The slots whose card was taken, that no other taken slot also reads (of two slots read as
-    one card, one is wrong)."""
-    taken = [slot for slot, problem in enumerate(problems) if problem is None]
-    counts = np.bincount(cards[taken], minlength=len(DETECTOR_CLASSES)) if taken else np.zeros(1, int)
-    return {slot: int(cards[slot]) for slot in taken if counts[cards[slot]] == 1}
-
-
-def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure: float, alone: float = 1.0,
-              veto: float = 1.0) -> tuple[np.ndarray, np.ndarray, str | None, dict[int, int]]:
-    """The rack read slot by slot (:func:`_slot_reads`). Returns per slot the card and the
-    detector's box there; None when all 13 are taken and no card is read twice, else the first
-    thing wrong; and the slots taken surely even so (slot -> card), for another photo of the same
-    rack to complete."""
-    cards, boxes, problems = _slot_reads(candidates, slots, probs, sure, alone, veto)
-    settled = _settled(cards, problems)
-    problem = next((p for p in problems if p is not None), None)
-    if problem is None and len(settled) < 13:
-        twice = np.flatnonzero(np.bincount(cards, minlength=len(DETECTOR_CLASSES))[cards] > 1)
-        problem = f"{DETECTOR_CLASSES[cards[twice[0]]]} read in slots {twice[0]} and {twice[1]}"
-    return cards, boxes, problem, settled
+    for slot in range(13):
+        best, seen = int(cards[slot]), int(detector_cards[slot])
+        p = float(probs[slot, best])
+        sure_alone = alone < 1 and p >= alone
+        if seen == best and p >= sure:
+            continue
+        if seen < 0 and not (registered and sure_alone):
+            return cards, boxes, f"slot {slot}: no corner index found"
+        if p < sure:
+            return cards, boxes, f"slot {slot}: the corner check is unsure ({DETECTOR_CLASSES[best]} {p:.2f} < {sure:.2f})"
+        if seen < 0:
+            continue  # sure enough alone where no index was found
+        if not sure_alone:
+            return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
+                                  f"{DETECTOR_CLASSES[best]} ({p:.2f} < {alone:.2f} to read it alone)")
+        if probs[slot, seen] > veto:
+            return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
+                                  f"{DETECTOR_CLASSES[best]} ({p:.2f}) but gives {DETECTOR_CLASSES[seen]} "
+                                  f"{probs[slot, seen]:.3f} > {veto:.3f}")
+    for card in np.unique(cards):
+        twice = np.flatnonzero(cards == card)
+        if len(twice) > 1:
+            return cards, boxes, f"{DETECTOR_CLASSES[card]} read in slots {twice[0]} and {twice[1]}"
+    return cards, boxes, None

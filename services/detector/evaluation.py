@@ -12,7 +12,6 @@ import cv2
 import numpy as np
 
 from services.core.config import CellConfig, DetectorConfig
-from services.core.rackreads import RackReads
 from .dataset import load_dataset
 from .inference import Model
 from .metrics import Evaluator
@@ -63,8 +62,7 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
     """On ``photos`` seeded random deals in the twin's rack (faces of ``deck``, default the
     config's; cards sitting as real ones do; random light and optics with ``light``): how often
     each of ``readers`` (name -> RackReader) reads the 13 cards exactly right from the first
-    photo, and within ``attempts`` photos (nudging the camera and taking the photos' sure slots
-    together, as the conductor does; ``within_N_whole_rate``: one photo read whole), and how often
+    photo, and within ``attempts`` photos (nudging the camera as the conductor does), and how often
     it accepted a wrong read (each named: slot, card read, card there). Every reader sees the same photos."""
     from services.core.cell import NUDGES
     from sim.photos import nudged_camera
@@ -76,8 +74,7 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
     faces = resolve_deck(deck or config.sim.deck)
     twin = Twin(config)
     rng = np.random.default_rng(seed)
-    tallies = {name: {"first": 0, "within": 0, "within_whole": 0, "wrong": 0, "times": [], "failures": [], "wrong_reads": []}
-               for name in readers}
+    tallies = {name: {"first": 0, "within": 0, "wrong": 0, "times": [], "failures": [], "wrong_reads": []} for name in readers}
     try:
         for k in range(photos):
             cards = twin.deal(seed=int(rng.integers(1 << 31)), deck=faces)
@@ -103,41 +100,31 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
         print(file=sys.stderr)
     return {name: {"photos": photos, "deck": faces.name, "first_photo_rate": t["first"] / photos,
                    f"within_{attempts}_rate": t["within"] / photos, "wrong_accepted": t["wrong"],
-                   f"within_{attempts}_whole_rate": t["within_whole"] / photos,
                    "read_ms_median": round(float(np.median(t["times"])) * 1e3, 1), "failures": t["failures"][:10],
                    "wrong_reads": t["wrong_reads"]}
             for name, t in tallies.items()}
 
 
 def _score_deal(reader, shot, truth: dict, attempts: int, tally: dict) -> None:
-    """Up to ``attempts`` photos of one deal, their surely read slots taken together as the
-    conductor does (RackReads); and, to compare, whether one photo among them was read whole."""
-    reads, read, whole, reply = RackReads(), None, None, {}
     for attempt in range(attempts):
         t = time.perf_counter()
         reply, _ = reader.read(shot(attempt))
         tally["times"].append(time.perf_counter() - t)
-        whole = whole or (reply["ok"] and {c["slot"]: c["card"] for c in reply["cards"]})
-        if read is None:
-            read, photos = reads.add(reply), attempt + 1
-        if read is not None and whole:
-            break
-    tally["within_whole"] += whole == truth
-    if read is None:
-        tally["failures"].append(f"{reply['problem']} ({reads.summary()})" if reply["problem"] else reads.summary())
-    elif read != truth:
-        tally["wrong"] += 1
-        shown = {c["slot"]: c for c in reply["cards"]}  # the last photo's confidences, where it read the same card
-        tally["wrong_reads"].append(f"photo {photos}: " + ", ".join(
-            f"slot {slot} read {card}" + (_confidences(shown[slot]) if shown.get(slot, {}).get("card") == card else "")
-            + f", is {truth.get(slot)}" for slot, card in read.items() if truth.get(slot) != card))
-    else:
-        tally["first"] += photos == 1
+        if not reply["ok"]:
+            if attempt == attempts - 1:
+                tally["failures"].append(reply["problem"])
+            continue
+        read = {c["slot"]: c for c in reply["cards"]}
+        if {slot: c["card"] for slot, c in read.items()} != truth:
+            tally["wrong"] += 1
+            tally["wrong_reads"].append(f"photo {attempt + 1}: " + ", ".join(
+                f"slot {slot} read {c['card']} (confidence {c['confidence']:.2f}"
+                + (f", corner check {c['corner']['p']:.2f}" if "corner" in c else "") + f"), is {truth.get(slot)}"
+                for slot, c in sorted(read.items()) if truth.get(slot) != c["card"]))
+            return
+        tally["first"] += attempt == 0
         tally["within"] += 1
-
-
-def _confidences(card: dict) -> str:
-    return f" (confidence {card['confidence']:.2f}" + (f", corner check {card['corner']['p']:.2f}" if "corner" in card else "") + ")"
+        return
 
 
 def evaluate_command(args) -> int:

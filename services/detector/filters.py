@@ -9,7 +9,7 @@ then the read is accepted only with exactly 13 distinct cards, each in its own r
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -58,7 +58,6 @@ class RackRead:
     slots: np.ndarray  # rack slot per detection
     ok: bool
     problem: str | None
-    settled: dict[int, int] = field(default_factory=dict)  # of a failed read: slot -> class of the slots read surely
 
 
 def assign_slots(dets: Detections, slot_pixels: np.ndarray) -> np.ndarray:

@@ -108,8 +108,8 @@ class RackReader:
         probs = self.corner_classifier.probabilities(  # slots the first nets and the detector agree on, surely
             [view.crops(image, offset) for view in self.views],
             settled=lambda p: (p.max(1) >= settings.corner_settled) & (p.argmax(1) == detector_cards))
-        cards, boxes, problem, settled = arbitrate(candidates, slots, probs, settings.corner_sure, self.corner_alone,
-                                                   settings.corner_veto)
+        cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, self.corner_alone,
+                                         settings.corner_veto)
         if problem is None:  # each card in the detector's box, or the crop's where it found none
             read = Detections(np.zeros((13, 4), np.float32), probs[np.arange(13), cards], cards)
             seen = np.flatnonzero(boxes >= 0)
@@ -120,7 +120,7 @@ class RackReader:
             read.scores[agreed] = candidates.scores[boxes[agreed]]
             return RackRead(read, np.arange(13), True, None), probs
         seen = read_rack(dets, self.bands, self.slot_pixels)  # the detector's own read, to show with the problem
-        return RackRead(seen.dets, seen.slots, False, problem, settled), probs
+        return RackRead(seen.dets, seen.slots, False, problem), probs
 
     def read(self, image: np.ndarray) -> tuple[dict, np.ndarray]:
         started = time.perf_counter()
@@ -145,10 +145,7 @@ class RackReader:
                 entry["base"] = [round(float(bx), 1), round(float(by), 1)]
             cards.append(entry)
         cards.sort(key=lambda c: c["slot"])
-        settled = ({c["slot"]: c["card"] for c in cards} if result.ok else
-                   {slot: DETECTOR_CLASSES[card] for slot, card in result.settled.items()})
         reply = {"ok": result.ok, "cards": cards, "problem": result.problem,
-                 "settled": {str(slot): card for slot, card in sorted(settled.items())},
                  "ms": round((time.perf_counter() - started) * 1e3, 1)}
         scale_back = np.array([1 / sx, 1 / sy, 1 / sx, 1 / sy])
         return reply, annotate(image, [{**c, "box": (np.array(c["box"]) * scale_back).tolist()} for c in cards],
