@@ -56,8 +56,9 @@ VIEWS = {v.name: v for v in (
 )}
 INDEX_VIEW = VIEWS["index"]
 SHIPPED_CORNERS = Path(__file__).with_name("weights") / "cards-corners.onnx"
-# two nets a view: far more reads from the first photo, but 3 wrong reads in 1,000 held-out photos
-# where the default accepted none (MODEL_CARD.md); ``detector.corners = "cards-corners-ensemble"``
+# two nets a view: far more reads from the first photo, but even at its own bar (0.97) 2 wrong reads
+# in 1,000 held-out photos where the default accepted none (MODEL_CARD.md);
+# ``detector.corners = "cards-corners-ensemble"``
 SHIPPED_ENSEMBLE = SHIPPED_CORNERS.with_name("cards-corners-ensemble.onnx")
 
 
