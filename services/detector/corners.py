@@ -65,6 +65,8 @@ SHIPPED_ENSEMBLE = SHIPPED_CORNERS.with_name("cards-corners-ensemble.onnx")
 def corners_path(spec: str | Path) -> Path:
     """A corner classifier from a path, or the name of a shipped one (``cards-corners-ensemble``)."""
     return {p.stem: p for p in (SHIPPED_CORNERS, SHIPPED_ENSEMBLE)}.get(str(spec), Path(spec))
+
+
 # A slot the detector found no index at is read by the classifier alone only when the crops are
 # registered on the detector's boxes of at least this many slots: without them a crop may sit off
 # its index, and a detector that sees nothing is a fault to show a person, not a read.
