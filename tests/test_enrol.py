@@ -32,6 +32,17 @@ def test_every_face_is_found_within_2_px_of_its_true_corners(photos):
     faces = extract_faces(folder, progress=False)
     errors = {name: corner_error(quad, truth[name]) for name, (_, _, quad) in faces.items()}
     assert len(errors) == 52 and max(errors.values()) <= 2.0, sorted(errors.items(), key=lambda e: -e[1])[:5]
+    # each side on the peak of its edge's step, not on its outer tail (1.38 px when it was: 0.47 now)
+    assert np.median(list(errors.values())) <= 0.8, np.median(list(errors.values()))
+
+
+def test_a_thick_dark_border_on_a_dark_table_is_the_cards_edge(tmp_path):
+    """sylly's thick black frame on the dark felt: the outline finds the frame's inner edge, a
+    step too weak in plain colour for the card's edge beyond it (up to 8 px off before: 0.3-1.9 now)."""
+    truth = write_card_photos(tmp_path, resolve_deck("sylly"), seed=6007, progress=False)
+    faces = extract_faces(tmp_path, progress=False)
+    errors = {name: corner_error(quad, truth[name]) for name, (_, _, quad) in faces.items()}
+    assert max(errors.values()) <= 2.0, sorted(errors.items(), key=lambda e: -e[1])[:5]
 
 
 def test_a_deck_with_a_bold_index_under_uneven_light_is_enrolled(tmp_path):

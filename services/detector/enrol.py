@@ -23,6 +23,9 @@ from services.core.errors import CardError
 
 PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp"}
 MIN_CARD_FRACTION = 0.004  # an outline smaller than this share of the photo is not a card
+STEP_SHARE = 0.25  # of a side's strongest colour step (log colour): weaker ones are the felt's grain
+OUTWARD_PX = 8.0  # how far outside its outline a side's edge is looked for: a dark border on a dark table is missed by the outline
+CLIMB_SAMPLES = 4  # an edge's peak lies within 1 px of its outer tail; further in is a frame printed near it
 
 
 def _outline_mask(image: np.ndarray) -> np.ndarray:
@@ -48,20 +51,35 @@ def _sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def _refine(image: np.ndarray, p: np.ndarray, d: np.ndarray, length: float, centre: np.ndarray):
-    """A side's line moved onto the card's edge within 4 px of it, along its middle: the outermost
-    strong colour step (a frame printed near the edge makes an inner one)."""
+    """A side's line moved onto the card's edge near it (4 px inside to ``OUTWARD_PX`` outside),
+    along its middle: the peak of the outermost strong step of log colour (a frame printed near the
+    edge makes an inner one; in log colour a dark border on a dark table is a step too)."""
     normal = np.array([-d[1], d[0]])
     normal = normal if (p - centre) @ normal > 0 else -normal
     along = np.linspace(-0.35, 0.35, 40)[:, None] * length * d + p
-    offsets = np.arange(-4, 4.01, 0.25)
-    profile = _sample(image, along[:, None, :] + offsets[None, :, None] * normal)  # 40 x 33 x 3
+    offsets = np.arange(-4, OUTWARD_PX + 0.01, 0.25)
+    spread = np.arange(-2, 2.01)[:, None, None, None] * d  # each profile the mean of 5, 1 px apart along the side: the felt's grain averaged out
+    profile = _sample(image, along[None, :, None, :] + offsets[None, None, :, None] * normal + spread).mean(0)  # 40 x 33 x 3
     step = np.abs(np.diff(profile, axis=1)).sum(-1)  # 40 x 32, inside to outside
-    strong = step >= 0.15 * step.max(1, keepdims=True)  # the table to a dark border line is a weak step
-    best = step.shape[1] - 1 - strong[:, ::-1].argmax(1)
-    shift = (offsets[best] + offsets[best + 1]) / 2
+    strong = step >= STEP_SHARE * step.max(1, keepdims=True)  # the table to a dark border line is a weak step
+    outermost = step.shape[1] - 1 - strong[:, ::-1].argmax(1)
+    shift = offsets[0] + 0.125 + 0.25 * np.array([_step_peak(row, j) for row, j in zip(step, outermost)])
     edge = along + shift[:, None] * normal
     vx, vy, x0, y0 = cv2.fitLine(edge.astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
     return np.array([x0, y0]), np.array([vx, vy])
+
+
+def _step_peak(step: np.ndarray, j: int) -> float:
+    """Where a blurred edge's step peaks, to a fraction of a sample: climbed to from its outer tail
+    (``j``, the first strong sample from outside), which alone would put the edge ~0.5 px outside."""
+    tail = j
+    while j > 0 and step[j - 1] > step[j] and tail - j < CLIMB_SAMPLES:
+        j -= 1
+    if j == 0 or j == len(step) - 1:
+        return float(j)
+    a, b, c = step[j - 1], step[j], step[j + 1]
+    curvature = a - 2 * b + c
+    return j + float(np.clip(0.5 * (a - c) / curvature, -1, 1)) if curvature < 0 else float(j)
 
 
 def _fit_corners(contour: np.ndarray, image: np.ndarray) -> np.ndarray | None:
@@ -72,7 +90,7 @@ def _fit_corners(contour: np.ndarray, image: np.ndarray) -> np.ndarray | None:
     if len(rough) != 4:
         return None
     points = contour.reshape(-1, 2).astype(np.float64)
-    smooth = cv2.GaussianBlur(image, (3, 3), 0).astype(np.float32)
+    smooth = np.log(cv2.GaussianBlur(image, (3, 3), 0).astype(np.float32) + 16)  # a dark border on a dark table is a step too
     lines = []
     for a, b in zip(rough, np.roll(rough, -1, 0)):
         side = b - a
