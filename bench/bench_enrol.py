@@ -10,6 +10,7 @@ after the swap (the same photos).
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 import time
 from dataclasses import replace
@@ -17,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.core.decks import resolve_deck
+from services.core.decks import FACE_PX, resolve_deck
 from services.detector.enrol import corner_error, enrol_photos, extract_faces, index_box_errors
 from services.core.config import CellConfig
 from services.detector.evaluation import rack_read_rates
@@ -30,11 +31,17 @@ ROOT = Path(__file__).resolve().parent.parent
 HELD_OUT_DECKS = ("bellot", "nicu", "penguins", "spider", "warwick")
 
 
-def enrolment_errors(photos: Path, truth: dict, deck_dir: Path, measured: Path) -> tuple[float, float]:
-    """(worst face corner error px, median index-box edge error px at the enrolled faces' scale)."""
+def enrolment_errors(photos: Path, truth: dict, deck_dir: Path, measured: Path) -> str:
+    """The face corners' errors (photo px) and the index boxes' (the enrolled faces' px, and the
+    measured deck's own px: index.json's boxes are tight to its pixel grid with a margin of 1 or 2 of
+    its pixels, so at 4 px/mm one pixel of a 70 px deck is 3.6)."""
     faces = extract_faces(photos, progress=False)
-    corners = max(corner_error(quad, truth[name]) for name, (_, _, quad) in faces.items())
-    return corners, float(np.median(list(index_box_errors(deck_dir, measured).values())))
+    corners = np.array([corner_error(quad, truth[name]) for name, (_, _, quad) in faces.items()])
+    boxes = np.array(list(index_box_errors(deck_dir, measured).values()))
+    own = boxes * json.loads((measured / "index.json").read_text())["size"][0] / FACE_PX[0]
+    return (f"face corners within {corners.max():.2f} px (worst; median {np.median(corners):.2f}), index boxes "
+            f"{np.median(boxes):.1f} px from index.json (median edge; {np.mean(boxes <= 2):.0%} within 2 px, in the "
+            f"deck's own pixels {np.mean(own <= 2):.0%})")
 
 
 def main() -> None:
@@ -44,6 +51,7 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, default=20.0, help="budget of each fine-tune")
     parser.add_argument("--photos", type=int, default=1000, help="rack photos of each deck after the swap")
     parser.add_argument("--seed", type=int, default=2027)
+    parser.add_argument("--enrol-only", action="store_true", help="measure the enrolment alone, no fine-tune")
     args = parser.parse_args()
     for k, name in enumerate(args.decks):
         source = Path(args.decks_dir) / name
@@ -52,9 +60,10 @@ def main() -> None:
             t = time.time()
             truth = write_card_photos(tmp / "photos", resolve_deck(str(source)), args.seed + k, progress=False)
             deck_dir = enrol_photos(tmp / "photos", tmp / "deck", progress=False)
-            corners, boxes = enrolment_errors(tmp / "photos", truth, deck_dir, source)
-            print(f"{name}: enrolled from 52 twin photos in {time.time() - t:.0f} s; face corners within "
-                  f"{corners:.2f} px (worst), index boxes {boxes:.1f} px from index.json (median edge)", flush=True)
+            errors = enrolment_errors(tmp / "photos", truth, deck_dir, source)
+            print(f"{name}: enrolled from 52 twin photos in {time.time() - t:.0f} s; {errors}", flush=True)
+            if args.enrol_only:
+                continue
             r = finetune_on_deck(str(SHIPPED_DECKS_MODEL), str(deck_dir), args.minutes, str(tmp / "ft"), args.seed + k,
                                  log=lambda *_: None)
             print(f"  fine-tune: {r['wall_s'] / 60:.1f} min in all, {r['steps']} detector steps")

@@ -64,8 +64,20 @@ def _refine(image: np.ndarray, p: np.ndarray, d: np.ndarray, length: float, cent
     strong = step >= STEP_SHARE * step.max(1, keepdims=True)  # the table to a dark border line is a weak step
     outermost = step.shape[1] - 1 - strong[:, ::-1].argmax(1)
     shift = offsets[0] + 0.125 + 0.25 * np.array([_step_peak(row, j) for row, j in zip(step, outermost)])
-    edge = along + shift[:, None] * normal
-    vx, vy, x0, y0 = cv2.fitLine(edge.astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
+    return _robust_line(along + shift[:, None] * normal)
+
+
+def _robust_line(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The line (point, unit direction) through most of ``points``: of the lines through two of
+    them, the one with the least median distance to all, then fitted to those near it. A side's
+    samples can take a grain of the felt or a dark outline's outer step for the edge."""
+    i, j = np.triu_indices(len(points), 1)
+    d = points[j] - points[i]
+    normals = np.stack([-d[:, 1], d[:, 0]], 1) / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    distances = np.abs((points[None] - points[i][:, None]) @ normals[..., None])[..., 0]  # lines x points
+    best = distances[np.argmin(np.median(distances, 1))]
+    near = points[best <= max(0.5, 2 * np.median(best))]
+    vx, vy, x0, y0 = cv2.fitLine(near.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()
     return np.array([x0, y0]), np.array([vx, vy])
 
 
