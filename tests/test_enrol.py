@@ -119,7 +119,8 @@ def test_enrolment_errors_name_the_card_or_photo_and_write_nothing(photos, tmp_p
     _enrol_fails(broken, tmp_path / "e", "QX.jpg: card 'QX' has an invalid suit")
 
 
-def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path):
+def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path, capsys):
+    import re
     import time
 
     from services.detector.corners import CornerClassifier
@@ -136,6 +137,8 @@ def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path):
     assert Model(report["onnx"]).input_hw == (480, 640) and Model(report["rack_onnx"]).input_hw == (192, 640)
     assert set(report["corners_before"]) == set(report["corners_after"]) == {"sylly", "known decks"}
     CornerClassifier(report["corners_onnx"])  # loads as a corner classifier
+    etas = [int(m) * 60 + int(s) for m, s in re.findall(r"eta (\d+)m(\d+)s", capsys.readouterr().err)]
+    assert etas and max(etas) <= 45, max(etas)  # the progress counts down to the budget's end, not a million steps'
 
 
 @pytest.fixture

@@ -335,7 +335,8 @@ def train(settings: TrainSettings, log=print) -> dict:
             update_ema(ema, net, step)
             sums += [loss.item(), cls_loss.item(), box_loss.item()]
             _progress(epoch, s.epochs, i + 1, steps_per_epoch, sums / (i + 1), step - first_epoch * steps_per_epoch,
-                      total - step, time.time() - started - elapsed)
+                      total - step, time.time() - started - elapsed,
+                      (time.time() - started, budget_s) if budget_s else None)
         print(file=sys.stderr)
         done = max(1, i + 1)
         record = {"epoch": epoch + 1, "loss": sums[0] / done, "cls_loss": sums[1] / done,
@@ -362,11 +363,15 @@ def train(settings: TrainSettings, log=print) -> dict:
     return {"onnx": str(onnx_path), "history": history, "train_wall_s": round(wall_s, 1)}
 
 
-def _progress(epoch, epochs, i, steps, means, done, left, elapsed) -> None:
-    """One progress line; ``done`` steps took ``elapsed`` s in this process, ``left`` remain."""
-    eta = elapsed / max(1, done) * left
+def _progress(epoch, epochs, i, steps, means, done, left, elapsed, clock: tuple[float, float] | None = None) -> None:
+    """One progress line; ``done`` steps took ``elapsed`` s in this process, ``left`` remain; under a
+    wall-time budget (``clock``: seconds used, the budget) the run ends with the budget, the bar fills with it."""
+    eta, share = elapsed / max(1, done) * left, i / steps
+    if clock is not None:
+        used, budget = clock
+        eta, share = min(eta, max(0.0, budget - used)), max(share, used / budget)
     width = 24
-    filled = int(width * i / steps)
+    filled = min(width, int(width * share))
     print(f"\repoch {epoch + 1}/{epochs} [{'#' * filled}{'.' * (width - filled)}] {i}/{steps} "
           f"loss {means[0]:.3f} (cls {means[1]:.3f} box {means[2]:.3f}) "
           f"eta {int(eta // 60)}m{int(eta % 60):02d}s", end="", file=sys.stderr, flush=True)
