@@ -58,9 +58,9 @@ def _refine(image: np.ndarray, p: np.ndarray, d: np.ndarray, length: float, cent
     normal = normal if (p - centre) @ normal > 0 else -normal
     along = np.linspace(-0.35, 0.35, 40)[:, None] * length * d + p
     offsets = np.arange(-4, OUTWARD_PX + 0.01, 0.25)
-    spread = np.arange(-2, 2.01)[:, None, None, None] * d  # each profile the mean of 5, 1 px apart along the side: the felt's grain averaged out
-    profile = _sample(image, along[None, :, None, :] + offsets[None, None, :, None] * normal + spread).mean(0)  # 40 x 33 x 3
-    step = np.abs(np.diff(profile, axis=1)).sum(-1)  # 40 x 32, inside to outside
+    spread = np.arange(-2, 2.01)[:, None, None, None] * d  # each profile the mean of 5, 1 px apart along the side
+    profile = _sample(image, along[None, :, None, :] + offsets[None, None, :, None] * normal + spread).mean(0)
+    step = np.abs(np.diff(profile, axis=1)).sum(-1)  # 40 x (offsets - 1), inside to outside
     strong = step >= STEP_SHARE * step.max(1, keepdims=True)  # the table to a dark border line is a weak step
     outermost = step.shape[1] - 1 - strong[:, ::-1].argmax(1)
     shift = offsets[0] + 0.125 + 0.25 * np.array([_step_peak(row, j) for row, j in zip(step, outermost)])
