@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from services.core.decks import FACE_PX, resolve_deck
-from services.detector.enrol import corner_error, enrol_photos, extract_faces, index_box_errors
+from services.detector.enrol import enrol_photos, face_corner_errors, index_box_errors
 from services.core.config import CellConfig
 from services.detector.evaluation import rack_read_rates
 from services.detector.finetune import finetune_on_deck
@@ -35,8 +35,7 @@ def enrolment_errors(photos: Path, truth: dict, deck_dir: Path, measured: Path) 
     """The face corners' errors (photo px) and the index boxes' (the enrolled faces' px, and the
     measured deck's own px: index.json's boxes are tight to its pixel grid with a margin of 1 or 2 of
     its pixels, so at 4 px/mm one pixel of a 70 px deck is 3.6)."""
-    faces = extract_faces(photos, progress=False)
-    corners = np.array([corner_error(quad, truth[name]) for name, (_, _, quad) in faces.items()])
+    corners = np.array(list(face_corner_errors(photos, truth).values()))
     boxes = np.array(list(index_box_errors(deck_dir, measured).values()))
     own = boxes * json.loads((measured / "index.json").read_text())["size"][0] / FACE_PX[0]
     return (f"face corners within {corners.max():.2f} px (worst; median {np.median(corners):.2f}), index boxes "

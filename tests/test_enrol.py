@@ -15,7 +15,7 @@ from services.core.cards import full_deck, parse_card, parse_cards
 from services.core.config import CellConfig
 from services.core.decks import DeckError, load_deck_folder, resolve_deck
 from services.core.decks import FACE_PX
-from services.detector.enrol import corner_error, enrol_photos, extract_faces, index_box_errors
+from services.detector.enrol import corner_error, enrol_photos, extract_faces, face_corner_errors, index_box_errors
 from sim.photos import table_photo, write_card_photos
 from sim.twin import Twin
 
@@ -29,8 +29,7 @@ def photos(tmp_path_factory):
 
 def test_every_face_is_found_within_2_px_of_its_true_corners(photos):
     folder, truth = photos
-    faces = extract_faces(folder, progress=False)
-    errors = {name: corner_error(quad, truth[name]) for name, (_, _, quad) in faces.items()}
+    errors = face_corner_errors(folder, truth)
     assert len(errors) == 52 and max(errors.values()) <= 2.0, sorted(errors.items(), key=lambda e: -e[1])[:5]
     # each side on the peak of its edge's step, not on its outer tail (1.38 px when it was: 0.47 now)
     assert np.median(list(errors.values())) <= 0.8, np.median(list(errors.values()))
@@ -40,8 +39,7 @@ def test_a_thick_dark_border_on_a_dark_table_is_the_cards_edge(tmp_path):
     """sylly's thick black frame on the dark felt: the outline finds the frame's inner edge, a
     step too weak in plain colour for the card's edge beyond it (up to 8 px off before: 0.3-1.9 now)."""
     truth = write_card_photos(tmp_path, resolve_deck("sylly"), seed=6007, progress=False)
-    faces = extract_faces(tmp_path, progress=False)
-    errors = {name: corner_error(quad, truth[name]) for name, (_, _, quad) in faces.items()}
+    errors = face_corner_errors(tmp_path, truth)
     assert max(errors.values()) <= 2.0, sorted(errors.items(), key=lambda e: -e[1])[:5]
 
 

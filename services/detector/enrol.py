@@ -24,7 +24,7 @@ from services.core.errors import CardError
 PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp"}
 MIN_CARD_FRACTION = 0.004  # an outline smaller than this share of the photo is not a card
 STEP_SHARE = 0.25  # of a side's strongest colour step (log colour): weaker ones are the felt's grain
-OUTWARD_PX = 8.0  # how far outside its outline a side's edge is looked for: a dark border on a dark table is missed by the outline
+OUTWARD_PX = 8.0  # how far outside its outline a side's edge is looked for (the outline misses a dark border on dark felt)
 CLIMB_SAMPLES = 4  # an edge's peak lies within 1 px of its outer tail; further in is a frame printed near it
 
 
@@ -61,7 +61,7 @@ def _refine(image: np.ndarray, p: np.ndarray, d: np.ndarray, length: float, cent
     spread = np.arange(-2, 2.01)[:, None, None, None] * d  # each profile the mean of 5, 1 px apart along the side
     profile = _sample(image, along[None, :, None, :] + offsets[None, None, :, None] * normal + spread).mean(0)
     step = np.abs(np.diff(profile, axis=1)).sum(-1)  # 40 x (offsets - 1), inside to outside
-    strong = step >= STEP_SHARE * step.max(1, keepdims=True)  # the table to a dark border line is a weak step
+    strong = step >= STEP_SHARE * step.max(1, keepdims=True)
     outermost = step.shape[1] - 1 - strong[:, ::-1].argmax(1)
     shift = offsets[0] + 0.125 + 0.25 * np.array([_step_peak(row, j) for row, j in zip(step, outermost)])
     return _robust_line(along + shift[:, None] * normal)
@@ -102,7 +102,7 @@ def _fit_corners(contour: np.ndarray, image: np.ndarray) -> np.ndarray | None:
     if len(rough) != 4:
         return None
     points = contour.reshape(-1, 2).astype(np.float64)
-    smooth = np.log(cv2.GaussianBlur(image, (3, 3), 0).astype(np.float32) + 16)  # a dark border on a dark table is a step too
+    smooth = np.log(cv2.GaussianBlur(image, (3, 3), 0).astype(np.float32) + 16)  # dark on dark is a step too
     lines = []
     for a, b in zip(rough, np.roll(rough, -1, 0)):
         side = b - a
@@ -241,6 +241,11 @@ def corner_error(quad: np.ndarray, truth: np.ndarray) -> float:
     """The largest distance (photo pixels) of a found card's corners from its true ones, the face
     read either way up (an index in both corners)."""
     return min(float(np.linalg.norm(quad - np.roll(truth, k, 0), axis=1).max()) for k in (0, 2))
+
+
+def face_corner_errors(photos: Path, truth: dict[str, np.ndarray]) -> dict[str, float]:
+    """By card, ``corner_error`` of the faces found in ``photos`` against their true corners."""
+    return {name: corner_error(quad, truth[name]) for name, (_, _, quad) in extract_faces(photos, progress=False).items()}
 
 
 def index_box_errors(enrolled: Path, measured: Path) -> dict[str, float]:
