@@ -15,7 +15,8 @@ from services.core.cards import full_deck, parse_card, parse_cards
 from services.core.config import CellConfig
 from services.core.decks import DeckError, load_deck_folder, resolve_deck
 from services.core.decks import FACE_PX
-from services.detector.enrol import corner_error, enrol_photos, extract_faces, face_corner_errors, index_box_errors
+from services.detector.enrol import (corner_error, enrol_photos, extract_faces, face_corner_errors, index_box_errors,
+                                     rectify)
 from sim.photos import table_photo, write_card_photos
 from sim.twin import Twin
 
@@ -71,6 +72,44 @@ def test_enrolled_deck_folder_loads_and_its_index_boxes_match_the_measured_ones(
     assert np.median(errors) <= 3.0 and np.mean(np.array(errors) <= 8.0) >= 0.85, sorted(errors)[-8:]  # 2.2 measured
     sheet = cv2.imread(str(out / "contact-sheet.png"))
     assert sheet is not None and sheet.shape[1] >= 13 * FACE_PX[0] // 2
+
+
+def test_a_face_is_cut_where_the_card_is_to_a_fraction_of_a_pixel(tmp_path):
+    """Rectified at its true corners, a twin photo's face lies on the deck's own face: the card's
+    corners are the outer corners of the face's corner pixels (half a pixel down and right before)."""
+    deck = resolve_deck("knoll")
+    twin = Twin(CellConfig())
+    try:
+        rng = np.random.default_rng(3)
+        shifts = []
+        for card in full_deck()[:6]:
+            photo, corners = table_photo(twin, rng, deck, [card], light=False)
+            cut = cv2.cvtColor(rectify(photo, corners[0]), cv2.COLOR_BGR2GRAY).astype(np.float32)
+            own = cv2.resize(cv2.cvtColor(deck.face(card).image, cv2.COLOR_BGR2GRAY), FACE_PX,
+                             interpolation=cv2.INTER_AREA).astype(np.float32)
+            window = cv2.createHanningWindow((FACE_PX[0] - 20, FACE_PX[1] - 20), cv2.CV_32F)
+            shifts.append(cv2.phaseCorrelate(own[10:-10, 10:-10], cut[10:-10, 10:-10], window)[0])
+    finally:
+        twin.close()
+    assert np.abs(shifts).max() <= 0.3, np.round(shifts, 2)
+
+
+def test_enrolled_faces_carry_the_cards_print_not_each_photos_light(photos, tmp_path):
+    """Each photo has its own light (brightness 0.6-1.3 with a fall-off across it, warm to cold,
+    a black level): the enrolled faces share one paper colour at full brightness (photographed:
+    124 levels apart, enrolled: 2)."""
+    folder, _ = photos
+    deck = load_deck_folder(enrol_photos(folder, tmp_path / "deck", progress=False))
+
+    def paper(image):  # beside the pips, inside the edge: its brightest fifth, per channel
+        band = image[60:-60, 12:24].reshape(-1, 3)
+        return np.median(band[band.min(1) >= np.percentile(band.min(1), 80)], 0)
+
+    photographed = np.array([paper(rectify(cv2.imread(str(folder / f"{c}.jpg")), q)) for c, (_, _, q) in
+                             extract_faces(folder, progress=False).items()])
+    enrolled = np.array([paper(deck.face(c).image) for c in full_deck()])
+    assert np.ptp(photographed, 0).max() >= 60, np.ptp(photographed, 0)  # the photos' light does differ
+    assert np.ptp(enrolled, 0).max() <= 6 and enrolled.min() >= 245, (np.ptp(enrolled, 0), enrolled.min(0))
 
 
 def test_a_sheet_of_cards_is_read_in_reading_order(tmp_path):

@@ -306,6 +306,44 @@ def resolve_deck(spec: str) -> Deck:
     return load_deck_folder(Path(spec))
 
 
+# --- faces cut from photos: the photo's light taken off -------------------------------------
+PAPER_BAND_MM = (1.5, 4.0)  # inside a face's edge, where its paper shows on nearly every card
+
+
+def _paper_field(face: np.ndarray) -> np.ndarray:
+    """The paper's colour over a face (h x w x 3) as the light left it: a plane per channel fitted
+    to the bright pixels of the band inside its edge (past the outline, clear of the rounded corners)."""
+    h, w = face.shape[:2]
+    y, x = np.mgrid[:h, :w].astype(np.float32)
+    inset = np.minimum(np.minimum(x, w - 1 - x), np.minimum(y, h - 1 - y)) / PX_PER_MM
+    r = ROUNDED_CORNER * w
+    corner = (np.minimum(x, w - 1 - x) < r) & (np.minimum(y, h - 1 - y) < r)
+    band = (inset >= PAPER_BAND_MM[0]) & (inset <= PAPER_BAND_MM[1]) & ~corner
+    grey = face.min(2).astype(np.float32)
+    chroma = face / np.maximum(face.sum(2, keepdims=True), 1.0)  # the paper's hue, whatever the light's level
+    paper = np.median(chroma[band], 0)
+    bright = band & (grey >= 0.8 * np.percentile(grey[band], 90)) & (np.abs(chroma - paper).max(2) <= 0.02)
+    design = np.stack([x[bright], y[bright], np.ones(bright.sum(), np.float32)], 1)
+    planes = np.linalg.lstsq(design, face[bright].astype(np.float32), rcond=None)[0]  # 3 x 3 channels
+    return np.stack([x, y, np.ones_like(x)], -1) @ planes
+
+
+def even_light(faces: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Faces cut from photos (each under its own light: brightness, its fall-off across the card,
+    colour, black level) as one deck under one white light: each face's paper the deck's own paper
+    colour at full brightness, its darkest ink black. The faces are the cards' print, not the
+    photos' light, which the twin and training add again."""
+    fields = {name: _paper_field(face) for name, face in faces.items()}
+    paper = np.median([f[f.shape[0] // 2, f.shape[1] // 2] for f in fields.values()], 0)
+    paper = 255 * paper / paper.max()  # a cream paper stays cream
+    out = {}
+    for name, face in faces.items():
+        field = np.maximum(fields[name], 1.0)
+        black = min(float(np.percentile(face.min(2), 0.5)), 0.5 * float(field.min()))
+        out[name] = np.clip((face - black) / (field - black) * paper, 0, 255).astype(np.uint8)
+    return out
+
+
 def write_deck(faces: dict[str, tuple[np.ndarray, dict]], out: Path, source: str) -> Path:
     """A deck folder in the collection's layout from rectified faces (card -> (BGR face of FACE_PX,
     where it came from)), index boxes found on each, with a contact sheet; written whole or not at all."""
@@ -315,10 +353,12 @@ def write_deck(faces: dict[str, tuple[np.ndarray, dict]], out: Path, source: str
     w, h = FACE_PX
     mask = cv2.resize(card_mask(), (w, h), interpolation=cv2.INTER_AREA)
     boxes, origin = {}, {}
+    evened = even_light({name: face for name, (face, _) in faces.items()})
     with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
         staging = Path(tmp) / "deck"
         staging.mkdir()
-        for name, (face, where) in faces.items():
+        for name, (_, where) in faces.items():
+            face = evened[name]
             box = find_index_box(face, mask)
             if box is None:
                 raise DeckError(f"{where}: no corner index found on {name}")

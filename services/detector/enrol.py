@@ -170,7 +170,8 @@ def _reading_order(quads: list[np.ndarray]) -> list[np.ndarray]:
 
 def rectify(image: np.ndarray, quad: np.ndarray) -> np.ndarray:
     w, h = FACE_PX
-    target = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
+    # the card's corners are the outer corners of the face's corner pixels (a pixel's centre is its index)
+    target = np.float32([[0, 0], [w, 0], [w, h], [0, h]]) - 0.5
     return cv2.warpPerspective(image, cv2.getPerspectiveTransform(quad.astype(np.float32), target), (w, h),
                                flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
 
