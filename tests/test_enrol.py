@@ -44,6 +44,17 @@ def test_a_thick_dark_border_on_a_dark_table_is_the_cards_edge(tmp_path):
     assert max(errors.values()) <= 2.0, sorted(errors.items(), key=lambda e: -e[1])[:5]
 
 
+def test_a_thin_black_outline_on_a_dark_table_is_inside_the_cards_edge(tmp_path):
+    """xpat2's faces are drawn with a one-pixel black outline (0.8 mm): on a dimly lit felt it is
+    nearly the table's colour, and sides had stopped at its inner step, all four 1.2-1.6 px inside
+    (up to 2.24 px off before: 1.54 now)."""
+    from tests.test_decks import SHARED_DECKS
+
+    truth = write_card_photos(tmp_path, resolve_deck(str(SHARED_DECKS / "xpat2-nox-large")), seed=5009, progress=False)
+    errors = face_corner_errors(tmp_path, truth)
+    assert max(errors.values()) <= 2.0, sorted(errors.items(), key=lambda e: -e[1])[:5]
+
+
 def test_a_deck_with_a_bold_index_under_uneven_light_is_enrolled(tmp_path):
     """nicu in these photos (seed 2027) was refused twice: its 6H is small and turned, its
     outline's polygon 7.6 px off a short side, more than the side fit looked for its points; then

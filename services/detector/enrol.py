@@ -53,7 +53,8 @@ def _sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:
 def _refine(image: np.ndarray, p: np.ndarray, d: np.ndarray, length: float, centre: np.ndarray):
     """A side's line moved onto the card's edge near it (4 px inside to ``OUTWARD_PX`` outside),
     along its middle: the peak of the outermost strong step of log colour (a frame printed near the
-    edge makes an inner one; in log colour a dark border on a dark table is a step too)."""
+    edge makes an inner one; in log colour a dark border on a dark table is a step too), or the outer
+    side of a thin dark outline printed on the edge, where the table is nearly as dark."""
     normal = np.array([-d[1], d[0]])
     normal = normal if (p - centre) @ normal > 0 else -normal
     along = np.linspace(-0.35, 0.35, 40)[:, None] * length * d + p
@@ -63,20 +64,70 @@ def _refine(image: np.ndarray, p: np.ndarray, d: np.ndarray, length: float, cent
     step = np.abs(np.diff(profile, axis=1)).sum(-1)  # 40 x (offsets - 1), inside to outside
     strong = step >= STEP_SHARE * step.max(1, keepdims=True)
     outermost = step.shape[1] - 1 - strong[:, ::-1].argmax(1)
-    shift = offsets[0] + 0.125 + 0.25 * np.array([_step_peak(row, j) for row, j in zip(step, outermost)])
-    return _robust_line(along + shift[:, None] * normal)
+    peaks = np.array([_step_peak(row, j) for row, j in zip(step, outermost)]) + 0.5  # in samples of ``profile``
+    candidates = _edge_candidates(profile.max(-1), peaks)
+    return _robust_line(along[:, None] + (offsets[0] + 0.25 * candidates)[..., None] * normal)
 
 
-def _robust_line(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The line (point, unit direction) through most of ``points``: of the lines through two of
-    them, the one with the least median distance to all, then fitted to those near it. A side's
-    samples can take a grain of the felt or a dark outline's outer step for the edge."""
-    i, j = np.triu_indices(len(points), 1)
-    d = points[j] - points[i]
+def _edge_candidates(value: np.ndarray, peaks: np.ndarray) -> np.ndarray:
+    """Where each of a side's samples may put the card's edge (samples x 2, in profile samples; nan:
+    none): its step, or past a dark outline printed on the card's edge where it sees one just
+    outside the step; and where it did not but others saw the outline from about the same step (the
+    table as dark as the outline there), as far past it as they went."""
+    past = np.array([_past_outline(v, k) for v, k in zip(value, peaks)])
+    seen = np.isfinite(past)
+    other = np.full_like(peaks, np.nan)
+    if seen.sum() >= 3:
+        inner = ~seen & (np.abs(peaks - np.median(peaks[seen])) <= 3)
+        other[inner] = peaks[inner] + np.median(past[seen] - peaks[seen])
+    return np.stack([np.where(seen, past, peaks), other], 1)
+
+
+OUTLINE_SAMPLES = 12  # 3 px: how far outside a step an outline printed on the card's edge may lie
+OUTLINE_DARKER = 0.12  # log colour: how much darker than the table beyond it an outline is, and than the card inside
+OUTLINE_AT = 0.3  # of the way from the outline's darkest to the table: its outer side (blur lifts a thin line's darkest)
+
+
+def _past_outline(value: np.ndarray, k: float) -> float:
+    """The card's edge (in samples) from the step at ``k``: where a dark outline printed on the
+    card's edge lies just outside that step, darker than the table beyond it, the edge is the
+    outline's outer side."""
+    i = int(round(k))
+    band = value[i:i + OUTLINE_SAMPLES + 1]
+    if len(band) < 2:
+        return np.nan
+    m = i + int(np.argmin(band))
+    beyond = value[m + 6:m + 17]
+    if len(beyond) < 6:
+        return np.nan
+    table, low = float(np.median(beyond)), float(value[m])
+    dip = m >= i + 3 and min(value[i], table) - low >= OUTLINE_DARKER
+    if not dip or value[m + 6] < table - 0.25 * (table - low):  # no outline, or the table still darkening: a shadow
+        return np.nan
+    level = low + OUTLINE_AT * (table - low)
+    for j in range(m, m + 6):
+        if value[j + 1] >= level:
+            return j + (level - value[j]) / max(value[j + 1] - value[j], 1e-6)
+    return np.nan
+
+
+def _robust_line(candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The line (point, unit direction) through most of a side's samples, each sample one or more
+    candidate points (samples x k x 2, nan where none): of the lines through two candidates, the one
+    with the least mean distance (capped at 1 px) to each sample's nearest candidate, then fitted to
+    those near it. A side's samples can take a grain of the felt or a dark outline's inner step for
+    the edge."""
+    flat = candidates.reshape(-1, 2)
+    ok = np.flatnonzero(np.isfinite(flat[:, 0]))
+    i, j = (ok[k] for k in np.triu_indices(len(ok), 1))
+    d = flat[j] - flat[i]
     normals = np.stack([-d[:, 1], d[:, 0]], 1) / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
-    distances = np.abs((points[None] - points[i][:, None]) @ normals[..., None])[..., 0]  # lines x points
-    best = distances[np.argmin(np.median(distances, 1))]
-    near = points[best <= max(0.5, 2 * np.median(best))]
+    gaps = np.abs(np.einsum("lskc,lc->lsk", candidates[None] - flat[i][:, None, None], normals))  # lines x samples x k
+    nearest = np.nanmin(np.where(np.isfinite(gaps), gaps, np.inf), 2)  # lines x samples
+    line = np.argmin(np.minimum(nearest, 1.0).mean(1))
+    pick = np.nanargmin(np.where(np.isfinite(gaps[line]), gaps[line], np.inf), 1)
+    chosen, distance = candidates[np.arange(len(candidates)), pick], nearest[line]
+    near = chosen[distance <= max(0.5, 2 * np.median(distance))]
     vx, vy, x0, y0 = cv2.fitLine(near.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()
     return np.array([x0, y0]), np.array([vx, vy])
 
