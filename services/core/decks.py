@@ -308,6 +308,7 @@ def resolve_deck(spec: str) -> Deck:
 
 # --- faces cut from photos: the photo's light taken off -------------------------------------
 PAPER_BAND_MM = (1.5, 4.0)  # inside a face's edge, where its paper shows on nearly every card
+ART_HUE = 0.08  # a band further from the deck's paper hue than a light's tint takes it is the face's art
 
 
 def _paper_field(face: np.ndarray) -> np.ndarray:
@@ -331,17 +332,23 @@ def _paper_field(face: np.ndarray) -> np.ndarray:
 def even_light(faces: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Faces cut from photos (each under its own light: brightness, its fall-off across the card,
     colour, black level) as one deck under one white light: each face's paper the deck's own paper
-    colour at full brightness, its darkest ink black. The faces are the cards' print, not the
-    photos' light, which the twin and training add again."""
-    fields = {name: _paper_field(face) for name, face in faces.items()}
-    paper = np.median([f[f.shape[0] // 2, f.shape[1] // 2] for f in fields.values()], 0)
+    colour at full brightness, its darkest ink black (a face printed to its edge, where no paper
+    shows, as photographed). The faces are the cards' print, not the photos' light, which the twin
+    and training add again."""
+    fields = {name: np.maximum(_paper_field(face), 1.0) for name, face in faces.items()}
+    centres = {name: f[f.shape[0] // 2, f.shape[1] // 2] for name, f in fields.items()}
+    paper = np.median(list(centres.values()), 0)
+    hue = paper / paper.sum()
     paper = 255 * paper / paper.max()  # a cream paper stays cream
-    out = {}
-    for name, face in faces.items():
-        field = np.maximum(fields[name], 1.0)
+
+    def evened(face: np.ndarray, field: np.ndarray) -> np.ndarray:
         black = min(float(np.percentile(face.min(2), 0.5)), 0.5 * float(field.min()))
-        out[name] = np.clip((face - black) / (field - black) * paper, 0, 255).astype(np.uint8)
-    return out
+        return np.clip((face - black) / (field - black) * paper, 0, 255).astype(np.uint8)
+
+    def art_to_the_edge(name: str) -> bool:
+        return np.abs(centres[name] / centres[name].sum() - hue).max() > ART_HUE
+
+    return {name: face if art_to_the_edge(name) else evened(face, fields[name]) for name, face in faces.items()}
 
 
 def write_deck(faces: dict[str, tuple[np.ndarray, dict]], out: Path, source: str) -> Path:
