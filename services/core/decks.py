@@ -323,7 +323,9 @@ def _paper_field(face: np.ndarray) -> np.ndarray:
     grey = face.min(2).astype(np.float32)
     chroma = face / np.maximum(face.sum(2, keepdims=True), 1.0)  # the paper's hue, whatever the light's level
     paper = np.median(chroma[band], 0)
-    bright = band & (grey >= 0.8 * np.percentile(grey[band], 90)) & (np.abs(chroma - paper).max(2) <= 0.02)
+    bright = band & (grey >= 0.8 * np.percentile(grey[band], 90))
+    if (bright & (np.abs(chroma - paper).max(2) <= 0.02)).sum() >= 100:  # else no paper: the band's brightest
+        bright &= np.abs(chroma - paper).max(2) <= 0.02
     design = np.stack([x[bright], y[bright], np.ones(bright.sum(), np.float32)], 1)
     planes = np.linalg.lstsq(design, face[bright].astype(np.float32), rcond=None)[0]  # 3 x 3 channels
     return np.stack([x, y, np.ones_like(x)], -1) @ planes
