@@ -18,7 +18,7 @@ import numpy as np
 from services.core.cards import Card, full_deck
 from services.core.cell import CARD_H, CARD_W, PLACES, PLACE_SIZES, Geometry
 from services.core.config import CellConfig
-from services.core.decks import FACE_PX, write_deck
+from services.core.decks import FACE_PX, rectify, write_deck
 from services.core.errors import NotReady
 from services.core.images import decode_image
 from services.core.zservice import Binary, Client
@@ -41,9 +41,7 @@ def face_from_rack(photo: np.ndarray, geometry: Geometry, config: CellConfig, sl
     scale = np.array([photo.shape[1] / intrinsics.width, photo.shape[0] / intrinsics.height])
     quad = geometry.project(half @ T[:3, :3].T + T[:3, 3], intrinsics) * scale - 0.5
     w, h = FACE_PX
-    target = np.float32([[0, 0], [w, 0], [w, h // 2], [0, h // 2]])
-    top = cv2.warpPerspective(photo, cv2.getPerspectiveTransform(quad.astype(np.float32), target), (w, h // 2),
-                              flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    top = rectify(photo, quad, (w, h // 2))
     return np.vstack([top, cv2.rotate(top, cv2.ROTATE_180)])
 
 

@@ -306,7 +306,18 @@ def resolve_deck(spec: str) -> Deck:
     return load_deck_folder(Path(spec))
 
 
-# --- faces cut from photos: the photo's light taken off -------------------------------------
+# --- faces cut from photos ------------------------------------------------------------------
+def rectify(image: np.ndarray, quad: np.ndarray, size: tuple[int, int] = FACE_PX) -> np.ndarray:
+    """The part of ``image`` under ``quad`` (4 x 2 in the image's pixel indices: top-left, top-right,
+    bottom-right, bottom-left) as a picture of ``size`` (w, h)."""
+    w, h = size
+    # the quad's corners are the outer corners of the picture's corner pixels (a pixel's centre is its index)
+    target = np.float32([[0, 0], [w, 0], [w, h], [0, h]]) - 0.5
+    return cv2.warpPerspective(image, cv2.getPerspectiveTransform(quad.astype(np.float32), target), (w, h),
+                               flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+
+
+# the photo's light taken off
 PAPER_BAND_MM = (1.5, 4.0)  # inside a face's edge, where its paper shows on nearly every card
 ART_HUE = 0.08  # a band further from the deck's paper hue than a light's tint takes it is the face's art
 
@@ -324,8 +335,9 @@ def _paper_field(face: np.ndarray) -> np.ndarray:
     chroma = face / np.maximum(face.sum(2, keepdims=True), 1.0)  # the paper's hue, whatever the light's level
     paper = np.median(chroma[band], 0)
     bright = band & (grey >= 0.8 * np.percentile(grey[band], 90))
-    if (bright & (np.abs(chroma - paper).max(2) <= 0.02)).sum() >= 100:  # else no paper: the band's brightest
-        bright &= np.abs(chroma - paper).max(2) <= 0.02
+    paper_hued = bright & (np.abs(chroma - paper).max(2) <= 0.02)
+    if paper_hued.sum() >= 100:  # else no paper: the band's brightest
+        bright = paper_hued
     design = np.stack([x[bright], y[bright], np.ones(bright.sum(), np.float32)], 1)
     planes = np.linalg.lstsq(design, face[bright].astype(np.float32), rcond=None)[0]  # 3 x 3 channels
     return np.stack([x, y, np.ones_like(x)], -1) @ planes

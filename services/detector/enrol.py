@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from services.core.cards import full_deck, parse_card
-from services.core.decks import FACE_PX, DeckError, write_deck
+from services.core.decks import FACE_PX, DeckError, rectify, write_deck
 from services.core.errors import CardError
 
 PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp"}
@@ -217,14 +217,6 @@ def _reading_order(quads: list[np.ndarray]) -> list[np.ndarray]:
         else:
             rows.append([quad])
     return [q for row in rows for q in sorted(row, key=lambda q: q[:, 0].mean())]
-
-
-def rectify(image: np.ndarray, quad: np.ndarray) -> np.ndarray:
-    w, h = FACE_PX
-    # the card's corners are the outer corners of the face's corner pixels (a pixel's centre is its index)
-    target = np.float32([[0, 0], [w, 0], [w, h], [0, h]]) - 0.5
-    return cv2.warpPerspective(image, cv2.getPerspectiveTransform(quad.astype(np.float32), target), (w, h),
-                               flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
 
 
 def _ink_at(face: np.ndarray, corner: str) -> float:
