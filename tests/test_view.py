@@ -23,7 +23,11 @@ from conftest import ROOT, free_port
 
 CHROMIUM = shutil.which("chromium")
 ROWS = ("front", "middle", "back")
-ROUND_S = 300_000  # ms: how long a page may wait for a round on the twin to reach a phase
+ROUND_S = 240_000  # ms: how long a page may wait for a round on the twin to reach a phase
+# Playwright's own waits must end before pytest-timeout's: its SIGALRM raised inside Playwright's
+# event loop leaves the connection stuck, and the test's teardown (closing the context) then hangs
+# for ever instead of failing (one CI run in session 14)
+pytestmark = pytest.mark.timeout(900)
 TOKEN = "a-token-of-the-operator-0123"
 
 
