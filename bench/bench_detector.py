@@ -81,12 +81,12 @@ def read_times(path: Path, photos: list[np.ndarray], runs: int = 60, other: str 
     without it for each detector runtime; the detector's bare forward and the classifier (every
     net) on 13 crops in each runtime; and a read checked by ``other``, another classifier, in the
     configured runtimes (where given)."""
-    from services.detector.corners import SHIPPED_CORNERS, CornerClassifier
+    from services.detector.corners import SHIPPED_ENSEMBLE, CornerClassifier
 
     config = CellConfig()
     off = replace(config, detector=replace(config.detector, corners="off"))
     models = {r: Model(path, runtime=r) for r in RUNTIMES}
-    classifiers = {r: CornerClassifier(SHIPPED_CORNERS, r) for r in RUNTIMES}
+    classifiers = {r: CornerClassifier(SHIPPED_ENSEMBLE, r) for r in RUNTIMES}
     readers = {("checked", (rd, rc)): RackReader(config, models[rd], classifiers[rc]) for rd in RUNTIMES for rc in RUNTIMES}
     readers |= {("alone", rd): RackReader(off, models[rd]) for rd in RUNTIMES}
     if other:

@@ -265,8 +265,8 @@ def test_a_short_training_run_learns_writes_its_curves_combines_with_another_vie
 
 def test_a_deck_held_out_of_training_is_read_right_where_the_detector_alone_misreads_it():
     """warwick is held out of every training stage: on these twin photos the real-deck detector
-    alone accepts wrong reads, and with the corner check (the shipped classifier, or the shipped
-    ensemble) no wrong read is accepted and nearly every photo is read right (most slots by the
+    alone accepts wrong reads, and with the corner check (the shipped ensemble, the default, or
+    its single nets) no wrong read is accepted and nearly every photo is read right (most slots by the
     classifier alone, the detector's card being another)."""
     from services.detector.inference import SHIPPED_DECKS_RACK_MODEL, Model
     from tests.test_decks import SHARED_DECKS
@@ -275,7 +275,7 @@ def test_a_deck_held_out_of_training_is_read_right_where_the_detector_alone_misr
     model = Model(SHIPPED_DECKS_RACK_MODEL)
     alone = RackReader(replace(config, detector=replace(config.detector, corners="off")), model)
     checked = {name: RackReader(replace(config, detector=replace(config.detector, corners=name)), model)
-               for name in ("", "cards-corners-ensemble")}
+               for name in ("cards-corners", "")}
     deck, wrong_alone, read = resolve_deck(str(SHARED_DECKS / "warwick")), 0, dict.fromkeys(checked, 0)
     for seed in range(49, 59):
         photo, cards = twin_rack_photo(seed, deck=deck)
@@ -287,5 +287,38 @@ def test_a_deck_held_out_of_training_is_read_right_where_the_detector_alone_misr
             assert not reply["ok"] or [c["card"] for c in reply["cards"]] == truth, (name, seed)
             assert reply["ok"] or reply["problem"].startswith("slot "), reply["problem"]
             read[name] += reply["ok"]
-    # the shipped classifier refuses 3: a club the detector takes for a spade; the ensemble is surer
-    assert wrong_alone >= 5 and read[""] >= 7 and read["cards-corners-ensemble"] >= 9, (wrong_alone, read)
+    # the single nets refuse some: a club the detector takes for a spade; the ensemble (the default) is surer
+    assert wrong_alone >= 5 and read["cards-corners"] >= 7 and read[""] >= 9, (wrong_alone, read)
+
+
+def test_a_slot_the_detector_does_not_confirm_is_looked_at_again_in_wider_crops():
+    """nicu (held out of training) prints an index taller than the index crop: its suit is cut off,
+    and the detector takes its aces and eights for other cards. With one look the read stops at
+    such a slot; the wider second looks read every photo right."""
+    from tests.test_decks import SHARED_DECKS
+
+    config = CellConfig()
+    one_look = RackReader(replace(config, detector=replace(config.detector, corner_zooms=())))
+    zoomed = RackReader(config)
+    assert config.detector.corner_zooms and all(z > 1 for z in config.detector.corner_zooms)
+    crops = zoomed.views[0]
+    quad, wide = crops.quad(np.zeros((480, 640, 3)), 4, (2, -1)), crops.quad(np.zeros((480, 640, 3)), 4, (2, -1), 1.3)
+    assert np.allclose(wide.mean(0), quad.mean(0)) and np.allclose(np.ptp(wide, 0), 1.3 * np.ptp(quad, 0))
+    deck, read = resolve_deck(str(SHARED_DECKS / "nicu")), {"one look": 0, "zoomed": 0}
+    for seed in range(60, 80):
+        photo, cards = twin_rack_photo(seed, deck=deck)
+        truth = [str(c) for c in cards]
+        for name, reader in (("one look", one_look), ("zoomed", zoomed)):
+            reply = reader.read(photo)[0]
+            assert not reply["ok"] or [c["card"] for c in reply["cards"]] == truth, (name, seed)
+            read[name] += reply["ok"]
+    assert read["one look"] <= 17 and read["zoomed"] == 20, read
+
+
+def test_second_looks_are_bounded_zooms_named_at_load(tmp_path):
+    from services.core.config import load_config
+
+    path = tmp_path / "cell.toml"
+    path.write_text("[detector]\ncorner_zooms = [1.15, 3.0]\n")
+    with pytest.raises(ConfigError, match=r"detector\.corner_zooms\[1\]"):
+        load_config(path)

@@ -244,12 +244,12 @@ def test_a_model_is_swapped_only_after_it_reads_the_check_photo(detector, tmp_pa
 
 
 def test_a_corner_classifier_is_swapped_only_when_it_is_one(detector, tmp_path):
-    from services.detector.corners import SHIPPED_CORNERS
+    from services.detector.corners import SHIPPED_ENSEMBLE
     from services.detector.inference import SHIPPED_DECKS_RACK_MODEL
 
     broken = tmp_path / "broken.onnx"
-    broken.write_bytes(SHIPPED_CORNERS.read_bytes()[:3000])
-    _swapped_only_when_good(detector[1], "corners", SHIPPED_CORNERS,
+    broken.write_bytes(SHIPPED_ENSEMBLE.read_bytes()[:3000])
+    _swapped_only_when_good(detector[1], "corners", SHIPPED_ENSEMBLE,
                             [({"corners": str(broken)}, "bad_config"), ({"corners": str(SHIPPED_DECKS_RACK_MODEL)}, "bad_config"),
                              ({}, "bad_request")], tmp_path)
     assert detector[1].state("detector")["model"] == str(SHIPPED_DECKS_RACK_MODEL)  # the detector stays

@@ -181,8 +181,8 @@ class DetectorConfig:
     # alone at least ``corner_alone`` probable, giving the detector's other card there at most
     # ``corner_veto`` (``corner_alone`` 1: always the detector's too; absent: the classifier's own,
     # its metadata ``corner_alone``, as sure as its nets' product must be to be as safe); "" = the shipped
-    # classifier, "cards-corners-ensemble" = the shipped ensemble (two nets a view), or a path;
-    # "off" = the detector alone (the paper's rule)
+    # ensemble (cards-corners-ensemble, two nets a view), "cards-corners" = the shipped single nets (one
+    # a view), or a path; "off" = the detector alone (the paper's rule)
     corners: str = ""
     corner_sure: Fraction = 0.3
     corner_alone: Fraction | None = None
@@ -190,6 +190,10 @@ class DetectorConfig:
     # a slot whose card the first net of each view and the detector agree on at least this sure is
     # not shown to the classifier's other nets (an ensemble's; 1: every slot to every net)
     corner_settled: Fraction = 0.97
+    # a slot whose card the classifier and the detector do not agree on is looked at again, with the
+    # index view's crop scaled by each of these (wider: more of the card); the looks' geometric mean
+    # decides (services/detector/corners.py zoomed_looks); () = one look
+    corner_zooms: Annotated[tuple[float, ...], Range(0.5, 2.0)] = (1.15, 1.3)
     # The rows of the rack's visible corner indices in the photo, as [y_min, y_max] pixel bands.
     y_bands: tuple[tuple[float, float], ...] = ()
     annotated_dir: str = "runs/detector"

@@ -55,15 +55,17 @@ VIEWS = {v.name: v for v in (
     View("face", (0.0, CARD_H / 2 + 3 - 26), (70.0, 52.0), (80, 60), rank_weight=0.5),
 )}
 INDEX_VIEW = VIEWS["index"]
+# one net a view (``detector.corners = "cards-corners"``)
 SHIPPED_CORNERS = Path(__file__).with_name("weights") / "cards-corners.onnx"
-# two nets a view: far more reads from the first photo, but even at its own bar (0.97) 2 wrong reads
-# in 1,000 held-out photos where the default accepted none (MODEL_CARD.md);
-# ``detector.corners = "cards-corners-ensemble"``
+# two nets a view, the default: with the zoomed second looks (``zoomed_looks``) 96.6 % of 1,000
+# held-out photos read from the first photo, 99.9 % within three and no wrong read accepted, where
+# the single nets read 91.1 / 99.0 / 0 (MODEL_CARD.md, session 15)
 SHIPPED_ENSEMBLE = SHIPPED_CORNERS.with_name("cards-corners-ensemble.onnx")
 
 
 def corners_path(spec: str | Path) -> Path:
-    """A corner classifier from a path, or the name of a shipped one (``cards-corners-ensemble``)."""
+    """A corner classifier from a path, or the name of a shipped one (``cards-corners``,
+    ``cards-corners-ensemble``)."""
     return {p.stem: p for p in (SHIPPED_CORNERS, SHIPPED_ENSEMBLE)}.get(str(spec), Path(spec))
 
 
@@ -110,23 +112,26 @@ class RackCorners:
         self.quads = np.stack([corner_quad(geometry.slot_card(s), geometry, intrinsics, view)
                                for s in range(13)])
 
-    def quad(self, photo: np.ndarray, slot: int, offset_px) -> np.ndarray:
+    def quad(self, photo: np.ndarray, slot: int, offset_px, zoom: float = 1.0) -> np.ndarray:
         """[4, 2] pixels of ``photo`` (any size of the camera's aspect) under ``slot``'s crop,
-        shifted by ``offset_px`` (camera pixels)."""
+        shifted by ``offset_px`` (camera pixels) and scaled by ``zoom`` about its centre (above 1:
+        more of the card, each glyph smaller)."""
         scale = np.array([photo.shape[1] / self.intrinsics.width, photo.shape[0] / self.intrinsics.height])
-        return (self.quads[slot] + offset_px) * scale
+        quad = self.quads[slot] + offset_px
+        centre = quad.mean(0)
+        return ((quad - centre) * zoom + centre) * scale
 
-    def crop(self, photo: np.ndarray, slot: int, offset_px) -> np.ndarray:
-        return cut(photo, self.quad(photo, slot, offset_px), self.view.size_px)
+    def crop(self, photo: np.ndarray, slot: int, offset_px, zoom: float = 1.0) -> np.ndarray:
+        return cut(photo, self.quad(photo, slot, offset_px, zoom), self.view.size_px)
 
     def box(self, photo: np.ndarray, slot: int, offset_px) -> np.ndarray:
         """x1 y1 x2 y2 (pixels of ``photo``) around ``slot``'s crop."""
         quad = self.quad(photo, slot, offset_px)
         return np.concatenate([quad.min(0), quad.max(0)]).astype(np.float32)
 
-    def crops(self, photo: np.ndarray, offset_px) -> np.ndarray:
-        """[13, h, w, 3]: every slot's crop."""
-        return np.stack([self.crop(photo, slot, offset_px) for slot in range(13)])
+    def crops(self, photo: np.ndarray, offset_px, slots=range(13), zoom: float = 1.0) -> np.ndarray:
+        """[len(slots), h, w, 3]: the crops of ``slots`` (default every slot)."""
+        return np.stack([self.crop(photo, slot, offset_px, zoom) for slot in slots])
 
 
 class CornerClassifier:
@@ -200,6 +205,22 @@ def _stages(path: Path, inputs: list[str]) -> list[bytes | None]:
         raise ConfigError(f"{path}: a corner classifier's outputs are cards and cards.more, not {', '.join(outputs)}")
     extractor = Extractor(model)
     return [extractor.extract_model(inputs, [name]).SerializeToString() for name in outputs]
+
+
+def zoomed_looks(classifier: CornerClassifier, views: list[RackCorners], photo: np.ndarray, offset_px,
+                 slots: np.ndarray, first: np.ndarray, zooms) -> np.ndarray:
+    """[len(slots), 52]: the card probabilities of ``slots`` from the first look (``first``, every
+    net's) and from looks with the index view's crop scaled by each of ``zooms`` (the other views
+    as they were), their geometric mean. A deck's index larger or placed lower than the crop
+    expects (nicu's ace, its suit cut off) is whole in a wider crop; a card the nets are sure of
+    in one look only is less sure (held-out calibration deals: a sixth fewer slots read alone and
+    wrong at 0.95, MODEL_CARD.md)."""
+    logs = [np.log(np.maximum(first, 1e-12))]
+    for zoom in zooms:
+        crops = [view.crops(photo, offset_px, slots, zoom if view.view is INDEX_VIEW else 1.0) for view in views]
+        logs.append(np.log(np.maximum(classifier.probabilities(crops), 1e-12)))
+    p = np.exp(np.mean(logs, 0))
+    return p / p.sum(1, keepdims=True)
 
 
 def slot_boxes(candidates: Detections, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

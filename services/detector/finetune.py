@@ -18,7 +18,7 @@ from services.core.decks import drawn_deck, load_deck_folder, resolve_deck, ship
 from services.core.errors import ConfigError
 from .dataset import load_dataset
 from .evaluation import evaluate_dataset
-from .corners import SHIPPED_CORNERS
+from .corners import SHIPPED_ENSEMBLE
 from .inference import Model
 from .synthetic import write_yolo_dataset
 
@@ -90,7 +90,7 @@ def _corner_scores(classifier: str | Path, crops: dict[str, dict[str, Path]]) ->
 
 def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: int = 0,
                      data: DeckData = DeckData(), reserve_s: float = RESERVE_S, log=print,
-                     corners: str | Path = SHIPPED_CORNERS) -> dict:
+                     corners: str | Path = SHIPPED_ENSEMBLE) -> dict:
     """Fine-tune ``model`` and the corner classifier ``corners`` on the deck in ``deck_dir``; the
     new models (detector at full frame and rack input, corner classifier) and their figures land
     in ``out``."""

@@ -21,7 +21,8 @@ from services.core.config import CellConfig
 from services.core.errors import BadRequest, DetectionFailed
 from services.core.zservice import Binary, Client, Service
 from .annotate import annotate
-from .corners import SHIPPED_CORNERS, CornerClassifier, RackCorners, arbitrate, registration, slot_boxes
+from .corners import (SHIPPED_ENSEMBLE, CornerClassifier, RackCorners, arbitrate, registration, slot_boxes,
+                      zoomed_looks)
 from .decode import Detections
 from .filters import RackRead, assign_slots, in_bands, one_per_corner, read_rack
 from .inference import SHIPPED_DECKS_RACK_MODEL, Model
@@ -52,7 +53,7 @@ class RackReader:
         settings = config.detector
         self.model = model or Model(settings.model or SHIPPED_DECKS_RACK_MODEL, runtime=settings.runtime)
         self.corner_classifier = corners or (None if settings.corners == "off" else
-                                             CornerClassifier(settings.corners or SHIPPED_CORNERS, settings.corner_runtime))
+                                             CornerClassifier(settings.corners or SHIPPED_ENSEMBLE, settings.corner_runtime))
         # how sure the classifier must be to read a card against the detector: the config's, or the classifier's own
         self.corner_alone = None if self.corner_classifier is None else (
             self.corner_classifier.alone if settings.corner_alone is None else settings.corner_alone)
@@ -108,6 +109,10 @@ class RackReader:
         probs = self.corner_classifier.probabilities(  # slots the first nets and the detector agree on, surely
             [view.crops(image, offset) for view in self.views],
             settled=lambda p: (p.max(1) >= settings.corner_settled) & (p.argmax(1) == detector_cards))
+        contested = np.flatnonzero(~((probs.argmax(1) == detector_cards) & (probs.max(1) >= settings.corner_sure)))
+        if len(contested) and settings.corner_zooms:  # a second look at the slots the detector does not confirm
+            probs[contested] = zoomed_looks(self.corner_classifier, self.views, image, offset, contested,
+                                            probs[contested], settings.corner_zooms)
         cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, self.corner_alone,
                                          settings.corner_veto)
         if problem is None:  # each card in the detector's box, or the crop's where it found none
