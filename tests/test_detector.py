@@ -228,10 +228,16 @@ def test_the_shipped_rack_model_reads_a_twin_photo_through_the_service(sessions,
     config = CellConfig()
     config = replace(config, detector=replace(config.detector, annotated_dir=str(tmp_path)))
     photo, cards = twin_rack_photo(11, nudge=(3, -3, 0, 0, 0, 0))
-    service = DetectorService(sessions(), config)
+    service_session = sessions()
+    service = DetectorService(service_session, config)
     watcher = sessions()
     published = []
     watcher.declare_subscriber(f"{config.prefix}/detector/annotated", published.append)
+    # the subscription reaches the service's session through the router a moment later (once, on a
+    # loaded CPU, after the picture had gone out)
+    probe = service_session.declare_publisher(f"{config.prefix}/detector/annotated")
+    assert wait_until(lambda: probe.matching_status.matching, timeout=10)
+    probe.undeclare()
     try:
         jpeg = cv2.imencode(".jpg", photo, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
         reply = Client(sessions(), config.prefix).call("detector", "detect", Binary(jpeg), timeout=30)
