@@ -100,6 +100,28 @@ def _quaternion(R: np.ndarray) -> list[float]:
     return q
 
 
+# TinyRenderer never finishes a frame (holding the GIL: nothing else in the process runs, not even
+# pytest-timeout) with a card's corner in the camera's own plane: a stream preview taken as the cup
+# left slot 12 had six cards 0.1 mm from it; 0.5 mm either way rendered in 30 ms
+PLANE_CLEARANCE_MM = 0.5
+_CARD_CORNERS = np.array([[x, y, z, 1.0] for x in (-CARD_W / 2, CARD_W / 2) for y in (-CARD_H / 2, CARD_H / 2)
+                          for z in (-CARD_T / 2, CARD_T / 2)])
+
+
+def _clear_of_planes(camera: np.ndarray, card_poses: list[np.ndarray]) -> np.ndarray:
+    """``camera`` (4x4, mm), moved back along its axis by twice PLANE_CLEARANCE_MM if a card's
+    corner lies within it of the camera's plane (depth 0)."""
+    if not card_poses:
+        return camera
+    corners = np.einsum("nij,kj->nki", np.asarray(card_poses), _CARD_CORNERS)[..., :3].reshape(-1, 3)
+    depth = (corners - camera[:3, 3]) @ camera[:3, 2]
+    if np.abs(depth).min() >= PLANE_CLEARANCE_MM:
+        return camera
+    moved = camera.copy()
+    moved[:3, 3] -= 2 * PLANE_CLEARANCE_MM * camera[:3, 2]
+    return moved
+
+
 def _card_obj(path: Path) -> Path:
     """A card as two quads: +z shows the left half of the atlas (face), -z the right (back)."""
     w, h, t = CARD_W / 2000, CARD_H / 2000, CARD_T / 2000
@@ -481,7 +503,8 @@ class Twin:
     def render(self, camera: np.ndarray | None = None, size: float = 1.0) -> np.ndarray:
         """A BGR photo from ``camera`` (4x4 camera frame, mm; default: the eye-in-hand camera);
         ``size`` < 1 gives a smaller picture of the same view, rendered at its own size (cheaper)."""
-        cam = self.geometry.camera_frame(self.tcp) if camera is None else camera
+        cam = _clear_of_planes(self.geometry.camera_frame(self.tcp) if camera is None else camera,
+                               [s.pose for s in self.cards.values()])
         scale = self.config.sim.render_scale if size == 1.0 else 1.0
         w, h = int(round(self.intrinsics.width * size)), int(round(self.intrinsics.height * size))
         rw, rh = int(round(w * scale)), int(round(h * scale))
@@ -521,6 +544,7 @@ class Twin:
     def segmentation(self, camera: np.ndarray) -> np.ndarray:
         """Which body each pixel of a photo from ``camera`` shows (for visibility checks)."""
         w, h = self.intrinsics.width, self.intrinsics.height
+        camera = _clear_of_planes(camera, [s.pose for s in self.cards.values()])
         seg = self.client.getCameraImage(w, h, *self._view(camera), renderer=pybullet.ER_TINY_RENDERER)[4]
         return np.asarray(seg, np.int64).reshape(h, w) & ((1 << 24) - 1)
 

@@ -239,3 +239,43 @@ def test_calibrate_on_the_twin_stores_the_transform(tmp_path):
         centre = g.slot_card(slot)[:3, 3]
         u, v = g.project(centre[None], config.camera.intrinsics)[0]
         assert np.linalg.norm((T @ [u, v, 1])[:2] - centre[:2]) < 20
+
+
+PREVIEW_AFTER_EVERY_MOVE = """
+import numpy as np
+from services.arm.controller import ArmController
+from services.arm.twin import TwinBackend
+from services.core.config import CellConfig
+backend = TwinBackend(CellConfig())
+move = backend.move_joints
+def move_and_preview(joints, speed_percent, blend_percent=0):
+    duration = move(joints, speed_percent, blend_percent)
+    backend.twin.render(size=0.25)
+    return duration
+backend.move_joints = move_and_preview
+backend.twin.deal(seed=4)
+arm = ArmController(CellConfig(), backend)
+for slot in range(13):
+    arm.get_card(slot)
+print("previews", backend.twin.cards and "done")
+"""
+
+
+def test_a_preview_renders_at_every_pose_of_the_arm_getting_13_cards():
+    """A stream preview is rendered after every move of 13 get-cards (seed 4). TinyRenderer hung
+    for ever, holding the GIL (so no pytest timeout fires), on the pose where the cup leaves slot
+    12 with six cards 0.1 mm from the camera's plane; the render now moves such a camera 1 mm
+    back. In a child process, so a hang is a failure here, not a stuck test run."""
+    import subprocess
+    import sys
+
+    from sim.twin import PLANE_CLEARANCE_MM, _clear_of_planes
+
+    done = subprocess.run([sys.executable, "-c", PREVIEW_AFTER_EVERY_MOVE], capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0 and "previews done" in done.stdout, done.stderr[-2000:]
+    camera, card = np.eye(4), np.eye(4)
+    card[:3, 3] = (100.0, 0.0, 0.1)  # a card beside the view, its plane 0.1 mm in front of the lens
+    moved = _clear_of_planes(camera, [card])
+    assert np.allclose(moved[:3, 3], (0, 0, -2 * PLANE_CLEARANCE_MM)) and np.allclose(moved[:3, :3], np.eye(3))
+    card[:3, 3] = (100.0, 0.0, 5.0)
+    assert _clear_of_planes(camera, [card]) is camera
