@@ -503,8 +503,7 @@ class Twin:
     def render(self, camera: np.ndarray | None = None, size: float = 1.0) -> np.ndarray:
         """A BGR photo from ``camera`` (4x4 camera frame, mm; default: the eye-in-hand camera);
         ``size`` < 1 gives a smaller picture of the same view, rendered at its own size (cheaper)."""
-        cam = _clear_of_planes(self.geometry.camera_frame(self.tcp) if camera is None else camera,
-                               [s.pose for s in self.cards.values()])
+        cam = self.geometry.camera_frame(self.tcp) if camera is None else camera
         scale = self.config.sim.render_scale if size == 1.0 else 1.0
         w, h = int(round(self.intrinsics.width * size)), int(round(self.intrinsics.height * size))
         rw, rh = int(round(w * scale)), int(round(h * scale))
@@ -544,7 +543,6 @@ class Twin:
     def segmentation(self, camera: np.ndarray) -> np.ndarray:
         """Which body each pixel of a photo from ``camera`` shows (for visibility checks)."""
         w, h = self.intrinsics.width, self.intrinsics.height
-        camera = _clear_of_planes(camera, [s.pose for s in self.cards.values()])
         seg = self.client.getCameraImage(w, h, *self._view(camera), renderer=pybullet.ER_TINY_RENDERER)[4]
         return np.asarray(seg, np.int64).reshape(h, w) & ((1 << 24) - 1)
 
@@ -552,7 +550,9 @@ class Twin:
         return self._bodies[card]
 
     def _view(self, camera: np.ndarray) -> tuple[list, list]:
-        """PyBullet view and projection matrices of a camera frame (x right, y down, z forward)."""
+        """PyBullet view and projection matrices of a camera frame (x right, y down, z forward),
+        kept clear of the cards' planes (PLANE_CLEARANCE_MM)."""
+        camera = _clear_of_planes(camera, [s.pose for s in self.cards.values()])
         eye = camera[:3, 3] / 1000
         view = self.client.computeViewMatrix(eye.tolist(), (eye + camera[:3, 2]).tolist(), (-camera[:3, 1]).tolist())
         proj = self.client.computeProjectionMatrixFOV(self.intrinsics.fov_y_deg,

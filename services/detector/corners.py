@@ -213,8 +213,8 @@ def zoomed_looks(classifier: CornerClassifier, views: list[RackCorners], photo: 
     net's) and from looks with the index view's crop scaled by each of ``zooms`` (the other views
     as they were), their geometric mean. A deck's index larger or placed lower than the crop
     expects (nicu's ace, its suit cut off) is whole in a wider crop; a card the nets are sure of
-    in one look only is less sure (held-out calibration deals: a sixth fewer slots read alone and
-    wrong at 0.95, MODEL_CARD.md)."""
+    in one look only is less sure (held-out calibration deals: of 58,500 slots, 4 read alone and
+    wrong at the ensemble's bar with one look, 1 with these; MODEL_CARD.md)."""
     logs = [np.log(np.maximum(first, 1e-12))]
     for zoom in zooms:
         crops = [view.crops(photo, offset_px, slots, zoom if view.view is INDEX_VIEW else 1.0) for view in views]
@@ -234,6 +234,11 @@ def slot_boxes(candidates: Detections, slots: np.ndarray) -> tuple[np.ndarray, n
     return boxes, cards
 
 
+def agreed(probs: np.ndarray, detector_cards: np.ndarray, sure: float) -> np.ndarray:
+    """Per slot: the classifier's best card is the detector's card there, at least ``sure``."""
+    return (probs.argmax(1) == detector_cards) & (probs.max(1) >= sure)
+
+
 def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure: float,
               alone: float = 1.0, veto: float = 1.0) -> tuple[np.ndarray, np.ndarray, str | None]:
     """The corner classifier reads each slot: its best card, taken where the detector's own (most
@@ -246,11 +251,12 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
     what was wrong."""
     cards, (boxes, detector_cards) = probs.argmax(1), slot_boxes(candidates, slots)
     registered = len(np.unique(slots)) >= REGISTERED_SLOTS
+    confirmed = agreed(probs, detector_cards, sure)
     for slot in range(13):
         best, seen = int(cards[slot]), int(detector_cards[slot])
         p = float(probs[slot, best])
         sure_alone = alone < 1 and p >= alone
-        if seen == best and p >= sure:
+        if confirmed[slot]:
             continue
         if seen < 0 and not (registered and sure_alone):
             return cards, boxes, f"slot {slot}: no corner index found"

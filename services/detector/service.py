@@ -21,8 +21,8 @@ from services.core.config import CellConfig
 from services.core.errors import BadRequest, DetectionFailed
 from services.core.zservice import Binary, Client, Service
 from .annotate import annotate
-from .corners import (SHIPPED_ENSEMBLE, CornerClassifier, RackCorners, arbitrate, registration, slot_boxes,
-                      zoomed_looks)
+from .corners import (SHIPPED_ENSEMBLE, CornerClassifier, RackCorners, agreed, arbitrate, registration,
+                      slot_boxes, zoomed_looks)
 from .decode import Detections
 from .filters import RackRead, assign_slots, in_bands, one_per_corner, read_rack
 from .inference import SHIPPED_DECKS_RACK_MODEL, Model
@@ -108,8 +108,8 @@ class RackReader:
         detector_cards = slot_boxes(candidates, slots)[1]
         probs = self.corner_classifier.probabilities(  # slots the first nets and the detector agree on, surely
             [view.crops(image, offset) for view in self.views],
-            settled=lambda p: (p.max(1) >= settings.corner_settled) & (p.argmax(1) == detector_cards))
-        contested = np.flatnonzero(~((probs.argmax(1) == detector_cards) & (probs.max(1) >= settings.corner_sure)))
+            settled=lambda p: agreed(p, detector_cards, settings.corner_settled))
+        contested = np.flatnonzero(~agreed(probs, detector_cards, settings.corner_sure))
         if len(contested) and settings.corner_zooms:  # a second look at the slots the detector does not confirm
             probs[contested] = zoomed_looks(self.corner_classifier, self.views, image, offset, contested,
                                             probs[contested], settings.corner_zooms)
@@ -121,8 +121,8 @@ class RackReader:
             read.boxes[seen] = candidates.boxes[boxes[seen]]
             for slot in np.flatnonzero(boxes < 0):
                 read.boxes[slot] = self.corners.box(image, slot, offset)
-            agreed = seen[candidates.classes[boxes[seen]] == cards[seen]]
-            read.scores[agreed] = candidates.scores[boxes[agreed]]
+            same = seen[candidates.classes[boxes[seen]] == cards[seen]]
+            read.scores[same] = candidates.scores[boxes[same]]
             return RackRead(read, np.arange(13), True, None), probs
         seen = read_rack(dets, self.bands, self.slot_pixels)  # the detector's own read, to show with the problem
         return RackRead(seen.dets, seen.slots, False, problem), probs
