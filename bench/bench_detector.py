@@ -1,7 +1,8 @@
 """The detector's figures, printed together:
 
 - mAP@0.5 per deck on fresh scenes of the decks held out of every training stage, of the decks
-  trained on, and of the drawn styles (and the drawn style never trained on);
+  trained on, and of the drawn styles (and the drawn style never trained on), of the detector
+  alone and with its second stage (each box read again by the box classifier, ``--boxes``);
 - the 13-card read rate on twin rack photos of the held-out decks under random light (first
   photo, within three, wrong reads accepted);
 - the time of one rack read on this CPU in OpenCV DNN and in ONNX Runtime on the same ONNX file
@@ -25,6 +26,7 @@ import numpy as np
 
 from services.core.config import CellConfig
 from services.core.decks import resolve_deck
+from services.detector.boxes import SHIPPED_BOXES, BoxClassifier, TwoStage
 from services.detector.dataset import load_dataset
 from services.detector.evaluation import evaluate_dataset, rack_read_rates
 from services.detector.inference import RUNTIMES, SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_MODEL, Model
@@ -46,14 +48,18 @@ def deck_spec(name: str, decks_dir: Path) -> str:
     return name if name in TRAINED_STYLES + HELD_OUT_STYLES + ("knoll", "sylly") else str(decks_dir / name)
 
 
-def map_per_deck(model: Model, names, decks_dir: Path, scenes: int) -> dict[str, float]:
-    out = {}
+def map_per_deck(readers: dict, names, decks_dir: Path, scenes: int) -> dict[str, dict[str, float]]:
+    """mAP@0.5 of each of ``readers`` (name -> a detector or a TwoStage) per deck, on the same scenes."""
+    out: dict[str, dict[str, float]] = {reader: {} for reader in readers}
     for k, name in enumerate(names):
         with tempfile.TemporaryDirectory() as tmp:
             write_yolo_dataset(Path(tmp), scenes, SCENE_SEED + k, (resolve_deck(deck_spec(name, decks_dir)),),
                                progress=False)
-            out[name] = evaluate_dataset(model, load_dataset(tmp), progress=False)["map50"]
-        print(f"\r  mAP@0.5 {name}: {out[name]:.4f}" + " " * 20, file=sys.stderr, flush=True)
+            items = load_dataset(tmp)
+            for reader, model in readers.items():
+                out[reader][name] = evaluate_dataset(model, items, progress=False)["map50"]
+        print(f"\r  mAP@0.5 {name}: " + ", ".join(f"{r} {maps[name]:.4f}" for r, maps in out.items()) + " " * 20,
+              file=sys.stderr, flush=True)
     return out
 
 
@@ -156,6 +162,8 @@ def main() -> None:
     parser.add_argument("--time-also", default="", metavar="ONNX", help="time a read checked by this classifier too")
     parser.add_argument("--read-also", default="", metavar="ONNX",
                         help="read the held-out decks' photos checked by this classifier too (the same photos)")
+    parser.add_argument("--boxes", default=str(SHIPPED_BOXES),
+                        help="the second stage reading each box again for the mAP ('' for the detector alone)")
     parser.add_argument("--skip-map", action="store_true", help="only the rack reads and the times")
     parser.add_argument("--skip-times", action="store_true", help="leave the runtime and service timings out")
     args = parser.parse_args()
@@ -180,10 +188,14 @@ def main() -> None:
               f"{service_ms(photos[0]):.1f} ms p50 with {settings.runtime} / {settings.corner_runtime}")
 
     if not args.skip_map:
-        print_table(f"held-out decks ({args.scenes} scenes each)", map_per_deck(model, HELD_OUT_DECKS, decks_dir, args.scenes))
-        print_table("trained decks", map_per_deck(model, TRAINED_DECKS, decks_dir, args.scenes))
-        print_table("drawn styles (trained)", map_per_deck(model, TRAINED_STYLES, decks_dir, args.scenes))
-        print_table("drawn style never trained on", map_per_deck(model, HELD_OUT_STYLES, decks_dir, args.scenes))
+        readers = {"detector alone": model}
+        if args.boxes:
+            readers[f"with its second stage ({Path(args.boxes).stem})"] = TwoStage(model, BoxClassifier(args.boxes))
+        for title, names in ((f"held-out decks ({args.scenes} scenes each)", HELD_OUT_DECKS),
+                             ("trained decks", TRAINED_DECKS), ("drawn styles (trained)", TRAINED_STYLES),
+                             ("drawn style never trained on", HELD_OUT_STYLES)):
+            for reader, maps in map_per_deck(readers, names, decks_dir, args.scenes).items():
+                print_table(f"{title}, {reader}", maps)
 
     if args.table_photos:
         default_table(args.table_photos, args.seed)

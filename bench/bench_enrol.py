@@ -22,7 +22,7 @@ from services.core.decks import FACE_PX, resolve_deck
 from services.detector.enrol import enrol_photos, face_corner_errors, index_box_errors
 from services.core.config import CellConfig
 from services.detector.evaluation import rack_read_rates
-from services.detector.finetune import finetune_on_deck
+from services.detector.finetune import finetune_on_deck, report_lines
 from services.detector.inference import SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_MODEL, Model
 from services.detector.service import RackReader
 from sim.photos import write_card_photos
@@ -66,9 +66,7 @@ def main() -> None:
             r = finetune_on_deck(str(SHIPPED_DECKS_MODEL), str(deck_dir), args.minutes, str(tmp / "ft"), args.seed + k,
                                  log=lambda *_: None)
             print(f"  fine-tune: {r['wall_s'] / 60:.1f} min in all, {r['steps']} detector steps")
-            for row in r["before"]:
-                print(f"  {row}: mAP@0.5 {r['before'][row]:.4f} -> {r['after'][row]:.4f}, corner classifier's accuracy "
-                      f"{r['corners_before'][row]:.4f} -> {r['corners_after'][row]:.4f}")
+            print("\n".join(report_lines(r)))
             config = CellConfig()
             swapped = replace(config, detector=replace(config.detector, corners=r["corners_onnx"]))
             readers = {"before, with the corner check": RackReader(config, Model(SHIPPED_DECKS_RACK_MODEL)),

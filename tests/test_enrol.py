@@ -171,6 +171,7 @@ def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path, capsys):
     import re
     import time
 
+    from services.detector.boxes import BoxClassifier
     from services.detector.corners import CornerClassifier
     from services.detector.finetune import DeckData, finetune_on_deck
     from services.detector.inference import SHIPPED_MODEL, Model
@@ -178,13 +179,16 @@ def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path, capsys):
     started = time.time()
     report = finetune_on_deck(str(SHIPPED_MODEL), str(resolve_deck("sylly").source), 0.75, str(tmp_path / "ft"),
                               data=DeckData(scenes=6, twin_photos=2, replay=6, held_out=3, face_crops=64,
-                                                                 replay_crops=64, held_out_photos=1), reserve_s=15,
+                                                                 replay_crops=64, held_out_photos=1, box_scenes=4),
+                              reserve_s=15,
                               log=lambda *_: None)
     assert time.time() - started < 0.75 * 60 + 30  # stopped on its budget (a generous margin for a busy machine)
     assert report["steps"] >= 1 and set(report["before"]) == set(report["after"]) == {"sylly", "known decks"}
     assert Model(report["onnx"]).input_hw == (480, 640) and Model(report["rack_onnx"]).input_hw == (192, 640)
     assert set(report["corners_before"]) == set(report["corners_after"]) == {"sylly", "known decks"}
     CornerClassifier(report["corners_onnx"])  # loads as a corner classifier
+    BoxClassifier(report["boxes_onnx"])  # ... and the second stage as a box classifier
+    assert set(report["two_stage_before"]) == set(report["two_stage_after"]) == {"sylly", "known decks"}
     etas = [int(m) * 60 + int(s) for m, s in re.findall(r"eta (\d+)m(\d+)s", capsys.readouterr().err)]
     assert etas and max(etas) <= 45, max(etas)  # the progress counts down to the budget's end, not a million steps'
 
@@ -268,7 +272,8 @@ def test_the_cell_enrols_its_own_deck_fine_tunes_on_it_and_loads_the_new_models(
     config = replace(CellConfig(), sim=SimConfig(deck="sylly"))
     config = replace(config, detector=replace(config.detector, annotated_dir=str(tmp_path / "det")))
     said = []
-    small = DeckData(scenes=6, twin_photos=2, replay=6, held_out=3, face_crops=64, replay_crops=64, held_out_photos=1)
+    small = DeckData(scenes=6, twin_photos=2, replay=6, held_out=3, face_crops=64, replay_crops=64, held_out_photos=1,
+                     box_scenes=4)
     with ExitStack() as stack:
         client = start_cell(config, f"tcp/127.0.0.1:{free_port()}", stack,
                             ("arm", "camera", "detector", "strategy", "conductor"))

@@ -147,7 +147,7 @@ def enrol_deck(client: Client, config: CellConfig, out: Path, minutes: float, mo
                log=print, **finetune) -> dict:
     """Enrol the cell's deck into ``out``, fine-tune the detector and the corner classifier on it
     (into ``out``-models), and load both into the running detector; returns the fine-tune's report."""
-    from services.detector.finetune import finetune_on_deck
+    from services.detector.finetune import finetune_on_deck, report_lines
     from services.detector.inference import SHIPPED_DECKS_MODEL
     from .enrol import SETS, enrol_cell, rack_photo_path
 
@@ -157,9 +157,8 @@ def enrol_deck(client: Client, config: CellConfig, out: Path, minutes: float, mo
     log(f"enrolled the cell's deck into {deck} (check {deck / 'contact-sheet.png'}); fine-tuning within {minutes:g} min")
     report = finetune_on_deck(model or str(SHIPPED_DECKS_MODEL), str(deck), minutes,
                               str(out.with_name(out.name + "-models")), log=log, **finetune)
-    for name in report["before"]:
-        log(f"  {name}: mAP@0.5 {report['before'][name]:.4f} -> {report['after'][name]:.4f}, corner accuracy "
-            f"{report['corners_before'][name]:.4f} -> {report['corners_after'][name]:.4f}")
+    for line in report_lines(report):
+        log(line)
     loaded = client.call("detector", "load", {"model": report["rack_onnx"], "corners": report["corners_onnx"],
                                               "check_photos": [str(rack_photo_path(deck, k)) for k in range(len(SETS))]},
                          timeout=120)

@@ -6,9 +6,10 @@
     poker-detector train [--data DIR]... [--out DIR]   train (and export) the project's detector
     poker-detector train --resume RUN/last.pt         go on with a stopped training run
     poker-detector train --from M --decks DECK_DIR --minutes N  fine-tune on a user's deck within N minutes
-    poker-detector eval [--data DIR] [--model M]       mAP on a YOLO-format dataset (per deck where it has decks.txt)
+    poker-detector eval [--data DIR] [--model M] [--boxes B]  mAP on a YOLO-format dataset (per deck where it has decks.txt)
     poker-detector export CHECKPOINT [--out M] [--hw H W]  export a training checkpoint to ONNX
     poker-detector corners synth --decks DIR ... --out DIR --photos N [--faces N] [--view V] --seed S  crops (twin rack photos, or faces)
+    poker-detector corners synth --view box --decks DIR ... --out DIR --scenes N --seed S  index-box crops of scenes (the second stage)
     poker-detector corners synth --fonts N --out DIR --seed S                  corner crops typeset with the machine's fonts
     poker-detector corners train --data DIR ... [--val DIR ...] [--out DIR]   train the corner classifier (of the crops' view)
     poker-detector corners combine --classifiers A.onnx B.onnx --out X.onnx [--alone P]   one classifier of all their nets (probabilities multiplied)
@@ -97,16 +98,14 @@ def _train(args) -> int:
 
 
 def _finetune(args) -> int:
-    from .finetune import finetune_on_deck
+    from .finetune import finetune_on_deck, report_lines
 
     if not args.init or not args.minutes:
         raise PokerError("train --decks needs --from MODEL and --minutes M")
     r = finetune_on_deck(args.init, args.deck, args.minutes, args.out, args.seed)
     print(f"fine-tuned on {r['deck']} in {r['wall_s'] / 60:.1f} min ({r['steps']} steps): {r['onnx']}, {r['rack_onnx']}")
-    for name in r["before"]:
-        print(f"  mAP@0.5 on fresh scenes of {name}: {r['before'][name]:.4f} -> {r['after'][name]:.4f}; corner "
-              f"classifier's accuracy on its rack photos {r['corners_before'][name]:.4f} -> {r['corners_after'][name]:.4f}")
-    print(f"  corner classifier: {r['corners_onnx']}")
+    print("\n".join(report_lines(r)) + " (fresh scenes; the corner classifier on rack photos)")
+    print(f"  corner classifier: {r['corners_onnx']}; box classifier: {r['boxes_onnx']}")
     return 0
 
 
@@ -125,21 +124,23 @@ def _export(args) -> int:
 
 def _corners(args) -> int:
     if args.action == "synth":
-        from .cornerdata import write_corner_crops, write_face_crops
+        from .cornerdata import write_box_crops, write_corner_crops, write_face_crops
 
         view = VIEWS[args.view]
         if args.fonts:
             from .fontcorners import write_font_crops
 
-            if view.name != "index":
-                raise PokerError("corners synth --fonts typesets indices: it makes crops of the index view only")
-
-            out = write_font_crops(args.out, args.fonts, args.seed)
+            out = write_font_crops(args.out, args.fonts, args.seed, view=view)
             print(f"wrote {args.fonts} corner crops typeset with this machine's fonts to {out} "
                   f"(samples: {out / 'samples.png'})")
             return 0
         decks = deck_list(args.decks, args.styles)
-        if args.faces:
+        if view.name == "box":
+            if args.faces:
+                raise PokerError("corners synth --view box crops the index boxes of scenes: give --scenes N, not --faces")
+            out = write_box_crops(args.out, args.scenes, args.seed, decks)
+            print(f"wrote the box crops of {args.scenes} scenes to {out} (samples: {out / 'samples.png'})")
+        elif args.faces:
             out = write_face_crops(args.out, args.faces, args.seed, decks, view=view)
             print(f"wrote {args.faces} {view.name} crops made from the faces to {out} (samples: {out / 'samples.png'})")
         else:
@@ -226,6 +227,8 @@ def _command(argv: list) -> int:
     p = sub.add_parser("eval", help="evaluate a model")
     p.add_argument("--data", help="YOLO-format dataset (default: a held-out synthetic set)")
     p.add_argument("--model", default=DEFAULT_MODEL)
+    p.add_argument("--boxes", metavar="ONNX", help="read each box the model finds again with this box classifier "
+                   "(the second stage; cards-boxes for the shipped one)")
     p.add_argument("--rack-photos", type=int, default=100, help="twin rack photos for the exact-13 rate")
     p.add_argument("--rack-model", default=str(SHIPPED_DECKS_RACK_MODEL), help="the model the service reads racks with")
     p.add_argument("--rack-deck", help="the deck of the twin rack photos (default: the twin's, sim.deck)")
@@ -242,10 +245,12 @@ def _command(argv: list) -> int:
     p.add_argument("--styles", help="synth: comma-separated drawn card styles")
     p.add_argument("--photos", type=int, default=400, help="synth: twin rack photos (13 crops each)")
     p.add_argument("--faces", type=int, default=0, help="synth: this many crops made straight from the faces instead")
+    p.add_argument("--scenes", type=int, default=2000, help="synth --view box: synthetic scenes whose index boxes are cropped")
     p.add_argument("--fonts", type=int, default=0,
                    help="synth: this many crops of indices typeset with the machine's fonts instead (no --decks)")
     p.add_argument("--view", choices=tuple(VIEWS), default="index",
-                   help="synth: what each crop shows: the top-left index, or the card's upper half (index and pips)")
+                   help="synth: what each crop shows: the top-left index, the card's upper half (index and pips), "
+                        "or a scene's index box as the detector finds it (the second stage)")
     p.add_argument("--out", default="runs/train-corners", help="synth: the crops' folder; train: the run's folder")
     p.add_argument("--data", nargs="+", help="train: crop folders to train on")
     p.add_argument("--val", nargs="+", help="train: crop folders scored after every epoch, each on its own")

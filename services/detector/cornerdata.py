@@ -21,9 +21,14 @@ from services.core.cell import CARD_W, CARD_H, INDEX_CENTRE
 from services.core.config import CellConfig
 from services.core.decks import Deck, Face
 from services.core.errors import ConfigError
-from .corners import INDEX_VIEW, VIEWS, RackCorners, View
+from .boxes import box_crop
+from .corners import BOX_VIEW, INDEX_VIEW, VIEWS, RackCorners, View
 
 PART_PHOTOS = 50
+PART_SCENES = 500
+# a detector's box off the truth: its centre by up to this share of the box's side, each side
+# scaled by up to this log-factor (both normal, one sigma)
+BOX_SHIFT, BOX_SCALE = 0.06, 0.08
 REGISTRATION_ERROR_PX = 6.0  # a photo's crop placed up to this far off (camera pixels; about 2.75 mm)
 REGISTRATION_ERROR_MM = 2.75
 FACE_OVERSAMPLE = 2  # face crops are drawn at twice the crop's scale, then area-averaged down
@@ -165,6 +170,39 @@ def write_corner_crops(outs: dict[View, Path], photos: int, seed: int, decks: tu
     if progress:
         print(file=sys.stderr)
     return outs
+
+
+def jittered(box: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``box`` (x1 y1 x2 y2) moved and resized as a detector's box of that index may be."""
+    centre, size = (box[:2] + box[2:]) / 2, box[2:] - box[:2]
+    centre = centre + rng.normal(0, BOX_SHIFT, 2) * size.max()
+    size = size * np.exp(rng.normal(0, BOX_SCALE, 2))
+    return np.concatenate([centre - size / 2, centre + size / 2])
+
+
+def write_box_crops(out: str | Path, scenes: int, seed: int, decks: tuple[Deck, ...], progress: bool = True) -> Path:
+    """The box view's crop of every visible index box of ``scenes`` synthetic scenes of ``decks``
+    (:func:`services.detector.synthetic.make_scene`), each box jittered as a detector's box is;
+    in parts of PART_SCENES scenes, those already there kept."""
+    from .synthetic import make_scene
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    for part in range(len(_parts(out)), -(-scenes // PART_SCENES)):
+        rng = np.random.default_rng([seed, part])
+        crops, classes, names = [], [], []
+        for k in range(min(PART_SCENES, scenes - part * PART_SCENES)):
+            deck = decks[int(rng.integers(len(decks)))]
+            scene = make_scene(rng, deck)
+            crops += [box_crop(scene.image, jittered(box, rng)) for box in scene.boxes]
+            classes += scene.classes.tolist()
+            names += [deck.name] * len(scene.boxes)
+            if progress:
+                print(f"\rbox crops: scene {part * PART_SCENES + k + 1}/{scenes}", end="", file=sys.stderr, flush=True)
+        _write_part(out, part, crops, classes, names, BOX_VIEW)
+    if progress:
+        print(file=sys.stderr)
+    return out
 
 
 def load_corner_crops(folders) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -53,8 +53,12 @@ VIEWS = {v.name: v for v in (
     # Half the pips show: its ranks count half (held-out crops: a 9 read as a 10 at 0.93 outvoted
     # the index; 2 of 2,600 then sure and wrong, none at half)
     View("face", (0.0, CARD_H / 2 + 3 - 26), (70.0, 52.0), (80, 60), rank_weight=0.5),
+    # not on the rack: a square about a box the detector found in any photo, BOX_CONTEXT times the
+    # box's longer side (boxes.py, the detector's second stage), at whatever scale the photo has
+    View("box", (0.0, 0.0), (0.0, 0.0), (48, 48)),
 )}
 INDEX_VIEW = VIEWS["index"]
+BOX_VIEW = VIEWS["box"]
 # one net a view (``detector.corners = "cards-corners"``)
 SHIPPED_CORNERS = Path(__file__).with_name("weights") / "cards-corners.onnx"
 # two nets a view, the default: with the zoomed second looks (``zoomed_looks``) 96.6 % of 1,000

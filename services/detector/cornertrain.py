@@ -114,7 +114,7 @@ def export_corners(nets: dict[str, list[CornerNet]], path: Path, extra: dict | N
                                               list(views[0].size_px[::-1])), "view": names,
                                  "nets": ",".join(str(len(members)) for members in nets.values()),
                                  "rank_weights": ",".join(f"{w:g}" for w in exported.rank_weights),
-                                 "description": f"rack slot crops ({names}) -> 52 card probabilities (DETECTOR_CLASSES "
+                                 "description": f"crops of the views {names} -> 52 card probabilities (DETECTOR_CLASSES "
                                                 f"order): cards of each view's first net, cards.more of the others"},
                           extra)
 

@@ -130,6 +130,11 @@ def _score_deal(reader, shot, truth: dict, attempts: int, tally: dict) -> None:
 def evaluate_command(args) -> int:
     model = Model(args.model)
     result: dict = {"model": str(args.model)}
+    if args.boxes:
+        from .boxes import BoxClassifier, TwoStage
+
+        model = TwoStage(model, BoxClassifier(args.boxes))
+        result["box_classifier"] = str(model.boxes.path)
     if args.data:
         result["dataset"] = str(args.data)
         items = load_dataset(args.data)
@@ -149,7 +154,8 @@ def evaluate_command(args) -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"{result['dataset']}: {result['images']} images, {result['boxes']} boxes")
+    print(f"{result['dataset']}: {result['images']} images, {result['boxes']} boxes"
+          + (f" (each box read again by {result['box_classifier']})" if "box_classifier" in result else ""))
     print(f"  mAP@0.5 {result['map50']:.4f}   mAP@0.5:0.95 {result['map50_95']:.4f}   "
           f"precision {result['precision']:.4f}   recall {result['recall']:.4f} (confidence {result['confidence']})")
     print("  worst classes: " + ", ".join(f"{w['class']} {w['ap50']:.3f}" for w in result["worst_classes"]))

@@ -18,12 +18,13 @@ from services.core.decks import drawn_deck, load_deck_folder, resolve_deck, ship
 from services.core.errors import ConfigError
 from .dataset import load_dataset
 from .evaluation import evaluate_dataset
-from .corners import SHIPPED_ENSEMBLE
+from .boxes import BOX_ZOOM, SHIPPED_BOXES, BoxClassifier, TwoStage
+from .corners import BOX_VIEW, SHIPPED_ENSEMBLE
 from .inference import Model
 from .synthetic import write_yolo_dataset
 
 RACK_HW = (192, 640)
-RESERVE_S = 75.0  # of the budget, kept for the export and the figures after training
+RESERVE_S = 90.0  # of the budget, kept for the export and the figures after training
 
 
 @dataclass(frozen=True)
@@ -35,9 +36,11 @@ class DeckData:
     face_crops: int = 2600  # corner crops straight from the new deck's faces
     replay_crops: int = 2600  # of the known decks' faces
     held_out_photos: int = 10  # fresh twin rack photos each of the new deck and the known decks: corner accuracy
+    box_scenes: int = 600  # of the new deck and as many of the known decks: their index boxes train the box classifier
 
 
 CORNER_SHARE = 0.3  # of the training time, for the corner classifier
+BOX_SHARE = 0.1  # ... and for the box classifier (the detector's second stage)
 TRAINING_CROPS = ("faces", "rack", "replay")
 
 
@@ -73,6 +76,14 @@ def _corner_data(work: Path, deck, known: tuple, data: DeckData, seed: int, view
                      **{name: folders[v] for name, folders in racks.items()}} for v in views}
 
 
+def _box_data(work: Path, deck, known: tuple, data: DeckData, seed: int) -> list[str]:
+    """Box crops of scenes of the new deck and of the known decks, to train the box classifier on."""
+    from .cornerdata import write_box_crops
+
+    return [str(write_box_crops(work / "box-crops" / name, data.box_scenes, seed + k, decks, progress=False))
+            for k, (name, decks) in enumerate((("deck", (deck,)), ("replay", known)), start=12)]
+
+
 def _corner_scores(classifier: str | Path, crops: dict[str, dict[str, Path]]) -> dict[str, float]:
     """The corner classifier's accuracy on the held-out crops (of each of its views) of the new
     deck and of the known decks."""
@@ -90,10 +101,11 @@ def _corner_scores(classifier: str | Path, crops: dict[str, dict[str, Path]]) ->
 
 def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: int = 0,
                      data: DeckData = DeckData(), reserve_s: float = RESERVE_S, log=print,
-                     corners: str | Path = SHIPPED_ENSEMBLE) -> dict:
-    """Fine-tune ``model`` and the corner classifier ``corners`` on the deck in ``deck_dir``; the
-    new models (detector at full frame and rack input, corner classifier) and their figures land
-    in ``out``."""
+                     corners: str | Path = SHIPPED_ENSEMBLE, boxes: str | Path = SHIPPED_BOXES) -> dict:
+    """Fine-tune ``model``, the corner classifier ``corners`` and the box classifier ``boxes`` on
+    the deck in ``deck_dir``; the new models (detector at full frame and rack input, corner
+    classifier, box classifier) and their figures (the detector's mAP alone and with its second
+    stage) land in ``out``."""
     from sim.photos import write_twin_dataset
     from .corners import CornerClassifier
     from .cornertrain import CornerSettings, combine_corners, corner_nets, net_width, train_corners
@@ -101,7 +113,7 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
 
     started = time.time()
     deck = load_deck_folder(deck_dir)
-    needed_s = reserve_s + 10 + 60 * (data == DeckData())  # the default data takes a minute to write
+    needed_s = reserve_s + 10 + 120 * (data == DeckData())  # the default data takes two minutes to write
     if minutes * 60 <= needed_s:
         raise ConfigError(f"--minutes {minutes:g}: too short a budget (data, export and figures take "
                           f"{needed_s / 60:.1f} minutes of it)")
@@ -117,12 +129,15 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     base_corners = CornerClassifier(corners)
     views = base_corners.views
     crops = _corner_data(work, deck, known, data, seed, views)
+    box_crops = _box_data(work, deck, known, data, seed)
     before = _scores(Model(model), held_out)
+    two_stage_before = _scores(TwoStage(Model(model), BoxClassifier(boxes)), held_out)
     corners_before = _corner_scores(corners, crops)
-    log(f"before: {json.dumps(before)}, corner accuracy {json.dumps(corners_before)}")
+    log(f"before: {json.dumps(before)}, with the second stage {json.dumps(two_stage_before)}, "
+        f"corner accuracy {json.dumps(corners_before)}")
     left_min = (minutes * 60 - (time.time() - started) - reserve_s) / 60
-    corner_min = CORNER_SHARE * left_min
-    left_min -= corner_min
+    corner_min, box_min = CORNER_SHARE * left_min, BOX_SHARE * left_min
+    left_min -= corner_min + box_min
     settings = TrainSettings(train=[str(work / "deck"), str(work / "replay")], val=None, out=str(out),
                              epochs=1, steps_per_epoch=1_000_000, lr=1e-3, seed=seed, init=model,
                              synthetic=str(work / "twin"), synthetic_ratio=0.25, minutes=left_min,
@@ -137,12 +152,26 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
                    for name, k, width in members]
     corners_onnx = combine_corners([r["onnx"] for r in corner_runs], Path(out) / "corners" / "cards-corners.onnx",
                                    base_corners.alone) if len(members) > 1 else Path(corner_runs[0]["onnx"])
+    box_run = train_corners(CornerSettings(train=box_crops, val=[], out=str(Path(out) / "boxes"), epochs=1000, lr=1e-3,
+                                           seed=seed, width=net_width(corner_nets(boxes)[BOX_VIEW.name][0]), init=boxes,
+                                           minutes=box_min, zoom=BOX_ZOOM, extra={"finetuned_on": deck.name}),
+                            log=lambda *_: None)
     after = _scores(Model(result["onnx"]), held_out)
-    report = {"onnx": result["onnx"], "rack_onnx": str(rack), "corners_onnx": str(corners_onnx), "deck": deck.name,
-              "before": before, "after": after, "corners_before": corners_before,
-              "corners_after": _corner_scores(corners_onnx, crops),
+    report = {"onnx": result["onnx"], "rack_onnx": str(rack), "corners_onnx": str(corners_onnx),
+              "boxes_onnx": box_run["onnx"], "deck": deck.name,
+              "before": before, "after": after, "two_stage_before": two_stage_before,
+              "two_stage_after": _scores(TwoStage(Model(result["onnx"]), BoxClassifier(box_run["onnx"])), held_out),
+              "corners_before": corners_before, "corners_after": _corner_scores(corners_onnx, crops),
               "steps": result["history"][-1]["steps"],
-              "train_wall_s": result["train_wall_s"] + sum(r["train_wall_s"] for r in corner_runs),
+              "train_wall_s": result["train_wall_s"] + sum(r["train_wall_s"] for r in corner_runs) + box_run["train_wall_s"],
               "wall_s": round(time.time() - started, 1)}
     (Path(out) / "finetune.json").write_text(json.dumps(report, indent=1))
     return report
+
+
+def report_lines(report: dict) -> list[str]:
+    """The before -> after figures of a fine-tune's ``report``, a line per held-out set."""
+    return [f"  {name}: mAP@0.5 {report['before'][name]:.4f} -> {report['after'][name]:.4f}, with the second stage "
+            f"{report['two_stage_before'][name]:.4f} -> {report['two_stage_after'][name]:.4f}; corner classifier's "
+            f"accuracy {report['corners_before'][name]:.4f} -> {report['corners_after'][name]:.4f}"
+            for name in report["before"]]

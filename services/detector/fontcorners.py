@@ -21,8 +21,9 @@ from PIL import Image, ImageDraw, ImageFont
 
 from services.core.cards import DETECTOR_CLASSES
 from services.core.errors import ConfigError
+from services.core import optics
 from .cornerdata import fine_px_per_mm, view_corner, _write_part
-from .corners import INDEX_VIEW
+from .corners import BOX_VIEW, INDEX_VIEW, View
 
 FONT_DIRS = ("/usr/share/fonts", "/usr/local/share/fonts")
 NOT_TEXT = ("math", "symbol", "d050000l", "dingbat", "emoji")  # font files whose letters are not letters
@@ -203,8 +204,38 @@ def font_crop(card: str, fonts: list[Path], signs: tuple[Path, ...], rng: np.ran
     return view_corner(image, alpha, (box[:2] + box[2:]) / 2, rng)
 
 
-def write_font_crops(out: str | Path, count: int, seed: int, progress: bool = True) -> Path:
-    """``count`` typeset crops, every card alike often, in the parts layout of the twin's crops."""
+def font_box_crop(card: str, fonts: list[Path], signs: tuple[Path, ...], rng: np.random.Generator) -> np.ndarray:
+    """One crop of the box view of ``card`` typeset afresh: the corner turned and sized as a
+    scene's cards are (most nearly upright, some upside down, the rest at any angle; the index's
+    longer side 20-65 px), on a random ground, lit and noised, cut about its box as a detector
+    would have found it (:func:`.cornerdata.jittered`)."""
+    from .boxes import box_crop
+    from .cornerdata import jittered
+
+    image, alpha, box = typeset_corner(card, fonts, signs, rng)
+    turn = rng.random()
+    angle = rng.normal(0, 3) + (180 if turn < 0.15 else 0) if turn < 0.6 else rng.uniform(-180, 180)
+    side = rng.uniform(20, 65)
+    centre = (box[:2] + box[2:]) / 2
+    canvas_px = int(4 * side)
+    matrix = cv2.getRotationMatrix2D(tuple(float(c) for c in centre), angle, side / (box[2:] - box[:2]).max())
+    matrix[:, 2] += canvas_px / 2 - centre
+    ground = np.full((canvas_px, canvas_px, 3), rng.uniform(0, 255, 3), np.float32)
+    card_px = cv2.warpAffine(image, matrix, (canvas_px, canvas_px), flags=cv2.INTER_LINEAR).astype(np.float32)
+    mask = cv2.warpAffine(alpha, matrix, (canvas_px, canvas_px), flags=cv2.INTER_LINEAR)[..., None] / 255.0
+    scene = optics.realistic(rng, (card_px * mask + ground * (1 - mask)).astype(np.uint8))
+    quad = cv2.transform(np.float32([[[box[0], box[1]], [box[2], box[1]], [box[2], box[3]], [box[0], box[3]]]]), matrix)[0]
+    return box_crop(scene, jittered(np.concatenate([quad.min(0), quad.max(0)]), rng))
+
+
+FONT_CROPS = {INDEX_VIEW.name: font_crop, BOX_VIEW.name: font_box_crop}
+
+
+def write_font_crops(out: str | Path, count: int, seed: int, progress: bool = True, view: View = INDEX_VIEW) -> Path:
+    """``count`` typeset crops of ``view`` (the index view, or the box view), every card alike
+    often, in the parts layout of the twin's crops."""
+    if view.name not in FONT_CROPS:
+        raise ConfigError(f"typeset crops are of the {' and '.join(FONT_CROPS)} views, not {view.name}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     fonts = font_files()
@@ -213,12 +244,12 @@ def write_font_crops(out: str | Path, count: int, seed: int, progress: bool = Tr
     crops, classes = [], []
     for k in range(count):
         cls = int(rng.integers(len(DETECTOR_CLASSES)))
-        crops.append(font_crop(DETECTOR_CLASSES[cls], fonts, signs, rng))
+        crops.append(FONT_CROPS[view.name](DETECTOR_CLASSES[cls], fonts, signs, rng))
         classes.append(cls)
         if progress and (k + 1) % 500 == 0:
             print(f"\rtypeset crops {k + 1}/{count} ({len(fonts)} fonts, {len(signs)} with suit signs)",
                   end="", file=sys.stderr, flush=True)
-    _write_part(out, 0, crops, classes, ["typeset"] * count)
+    _write_part(out, 0, crops, classes, ["typeset"] * count, view)
     if progress:
         print(file=sys.stderr)
     return out

@@ -1,0 +1,112 @@
+"""The detector's second stage: each index box it finds in a photo read again by the box
+classifier, on decks held out of every training stage; its crops and their training data."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from services.core.decks import resolve_deck
+from services.core.errors import ConfigError
+from services.detector.boxes import BOX_CONTEXT, SHIPPED_BOXES, BoxClassifier, TwoStage, box_crop
+from services.detector.corners import BOX_VIEW, SHIPPED_CORNERS
+from services.detector.dataset import load_dataset
+from services.detector.evaluation import evaluate_dataset
+from services.detector.inference import SHIPPED_DECKS_MODEL, Model
+from services.detector.synthetic import write_yolo_dataset
+from tests.test_decks import SHARED_DECKS
+
+
+def test_a_box_crop_is_a_square_about_the_box_its_longer_side_with_a_margin():
+    image = np.zeros((200, 300, 3), np.uint8)
+    image[50:110, 100:130] = 255  # a 30 x 60 box
+    crop = box_crop(image, (100, 50, 130, 110))
+    assert crop.shape == (48, 48, 3)
+    white = crop[..., 0] > 127
+    rows, cols = np.flatnonzero(white.any(1)), np.flatnonzero(white.any(0))
+    assert rows[-1] - rows[0] + 1 == pytest.approx(48 / BOX_CONTEXT, abs=1.5)  # the longer side, less the margin
+    assert cols[-1] - cols[0] + 1 == pytest.approx(24 / BOX_CONTEXT, abs=1.5)
+    assert (rows[0] + rows[-1]) / 2 == pytest.approx(23.5, abs=1) and (cols[0] + cols[-1]) / 2 == pytest.approx(23.5, abs=1)
+    edge = box_crop(image, (-20, -20, 10, 10))  # off the image: its edge repeated, not garbage
+    assert edge.shape == (48, 48, 3) and edge.max() == 0
+
+
+def test_the_second_stage_reads_a_held_out_deck_far_better_than_the_detector_alone(tmp_path):
+    """nicu (held out of every training stage) is the detector's worst deck: it finds its indices
+    but names them badly; the box classifier names them."""
+    write_yolo_dataset(tmp_path, 24, 4242, (resolve_deck(str(SHARED_DECKS / "nicu")),), progress=False)
+    items = load_dataset(tmp_path)
+    detector = Model(SHIPPED_DECKS_MODEL)
+    alone = evaluate_dataset(detector, items, progress=False)["map50"]
+    both = evaluate_dataset(TwoStage(detector, BoxClassifier("cards-boxes")), items, progress=False)["map50"]
+    assert alone < 0.75 and both > 0.9, (alone, both)
+
+
+def test_each_box_answers_with_its_likeliest_cards_scored_by_the_detectors_confidence_in_it():
+    from services.detector.boxes import detector_cards
+    from services.detector.decode import Detections
+    from tests.conftest import twin_rack_photo
+
+    photo, _ = twin_rack_photo(3)
+    detector = Model(SHIPPED_DECKS_MODEL)
+    found = TwoStage(detector, BoxClassifier()).detect(photo, confidence=0.001)
+    alone = detector.detect(photo, confidence=0.001)
+    assert len(found) and set(map(tuple, found.boxes.tolist())) <= set(map(tuple, alone.boxes.tolist()))
+    for box in np.unique(found.boxes, axis=0):
+        here = (found.boxes == box).all(1)
+        mine = (alone.boxes == box).all(1)
+        assert here.sum() <= 3 and len(set(found.classes[here])) == here.sum()
+        assert found.scores[here].sum() <= alone.scores[mine].max() + 1e-5  # the box's score shared among its cards
+    dets = Detections(np.float32([[0, 0, 10, 20], [1, 0, 11, 20], [1, 0, 11, 20], [50, 50, 60, 70]]),
+                      np.float32([0.9, 0.4, 0.6, 0.8]), np.array([5, 7, 5, 7]))
+    scores = detector_cards(Detections(dets.boxes[:1], dets.scores[:1], dets.classes[:1]), dets)
+    assert scores[0, 5] == pytest.approx(0.9) and scores[0, 7] == pytest.approx(0.4) and scores.sum() == pytest.approx(1.3)
+
+
+def test_a_classifier_of_another_view_is_refused_as_a_box_classifier():
+    with pytest.raises(ConfigError, match="not a classifier of detector boxes"):
+        BoxClassifier(SHIPPED_CORNERS)
+    assert BoxClassifier("cards-boxes").path == SHIPPED_BOXES
+
+
+def test_box_crops_are_written_with_the_cards_of_the_scenes_boxes(tmp_path):
+    from services.detector.cornerdata import crops_view, jittered, load_corner_crops, write_box_crops
+    from services.detector.synthetic import make_scene
+
+    decks = (resolve_deck("knoll"), resolve_deck("classic"))
+    out = write_box_crops(tmp_path / "boxes", 6, 9, decks, progress=False)
+    crops, classes, names = load_corner_crops([out])
+    assert crops_view([out]) is BOX_VIEW and crops.shape[1:] == (48, 48, 3)
+    rng, expected, expected_names = np.random.default_rng([9, 0]), [], []  # the same scenes, drawn again
+    for _ in range(6):
+        deck = decks[int(rng.integers(len(decks)))]
+        scene = make_scene(rng, deck)
+        for box in scene.boxes:
+            jittered(box, rng)
+        expected += scene.classes.tolist()
+        expected_names += [deck.name] * len(scene.boxes)
+    assert classes.tolist() == expected and names.tolist() == expected_names and len(expected) > 6
+    assert (out / "samples.png").exists()
+
+
+def test_box_crops_are_refused_from_faces_naming_what_to_give():
+    run = subprocess.run([sys.executable, "-m", "services.detector.cli", "corners", "synth", "--view", "box",
+                          "--faces", "10", "--out", "/tmp/never"], capture_output=True, text=True)
+    assert run.returncode == 2 and "give --scenes N" in run.stderr
+
+
+def test_typeset_box_crops_show_an_index_in_the_middle_and_only_two_views_are_typeset(tmp_path):
+    from services.detector.cornerdata import crops_view, load_corner_crops
+    from services.detector.corners import VIEWS
+    from services.detector.fontcorners import write_font_crops
+
+    out = write_font_crops(tmp_path / "fonts", 40, 3, progress=False, view=BOX_VIEW)
+    crops, classes, _ = load_corner_crops([out])
+    assert crops_view([out]) is BOX_VIEW and crops.shape == (40, 48, 48, 3) and classes.max() < 52
+    edges = np.abs(np.diff(crops.astype(np.float32).mean(3), axis=2)).mean(0)  # [48, 47]: where the ink's edges are
+    frame = np.concatenate([edges[:4].ravel(), edges[-4:].ravel(), edges[:, :4].ravel(), edges[:, -4:].ravel()])
+    assert edges[12:36, 12:35].mean() > 1.5 * frame.mean()  # the index in the middle, about its box
+    with pytest.raises(ConfigError, match="typeset crops are of the index and box views, not face"):
+        write_font_crops(tmp_path / "face", 4, 3, progress=False, view=VIEWS["face"])
