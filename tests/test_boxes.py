@@ -45,7 +45,7 @@ def test_the_second_stage_reads_a_held_out_deck_far_better_than_the_detector_alo
 
 
 def test_each_box_answers_with_its_likeliest_cards_scored_by_the_detectors_confidence_in_it():
-    from services.detector.boxes import detector_cards
+    from services.detector.boxes import box_scores, detector_cards
     from services.detector.decode import Detections
     from tests.conftest import twin_rack_photo
 
@@ -56,13 +56,14 @@ def test_each_box_answers_with_its_likeliest_cards_scored_by_the_detectors_confi
     assert len(found) and set(map(tuple, found.boxes.tolist())) <= set(map(tuple, alone.boxes.tolist()))
     for box in np.unique(found.boxes, axis=0):
         here = (found.boxes == box).all(1)
-        mine = (alone.boxes == box).all(1)
         assert here.sum() <= 3 and len(set(found.classes[here])) == here.sum()
-        assert found.scores[here].sum() <= alone.scores[mine].max() + 1e-5  # the box's score shared among its cards
+        assert found.scores[here].sum() <= box_scores(detector_cards(Detections(box[None], np.ones(1, np.float32),
+                                                                                np.zeros(1, np.int64)), alone))[0] + 1e-5
     dets = Detections(np.float32([[0, 0, 10, 20], [1, 0, 11, 20], [1, 0, 11, 20], [50, 50, 60, 70]]),
                       np.float32([0.9, 0.4, 0.6, 0.8]), np.array([5, 7, 5, 7]))
     scores = detector_cards(Detections(dets.boxes[:1], dets.scores[:1], dets.classes[:1]), dets)
     assert scores[0, 5] == pytest.approx(0.9) and scores[0, 7] == pytest.approx(0.4) and scores.sum() == pytest.approx(1.3)
+    assert box_scores(scores)[0] == pytest.approx(1 - 0.1 * 0.6)  # sure of an index, if not of which card
 
 
 def test_a_classifier_of_another_view_is_refused_as_a_box_classifier():

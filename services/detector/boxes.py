@@ -6,8 +6,8 @@ held-out decks' scenes) but names their cards far worse (mAP@0.5 0.69-0.90): it 
 not what a rank or a suit is. A classifier trained on index crops alone, with the detector's box
 errors in them, names them far better. ``TwoStage`` puts the two together behind the detector's own
 ``detect``: boxes merged across cards, each box's crop read, and each box given its most probable
-cards (the classifier's, weighed by the detector's own), scored by the detector's confidence in
-the box times the card's probability.
+cards (the classifier's, weighed by the detector's own), scored by the detector's confidence that
+the box is an index times the card's probability.
 """
 from __future__ import annotations
 
@@ -70,9 +70,18 @@ def detector_cards(found: Detections, dets: Detections) -> np.ndarray:
     return scores
 
 
+def box_scores(proposed: np.ndarray) -> np.ndarray:
+    """How sure the detector is that each box is an index at all: any of its cards there right,
+    each score taken as a chance of its own (1 - the product of 1 - each). A detector unsure which
+    of several cards a box shows is still sure there is one (calibration scenes as above: mAP@0.5
+    0.962 with the box's best score, 0.967 with this)."""
+    return 1 - np.prod(1 - proposed, 1)
+
+
 class TwoStage:
     """A detector and a box classifier, answering ``detect`` as a detector does: each box's cards
-    are the classifier's probabilities times (the detector's score for the card + DETECTOR_FLOOR)."""
+    are the classifier's probabilities times (the detector's score for the card + DETECTOR_FLOOR),
+    each scored by that times :func:`box_scores`."""
 
     def __init__(self, detector, boxes: BoxClassifier, cards_per_box: int = CARDS_PER_BOX):
         self.detector, self.boxes, self.cards_per_box = detector, boxes, cards_per_box
@@ -80,10 +89,11 @@ class TwoStage:
     def detect(self, image: np.ndarray, confidence: float = 0.1, iou: float = 0.45) -> Detections:
         dets = self.detector.detect(image, confidence, iou)
         found = nms(dets, iou, class_aware=False)
-        probs = self.boxes.probabilities(image, found.boxes) * (detector_cards(found, dets) + DETECTOR_FLOOR)
+        proposed = detector_cards(found, dets)
+        probs = self.boxes.probabilities(image, found.boxes) * (proposed + DETECTOR_FLOOR)
         probs /= np.maximum(probs.sum(1, keepdims=True), 1e-12)
         best = np.argsort(-probs, 1)[:, :self.cards_per_box]
-        scores = (found.scores[:, None] * np.take_along_axis(probs, best, 1)).ravel()
+        scores = (box_scores(proposed)[:, None] * np.take_along_axis(probs, best, 1)).ravel()
         keep = scores >= confidence
         return Detections(np.repeat(found.boxes, best.shape[1], 0)[keep], scores[keep].astype(np.float32),
                           best.ravel()[keep].astype(np.int64))

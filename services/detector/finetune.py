@@ -3,7 +3,8 @@
 
 Scenes and twin rack photos of the new deck are trained on together with scenes of the decks the
 model already knows (the shipped decks and the drawn styles), so it learns the new faces without
-forgetting the old. The budget covers the whole command: data, training, export and the before /
+forgetting the old; so are the corner classifier (on rack crops and faces) and the detector's
+second stage, the box classifier (on the scenes' index boxes). The budget covers the whole command: data, training, export and the before /
 after figures on fresh held-out scenes of the new deck and of the known decks.
 """
 from __future__ import annotations
@@ -16,10 +17,11 @@ from pathlib import Path
 from services.core.cardface import STYLE_NAMES
 from services.core.decks import drawn_deck, load_deck_folder, resolve_deck, shipped_deck_names
 from services.core.errors import ConfigError
-from .dataset import load_dataset
-from .evaluation import evaluate_dataset
 from .boxes import BOX_ZOOM, SHIPPED_BOXES, BoxClassifier, TwoStage
 from .corners import BOX_VIEW, SHIPPED_ENSEMBLE
+from .cornertrain import CornerSettings, combine_corners, corner_nets, net_width, train_corners
+from .dataset import load_dataset
+from .evaluation import evaluate_dataset
 from .inference import Model
 from .synthetic import write_yolo_dataset
 
@@ -99,6 +101,22 @@ def _corner_scores(classifier: str | Path, crops: dict[str, dict[str, Path]]) ->
     return scores
 
 
+def _finetune_nets(classifier: str | Path, crops: dict[str, list[str]], out: Path, minutes: float, seed: int,
+                   deck_name: str, zoom: float = CornerSettings.zoom, alone: float | None = None) -> tuple[Path, float]:
+    """Each net of ``classifier`` fine-tuned on the crop folders of its view (``crops``, by view
+    name), the budget shared among them, then combined again (keeping the ensemble's bar ``alone``);
+    returns the new classifier and the training's wall seconds."""
+    members = [(name, k, net_width(weights)) for name, nets in corner_nets(classifier).items()
+               for k, weights in enumerate(nets)]
+    runs = [train_corners(CornerSettings(train=crops[name], val=[], out=str(out / f"{name}-{k}"), epochs=1000, lr=1e-3,
+                                         seed=seed, width=width, init=classifier, member=k, minutes=minutes / len(members),
+                                         zoom=zoom, extra={"finetuned_on": deck_name}), log=lambda *_: None)
+            for name, k, width in members]
+    onnx = combine_corners([r["onnx"] for r in runs], out / "cards-corners.onnx", alone) if len(runs) > 1 \
+        else Path(runs[0]["onnx"])
+    return onnx, sum(r["train_wall_s"] for r in runs)
+
+
 def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: int = 0,
                      data: DeckData = DeckData(), reserve_s: float = RESERVE_S, log=print,
                      corners: str | Path = SHIPPED_ENSEMBLE, boxes: str | Path = SHIPPED_BOXES) -> dict:
@@ -108,7 +126,6 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     stage) land in ``out``."""
     from sim.photos import write_twin_dataset
     from .corners import CornerClassifier
-    from .cornertrain import CornerSettings, combine_corners, corner_nets, net_width, train_corners
     from .train import TrainSettings, export_checkpoint, train
 
     started = time.time()
@@ -144,26 +161,17 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
                              model_name="cards-detector", freeze_norm=True, extra={"finetuned_on": deck.name})
     result = train(settings, log=lambda *_: None)
     rack = export_checkpoint(Path(out) / "last.pt", Path(out) / "cards-detector-rack.onnx", RACK_HW)
-    members = [(name, k, net_width(weights)) for name, nets in corner_nets(corners).items() for k, weights in enumerate(nets)]
-    corner_runs = [train_corners(CornerSettings(train=[str(crops[name][c]) for c in TRAINING_CROPS], val=[],
-                                                out=str(Path(out) / f"corners-{name}-{k}"), epochs=1000, lr=1e-3, seed=seed,
-                                                width=width, init=corners, member=k, minutes=corner_min / len(members),
-                                                extra={"finetuned_on": deck.name}), log=lambda *_: None)
-                   for name, k, width in members]
-    corners_onnx = combine_corners([r["onnx"] for r in corner_runs], Path(out) / "corners" / "cards-corners.onnx",
-                                   base_corners.alone) if len(members) > 1 else Path(corner_runs[0]["onnx"])
-    box_run = train_corners(CornerSettings(train=box_crops, val=[], out=str(Path(out) / "boxes"), epochs=1000, lr=1e-3,
-                                           seed=seed, width=net_width(corner_nets(boxes)[BOX_VIEW.name][0]), init=boxes,
-                                           minutes=box_min, zoom=BOX_ZOOM, extra={"finetuned_on": deck.name}),
-                            log=lambda *_: None)
+    corners_onnx, corners_s = _finetune_nets(corners, {name: [str(c[k]) for k in TRAINING_CROPS] for name, c in crops.items()},
+                                             Path(out) / "corners", corner_min, seed, deck.name, alone=base_corners.alone)
+    boxes_onnx, boxes_s = _finetune_nets(boxes, {BOX_VIEW.name: box_crops}, Path(out) / "boxes", box_min, seed, deck.name,
+                                         zoom=BOX_ZOOM)
     after = _scores(Model(result["onnx"]), held_out)
     report = {"onnx": result["onnx"], "rack_onnx": str(rack), "corners_onnx": str(corners_onnx),
-              "boxes_onnx": box_run["onnx"], "deck": deck.name,
+              "boxes_onnx": str(boxes_onnx), "deck": deck.name,
               "before": before, "after": after, "two_stage_before": two_stage_before,
-              "two_stage_after": _scores(TwoStage(Model(result["onnx"]), BoxClassifier(box_run["onnx"])), held_out),
+              "two_stage_after": _scores(TwoStage(Model(result["onnx"]), BoxClassifier(boxes_onnx)), held_out),
               "corners_before": corners_before, "corners_after": _corner_scores(corners_onnx, crops),
-              "steps": result["history"][-1]["steps"],
-              "train_wall_s": result["train_wall_s"] + sum(r["train_wall_s"] for r in corner_runs) + box_run["train_wall_s"],
+              "steps": result["history"][-1]["steps"], "train_wall_s": result["train_wall_s"] + corners_s + boxes_s,
               "wall_s": round(time.time() - started, 1)}
     (Path(out) / "finetune.json").write_text(json.dumps(report, indent=1))
     return report
