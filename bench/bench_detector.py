@@ -29,7 +29,7 @@ from services.core.decks import resolve_deck
 from services.detector.boxes import SHIPPED_BOXES, BoxClassifier, TwoStage
 from services.detector.dataset import load_dataset
 from services.detector.evaluation import evaluate_dataset, rack_read_rates
-from services.detector.inference import RUNTIMES, SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_MODEL, Model
+from services.detector.inference import RUNTIMES, SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_MODEL, Model, read_metadata
 from services.detector.service import RackReader
 from services.detector.synthetic import write_yolo_dataset
 
@@ -206,6 +206,10 @@ def main() -> None:
         total = float(meta.get("train_wall_s_total", meta["train_wall_s"]))
         print(f"training wall time of this model: {total / 60:.1f} min in all, its last run "
               f"{float(meta['train_wall_s']) / 60:.1f} min ({meta.get('command', '')})")
+    if args.boxes:
+        path = BoxClassifier(args.boxes).path
+        print(f"training wall time of its second stage ({path.name}): "
+              f"{float(read_metadata(path)[0].get('train_wall_s', 'nan')) / 60:.1f} min")
 
 
 def default_table(photos: int, seed: int) -> None:
