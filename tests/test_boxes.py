@@ -111,3 +111,19 @@ def test_typeset_box_crops_show_an_index_in_the_middle_and_only_two_views_are_ty
     assert edges[12:36, 12:35].mean() > 1.5 * frame.mean()  # the index in the middle, about its box
     with pytest.raises(ConfigError, match="typeset crops are of the index and box views, not face"):
         write_font_crops(tmp_path / "face", 4, 3, progress=False, view=VIEWS["face"])
+
+
+def test_eval_scores_the_detector_with_its_second_stage_by_deck(tmp_path):
+    import json
+
+    write_yolo_dataset(tmp_path, 6, 77, (resolve_deck(str(SHARED_DECKS / "warwick")), resolve_deck("knoll")),
+                       progress=False)
+    run = subprocess.run([sys.executable, "-m", "services.detector.cli", "eval", "--data", str(tmp_path), "--model",
+                          str(SHIPPED_DECKS_MODEL), "--boxes", "cards-boxes", "--json"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    result = json.loads(run.stdout)
+    assert result["box_classifier"] == str(SHIPPED_BOXES) and set(result["decks"]) == {"warwick", "knoll"}
+    assert 0 < result["map50"] <= 1 and result["images"] == 6
+    run = subprocess.run([sys.executable, "-m", "services.detector.cli", "eval", "--data", str(tmp_path), "--boxes",
+                          str(SHIPPED_CORNERS)], capture_output=True, text=True)
+    assert run.returncode == 2 and "not a classifier of detector boxes" in run.stderr
