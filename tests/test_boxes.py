@@ -127,3 +127,24 @@ def test_eval_scores_the_detector_with_its_second_stage_by_deck(tmp_path):
     run = subprocess.run([sys.executable, "-m", "services.detector.cli", "eval", "--data", str(tmp_path), "--boxes",
                           str(SHIPPED_CORNERS)], capture_output=True, text=True)
     assert run.returncode == 2 and "not a classifier of detector boxes" in run.stderr
+
+
+def test_the_rack_read_can_take_the_second_stage_and_a_wrong_file_is_refused_by_name():
+    from dataclasses import replace
+
+    from services.core.config import CellConfig
+    from services.detector.service import RackReader
+    from tests.conftest import twin_rack_photo
+
+    config = CellConfig()
+    reader = RackReader(replace(config, detector=replace(config.detector, boxes="cards-boxes")))
+    deck = resolve_deck(str(SHARED_DECKS / "warwick"))
+    read = 0
+    for seed in range(49, 54):
+        photo, cards = twin_rack_photo(seed, deck=deck)
+        reply = reader.read(photo)[0]
+        assert not reply["ok"] or [c["card"] for c in reply["cards"]] == [str(c) for c in cards], seed
+        read += reply["ok"]
+    assert read >= 4 and reader.boxes.path == SHIPPED_BOXES
+    with pytest.raises(ConfigError, match="not a classifier of detector boxes"):
+        RackReader(replace(config, detector=replace(config.detector, boxes=str(SHIPPED_CORNERS))))

@@ -194,6 +194,10 @@ class DetectorConfig:
     # index view's crop scaled by each of these (wider: more of the card); the looks' geometric mean
     # decides (services/detector/corners.py zoomed_looks); () = one look
     corner_zooms: Annotated[tuple[float, ...], Range(0.5, 2.0)] = (1.15, 1.3)
+    # the detector's second stage in the rack read (services/detector/boxes.py): each index box it
+    # finds read again by this box classifier ("cards-boxes", the shipped one, or a path), its card
+    # the classifier's weighed by the detector's; "" = the detector's own cards (the default)
+    boxes: str = ""
     # The rows of the rack's visible corner indices in the photo, as [y_min, y_max] pixel bands.
     y_bands: tuple[tuple[float, float], ...] = ()
     annotated_dir: str = "runs/detector"

@@ -21,6 +21,7 @@ from services.core.config import CellConfig
 from services.core.errors import BadRequest, DetectionFailed
 from services.core.zservice import Binary, Client, Service
 from .annotate import annotate
+from .boxes import BoxClassifier, TwoStage
 from .corners import (SHIPPED_ENSEMBLE, CornerClassifier, RackCorners, agreed, arbitrate, registration,
                       slot_boxes, zoomed_looks)
 from .decode import Detections
@@ -54,6 +55,8 @@ class RackReader:
         self.model = model or Model(settings.model or SHIPPED_DECKS_RACK_MODEL, runtime=settings.runtime)
         self.corner_classifier = corners or (None if settings.corners == "off" else
                                              CornerClassifier(settings.corners or SHIPPED_ENSEMBLE, settings.corner_runtime))
+        self.boxes = BoxClassifier(settings.boxes, settings.corner_runtime) if settings.boxes else None
+        self.detector = TwoStage(self.model, self.boxes) if self.boxes else self.model
         # how sure the classifier must be to read a card against the detector: the config's, or the classifier's own
         self.corner_alone = None if self.corner_classifier is None else (
             self.corner_classifier.alone if settings.corner_alone is None else settings.corner_alone)
@@ -84,8 +87,8 @@ class RackReader:
         for top, bottom in self.strips:
             start = round(top * sy)
             spans.append((start, min(image.shape[0], start + round((bottom - top) * sy))))
-        dets = self.model.detect(np.vstack([image[a:b] for a, b in spans]), self.config.detector.confidence,
-                                 self.config.detector.nms_iou)
+        dets = self.detector.detect(np.vstack([image[a:b] for a, b in spans]), self.config.detector.confidence,
+                                    self.config.detector.nms_iou)
         starts = np.cumsum([0] + [b - a for a, b in spans])  # where each strip begins in the stack
         centre = (dets.boxes[:, 1] + dets.boxes[:, 3]) / 2
         strip = np.clip(np.searchsorted(starts, centre, side="right") - 1, 0, len(spans) - 1)
@@ -183,7 +186,8 @@ class DetectorService:
     def _models(self) -> dict:
         classifier = self.reader.corner_classifier
         return {"model": str(self.reader.model.path), "input": list(self.reader.model.input_hw),
-                "corners": str(classifier.path) if classifier else "off"}
+                "corners": str(classifier.path) if classifier else "off",
+                "boxes": str(self.reader.boxes.path) if self.reader.boxes else "off"}
 
     def _check_photos(self, request: LoadRequest) -> list[np.ndarray]:
         photos = []
