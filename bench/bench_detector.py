@@ -171,6 +171,7 @@ def main() -> None:
     args = parser.parse_args()
     decks_dir = Path(args.decks_dir)
     model, rack_model = Model(args.model), Model(args.rack_model)
+    second_stage = BoxClassifier(args.boxes) if args.boxes else None
 
     if not args.skip_times:
         photos = sample_photos([deck_spec(d, decks_dir) for d in HELD_OUT_DECKS])
@@ -191,8 +192,8 @@ def main() -> None:
 
     if not args.skip_map:
         readers = {"detector alone": model}
-        if args.boxes:
-            readers[f"with its second stage ({Path(args.boxes).stem})"] = TwoStage(model, BoxClassifier(args.boxes))
+        if second_stage:
+            readers[f"with its second stage ({second_stage.path.stem})"] = TwoStage(model, second_stage)
         for title, names in ((f"held-out decks ({args.scenes} scenes each)", HELD_OUT_DECKS),
                              ("trained decks", TRAINED_DECKS), ("drawn styles (trained)", TRAINED_STYLES),
                              ("drawn style never trained on", HELD_OUT_STYLES)):
@@ -208,10 +209,9 @@ def main() -> None:
         total = float(meta.get("train_wall_s_total", meta["train_wall_s"]))
         print(f"training wall time of this model: {total / 60:.1f} min in all, its last run "
               f"{float(meta['train_wall_s']) / 60:.1f} min ({meta.get('command', '')})")
-    if args.boxes:
-        path = BoxClassifier(args.boxes).path
-        print(f"training wall time of its second stage ({path.name}): "
-              f"{float(read_metadata(path)[0].get('train_wall_s', 'nan')) / 60:.1f} min")
+    if second_stage:
+        print(f"training wall time of its second stage ({second_stage.path.name}): "
+              f"{float(read_metadata(second_stage.path)[0].get('train_wall_s', 'nan')) / 60:.1f} min")
 
 
 def default_table(photos: int, seed: int) -> None:

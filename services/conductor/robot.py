@@ -145,8 +145,9 @@ def enrol(args) -> int:
 
 def enrol_deck(client: Client, config: CellConfig, out: Path, minutes: float, model: str | None = None,
                log=print, **finetune) -> dict:
-    """Enrol the cell's deck into ``out``, fine-tune the detector and the corner classifier on it
-    (into ``out``-models), and load both into the running detector; returns the fine-tune's report."""
+    """Enrol the cell's deck into ``out``, fine-tune the detector, the corner classifier and the box
+    classifier on it (into ``out``-models), and load the detector and the corner classifier into the
+    running detector (the rack read's default has no second stage); returns the fine-tune's report."""
     from services.detector.finetune import finetune_on_deck, report_lines
     from services.detector.inference import SHIPPED_DECKS_MODEL
     from .enrol import SETS, enrol_cell, rack_photo_path

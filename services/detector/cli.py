@@ -104,7 +104,8 @@ def _finetune(args) -> int:
         raise PokerError("train --decks needs --from MODEL and --minutes M")
     r = finetune_on_deck(args.init, args.deck, args.minutes, args.out, args.seed)
     print(f"fine-tuned on {r['deck']} in {r['wall_s'] / 60:.1f} min ({r['steps']} steps): {r['onnx']}, {r['rack_onnx']}")
-    print("\n".join(report_lines(r)) + " (fresh scenes; the corner classifier on rack photos)")
+    print("  (mAP on fresh scenes; the corner classifier's accuracy on fresh rack photos)")
+    print("\n".join(report_lines(r)))
     print(f"  corner classifier: {r['corners_onnx']}; box classifier: {r['boxes_onnx']}")
     return 0
 

@@ -4,8 +4,9 @@
 Scenes and twin rack photos of the new deck are trained on together with scenes of the decks the
 model already knows (the shipped decks and the drawn styles), so it learns the new faces without
 forgetting the old; so are the corner classifier (on rack crops and faces) and the detector's
-second stage, the box classifier (on the scenes' index boxes). The budget covers the whole command: data, training, export and the before /
-after figures on fresh held-out scenes of the new deck and of the known decks.
+second stage, the box classifier (on the scenes' index boxes). The budget covers the whole
+command: data, training, export and the before / after figures on fresh held-out scenes of the
+new deck and of the known decks.
 """
 from __future__ import annotations
 
@@ -147,8 +148,9 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     views = base_corners.views
     crops = _corner_data(work, deck, known, data, seed, views)
     box_crops = _box_data(work, deck, known, data, seed)
-    before = _scores(Model(model), held_out)
-    two_stage_before = _scores(TwoStage(Model(model), BoxClassifier(boxes)), held_out)
+    base = Model(model)
+    before = _scores(base, held_out)
+    two_stage_before = _scores(TwoStage(base, BoxClassifier(boxes)), held_out)
     corners_before = _corner_scores(corners, crops)
     log(f"before: {json.dumps(before)}, with the second stage {json.dumps(two_stage_before)}, "
         f"corner accuracy {json.dumps(corners_before)}")
@@ -165,11 +167,12 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
                                              Path(out) / "corners", corner_min, seed, deck.name, alone=base_corners.alone)
     boxes_onnx, boxes_s = _finetune_nets(boxes, {BOX_VIEW.name: box_crops}, Path(out) / "boxes", box_min, seed, deck.name,
                                          zoom=BOX_ZOOM)
-    after = _scores(Model(result["onnx"]), held_out)
+    tuned = Model(result["onnx"])
+    after = _scores(tuned, held_out)
     report = {"onnx": result["onnx"], "rack_onnx": str(rack), "corners_onnx": str(corners_onnx),
               "boxes_onnx": str(boxes_onnx), "deck": deck.name,
               "before": before, "after": after, "two_stage_before": two_stage_before,
-              "two_stage_after": _scores(TwoStage(Model(result["onnx"]), BoxClassifier(boxes_onnx)), held_out),
+              "two_stage_after": _scores(TwoStage(tuned, BoxClassifier(boxes_onnx)), held_out),
               "corners_before": corners_before, "corners_after": _corner_scores(corners_onnx, crops),
               "steps": result["history"][-1]["steps"], "train_wall_s": result["train_wall_s"] + corners_s + boxes_s,
               "wall_s": round(time.time() - started, 1)}

@@ -22,7 +22,8 @@ from PIL import Image, ImageDraw, ImageFont
 from services.core.cards import DETECTOR_CLASSES
 from services.core.errors import ConfigError
 from services.core import optics
-from .cornerdata import fine_px_per_mm, view_corner, _write_part
+from .boxes import box_crop
+from .cornerdata import fine_px_per_mm, jittered, view_corner, _write_part
 from .corners import BOX_VIEW, INDEX_VIEW, View
 
 FONT_DIRS = ("/usr/share/fonts", "/usr/local/share/fonts")
@@ -209,12 +210,12 @@ def font_box_crop(card: str, fonts: list[Path], signs: tuple[Path, ...], rng: np
     scene's cards are (most nearly upright, some upside down, the rest at any angle; the index's
     longer side 20-65 px), on a random ground, lit and noised, cut about its box as a detector
     would have found it (:func:`.cornerdata.jittered`)."""
-    from .boxes import box_crop
-    from .cornerdata import jittered
-
     image, alpha, box = typeset_corner(card, fonts, signs, rng)
     turn = rng.random()
-    angle = rng.normal(0, 3) + (180 if turn < 0.15 else 0) if turn < 0.6 else rng.uniform(-180, 180)
+    if turn < 0.6:  # nearly upright, a quarter of these upside down
+        angle = rng.normal(0, 3) + (180 if turn < 0.15 else 0)
+    else:
+        angle = rng.uniform(-180, 180)
     side = rng.uniform(20, 65)
     centre = (box[:2] + box[2:]) / 2
     canvas_px = int(4 * side)
