@@ -163,9 +163,8 @@ def main() -> None:
     parser.add_argument("--read-also", default="", metavar="ONNX",
                         help="read the held-out decks' photos checked by this classifier too (the same photos)")
     parser.add_argument("--boxes", default=str(SHIPPED_BOXES),
-                        help="the second stage reading each box again for the mAP ('' for the detector alone)")
-    parser.add_argument("--rack-boxes", default="", metavar="ONNX",
-                        help="read the racks also with this second stage (detector.boxes) beside the default")
+                        help="the second stage: reading each box again for the mAP, and seconding the corner check "
+                             "in the rack reads ('' for the detector alone)")
     parser.add_argument("--skip-map", action="store_true", help="only the rack reads and the times")
     parser.add_argument("--skip-times", action="store_true", help="leave the runtime and service timings out")
     args = parser.parse_args()
@@ -203,7 +202,7 @@ def main() -> None:
     if args.table_photos:
         default_table(args.table_photos, args.seed)
     if args.photos:
-        rack_reads(rack_model, args.photos, args.seed, decks_dir, args.corners, args.read_also, args.rack_boxes)
+        rack_reads(rack_model, args.photos, args.seed, decks_dir, args.corners, args.read_also, args.boxes)
     meta = model.meta
     if "train_wall_s" in meta:
         total = float(meta.get("train_wall_s_total", meta["train_wall_s"]))
@@ -229,11 +228,12 @@ def default_table(photos: int, seed: int) -> None:
 
 def rack_reads(rack_model: Model, photos: int, seed: int, decks_dir: Path, corners: str = "", also: str = "",
                boxes: str = "") -> None:
-    """The held-out decks' rack reads by the detector alone, with the corner check and (where
-    given) with another classifier's check, and with the detector's second stage, same photos."""
+    """The held-out decks' rack reads by the detector alone, with the corner check (and, where
+    given, with another classifier's check), and with the corner check seconded by the box
+    classifier ``boxes`` (the default read), the same photos."""
     config = CellConfig()
 
-    def checked(classifier: str, second_stage: str = "") -> RackReader:
+    def checked(classifier: str, second_stage: str = "off") -> RackReader:
         return RackReader(replace(config, detector=replace(config.detector, corners=classifier, boxes=second_stage)),
                           rack_model)
 
@@ -241,7 +241,8 @@ def rack_reads(rack_model: Model, photos: int, seed: int, decks_dir: Path, corne
     if also:
         readers[f"checked by {also}"] = checked(also)
     if boxes:
-        readers[f"with the corner check and the detector's second stage ({Path(boxes).stem})"] = checked(corners, boxes)
+        readers[f"with the corner check seconded by the second stage ({Path(boxes).stem}; the default)"] = \
+            checked(corners, boxes)
     per_deck = max(1, photos // len(HELD_OUT_DECKS))
     totals = {name: np.zeros(3) for name in readers}
     for k, name in enumerate(HELD_OUT_DECKS):

@@ -1,7 +1,7 @@
 """Teaching the robot a deck it has never seen, per held-out deck: enrol it from 52 twin-rendered
-phone photos (one card a photo, random light and pose), fine-tune the shipped real-deck detector
-and the corner classifier on it within a wall-time budget, then print mAP@0.5 and the corner
-classifier's accuracy before and after on fresh data of that deck and of the known decks, the
+phone photos (one card a photo, random light and pose), fine-tune the shipped real-deck detector,
+the corner classifier and the box classifier on it within a wall-time budget, then print mAP@0.5
+(alone and with the second stage) and the corner classifier's accuracy before and after on fresh data of that deck and of the known decks, the
 enrolment's accuracy (face corners, index boxes), and the rack reads of that deck before and
 after the swap (the same photos).
 
@@ -68,7 +68,7 @@ def main() -> None:
             print(f"  fine-tune: {r['wall_s'] / 60:.1f} min in all, {r['steps']} detector steps")
             print("\n".join(report_lines(r)))
             config = CellConfig()
-            swapped = replace(config, detector=replace(config.detector, corners=r["corners_onnx"]))
+            swapped = replace(config, detector=replace(config.detector, corners=r["corners_onnx"], boxes=r["boxes_onnx"]))
             readers = {"before, with the corner check": RackReader(config, Model(SHIPPED_DECKS_RACK_MODEL)),
                        "after, detector alone": RackReader(replace(config, detector=replace(config.detector, corners="off")),
                                                            Model(r["rack_onnx"])),

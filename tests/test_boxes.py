@@ -129,7 +129,7 @@ def test_eval_scores_the_detector_with_its_second_stage_by_deck(tmp_path):
     assert run.returncode == 2 and "not a classifier of detector boxes" in run.stderr
 
 
-def test_the_rack_read_can_take_the_second_stage_and_a_wrong_file_is_refused_by_name():
+def test_the_rack_read_is_seconded_by_the_second_stage_and_a_wrong_file_is_refused_by_name():
     from dataclasses import replace
 
     from services.core.config import CellConfig
@@ -137,7 +137,8 @@ def test_the_rack_read_can_take_the_second_stage_and_a_wrong_file_is_refused_by_
     from tests.conftest import twin_rack_photo
 
     config = CellConfig()
-    reader = RackReader(replace(config, detector=replace(config.detector, boxes="cards-boxes")))
+    reader = RackReader(config)  # the default reads with the shipped box classifier
+    assert reader.boxes.path == SHIPPED_BOXES
     deck = resolve_deck(str(SHARED_DECKS / "warwick"))
     read = 0
     for seed in range(49, 54):
@@ -145,6 +146,57 @@ def test_the_rack_read_can_take_the_second_stage_and_a_wrong_file_is_refused_by_
         reply = reader.read(photo)[0]
         assert not reply["ok"] or [c["card"] for c in reply["cards"]] == [str(c) for c in cards], seed
         read += reply["ok"]
-    assert read >= 4 and reader.boxes.path == SHIPPED_BOXES
+    assert read >= 4
     with pytest.raises(ConfigError, match="not a classifier of detector boxes"):
         RackReader(replace(config, detector=replace(config.detector, boxes=str(SHIPPED_CORNERS))))
+    assert RackReader(replace(config, detector=replace(config.detector, boxes="off"))).boxes is None
+
+
+def _contested_slot(seed: int = 22):
+    """A twin rack photo's candidates, slots and corner probabilities, with the detector made to
+    read another card at slot 7 and the corner classifier 0.95 sure of the true one there."""
+    from services.core.cards import DETECTOR_CLASSES
+    from services.core.config import CellConfig
+    from services.detector.decode import Detections
+    from services.detector.filters import assign_slots, in_bands
+    from services.detector.service import RackReader
+    from tests.conftest import twin_rack_photo
+
+    reader = RackReader(CellConfig())
+    photo, cards = twin_rack_photo(seed)
+    truth = np.array([DETECTOR_CLASSES.index(str(c)) for c in cards])
+    candidates = in_bands(reader.detect(photo), reader.bands)
+    slots = assign_slots(candidates, reader.slot_pixels)
+    other = next(c for c in range(52) if c not in truth)
+    classes = candidates.classes.copy()
+    classes[slots == 7] = other
+    probs = np.eye(52, dtype=np.float32)[truth]
+    probs[7] = 0.0
+    probs[7, truth[7]], probs[7, other] = 0.95, 0.03
+    return Detections(candidates.boxes, candidates.scores, classes), slots, probs, truth, other
+
+
+def test_a_corner_read_against_the_detector_is_taken_where_the_box_classifier_seconds_it():
+    from services.core.cards import DETECTOR_CLASSES
+    from services.detector.corners import Seconded, arbitrate
+
+    candidates, slots, probs, truth, other = _contested_slot()
+    bars = Seconded(sure=0.45, alone=0.94, veto=0.05)
+    problem = arbitrate(candidates, slots, probs, 0.3, 0.97, 0.02)[2]  # unseconded: 0.95 is not enough alone
+    assert problem == (f"slot 7: the detector read {DETECTOR_CLASSES[other]}, the corner check reads "
+                       f"{DETECTOR_CLASSES[truth[7]]} (0.95 < 0.97 to read it alone)")
+    seconds = np.zeros_like(probs)
+    seconds[7, truth[7]] = 0.6
+    cards, _, problem = arbitrate(candidates, slots, probs, 0.3, 0.97, 0.02, seconds, bars)
+    assert problem is None and cards.tolist() == truth.tolist()
+    seconds[7] = 0.0
+    seconds[7, other] = 0.6  # the box classifier sides with the detector: no seconding
+    assert "< 0.97 to read it alone)" in arbitrate(candidates, slots, probs, 0.3, 0.97, 0.02, seconds, bars)[2]
+    seconds[7] = 0.0
+    seconds[7, truth[7]] = 0.4  # seconded, but not surely enough
+    assert "< 0.97 to read it alone)" in arbitrate(candidates, slots, probs, 0.3, 0.97, 0.02, seconds, bars)[2]
+    seconds[7, truth[7]] = 0.6
+    problem = arbitrate(candidates, slots, probs, 0.3, 0.97, 0.02, seconds, Seconded(0.45, 0.94, 0.02))[2]
+    assert problem == (f"slot 7: the detector read {DETECTOR_CLASSES[other]}, the corner check reads "
+                       f"{DETECTOR_CLASSES[truth[7]]} (0.95, seconded by the box classifier) but gives "
+                       f"{DETECTOR_CLASSES[other]} 0.030 > 0.020")

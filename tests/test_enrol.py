@@ -180,7 +180,7 @@ def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path, capsys):
     report = finetune_on_deck(str(SHIPPED_MODEL), str(resolve_deck("sylly").source), 0.75, str(tmp_path / "ft"),
                               data=DeckData(scenes=6, twin_photos=2, replay=6, held_out=3, face_crops=64,
                                                                  replay_crops=64, held_out_photos=1, box_scenes=4),
-                              reserve_s=15,
+                              reserve_s=15, known_accuracy=None,  # every classifier fine-tuned, even on a deck it knows
                               log=lambda *_: None)
     assert time.time() - started < 0.75 * 60 + 30  # stopped on its budget (a generous margin for a busy machine)
     assert report["steps"] >= 1 and set(report["before"]) == set(report["after"]) == {"sylly", "known decks"}
@@ -188,6 +188,7 @@ def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path, capsys):
     assert set(report["corners_before"]) == set(report["corners_after"]) == {"sylly", "known decks"}
     CornerClassifier(report["corners_onnx"])  # loads as a corner classifier
     BoxClassifier(report["boxes_onnx"])  # ... and the second stage as a box classifier
+    assert report["kept"] == [] and all(Path(report[k]).is_relative_to(tmp_path) for k in ("corners_onnx", "boxes_onnx"))
     assert set(report["two_stage_before"]) == set(report["two_stage_after"]) == {"sylly", "known decks"}
     etas = [int(m) * 60 + int(s) for m, s in re.findall(r"eta (\d+)m(\d+)s", capsys.readouterr().err)]
     assert etas and max(etas) <= 45, max(etas)  # the progress counts down to the budget's end, not a million steps'
@@ -259,6 +260,18 @@ def test_a_corner_classifier_is_swapped_only_when_it_is_one(detector, tmp_path):
     assert detector[1].state("detector")["model"] == str(SHIPPED_DECKS_RACK_MODEL)  # the detector stays
 
 
+def test_a_box_classifier_is_swapped_only_when_it_is_one(detector, tmp_path):
+    from services.detector.boxes import SHIPPED_BOXES
+    from services.detector.corners import SHIPPED_ENSEMBLE
+
+    broken = tmp_path / "broken.onnx"
+    broken.write_bytes(SHIPPED_BOXES.read_bytes()[:3000])
+    _swapped_only_when_good(detector[1], "boxes", SHIPPED_BOXES,
+                            [({"boxes": str(broken)}, "bad_config"), ({"boxes": str(SHIPPED_ENSEMBLE)}, "bad_config")],
+                            tmp_path)
+    assert detector[1].state("detector")["corners"] == str(SHIPPED_ENSEMBLE)  # the corner classifier stays
+
+
 def test_the_cell_enrols_its_own_deck_fine_tunes_on_it_and_loads_the_new_models(tmp_path):
     from contextlib import ExitStack
     from dataclasses import replace
@@ -283,6 +296,7 @@ def test_the_cell_enrols_its_own_deck_fine_tunes_on_it_and_loads_the_new_models(
     assert said[0].startswith("set 1 of 4:") and " ".join(map(str, SETS[0])) in said[0]
     assert all(state["where"] == "play" for state in world.values())  # the last set was played out of the rack
     assert detector["model"] == report["rack_onnx"] and detector["corners"] == report["corners_onnx"]
+    assert detector["boxes"] == report["boxes_onnx"]
     assert report["loaded"]["checked"] == 4 and rack_photo_path(tmp_path / "cell-deck", 3).exists()
     deck, truth = load_deck_folder(tmp_path / "cell-deck"), resolve_deck("sylly")
     for card in full_deck():

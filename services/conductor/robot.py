@@ -146,8 +146,8 @@ def enrol(args) -> int:
 def enrol_deck(client: Client, config: CellConfig, out: Path, minutes: float, model: str | None = None,
                log=print, **finetune) -> dict:
     """Enrol the cell's deck into ``out``, fine-tune the detector, the corner classifier and the box
-    classifier on it (into ``out``-models), and load the detector and the corner classifier into the
-    running detector (the rack read's default has no second stage); returns the fine-tune's report."""
+    classifier on it (into ``out``-models), and load the three into the running detector; returns the
+    fine-tune's report."""
     from services.detector.finetune import finetune_on_deck, report_lines
     from services.detector.inference import SHIPPED_DECKS_MODEL
     from .enrol import SETS, enrol_cell, rack_photo_path
@@ -161,9 +161,10 @@ def enrol_deck(client: Client, config: CellConfig, out: Path, minutes: float, mo
     for line in report_lines(report):
         log(line)
     loaded = client.call("detector", "load", {"model": report["rack_onnx"], "corners": report["corners_onnx"],
+                                              "boxes": report["boxes_onnx"],
                                               "check_photos": [str(rack_photo_path(deck, k)) for k in range(len(SETS))]},
                          timeout=120)
-    log(f"the detector now reads with {loaded['model']} and {loaded['corners']} (checked on the "
+    log(f"the detector now reads with {loaded['model']}, {loaded['corners']} and {loaded['boxes']} (checked on the "
         f"{loaded['checked']} rack photos)")
     return {**report, "loaded": loaded}
 

@@ -194,10 +194,15 @@ class DetectorConfig:
     # index view's crop scaled by each of these (wider: more of the card); the looks' geometric mean
     # decides (services/detector/corners.py zoomed_looks); () = one look
     corner_zooms: Annotated[tuple[float, ...], Range(0.5, 2.0)] = (1.15, 1.3)
-    # the detector's second stage in the rack read (services/detector/boxes.py): each index box it
-    # finds read again by this box classifier ("cards-boxes", the shipped one, or a path), its card
-    # the classifier's weighed by the detector's; "" = the detector's own cards (the default)
+    # the detector's second stage in the rack read (services/detector/boxes.py): where the detector's
+    # card and the corner classifier's differ at a slot, this box classifier reads the detector's box
+    # there; where it reads the corner classifier's card at least ``box_sure``, that card needs only
+    # ``seconded_alone`` to be read against the detector, giving the detector's card at most
+    # ``seconded_veto`` (MODEL_CARD.md); "" = the shipped one (cards-boxes), a path, or "off"
     boxes: str = ""
+    box_sure: Fraction = 0.45
+    seconded_alone: Fraction = 0.94
+    seconded_veto: Fraction = 0.05
     # The rows of the rack's visible corner indices in the photo, as [y_min, y_max] pixel bands.
     y_bands: tuple[tuple[float, float], ...] = ()
     annotated_dir: str = "runs/detector"

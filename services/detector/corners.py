@@ -243,25 +243,37 @@ def agreed(probs: np.ndarray, detector_cards: np.ndarray, sure: float) -> np.nda
     return (probs.argmax(1) == detector_cards) & (probs.max(1) >= sure)
 
 
+@dataclass(frozen=True)
+class Seconded:
+    """Where the detector's second stage, the box classifier reading the detector's own box at a
+    slot, reads the corner classifier's card there at least ``sure``: the corner classifier's bars
+    to read that card against the detector (``alone``, ``veto``), in place of its own."""
+    sure: float = 1.0
+    alone: float = 1.0
+    veto: float = 0.0
+
+
 def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure: float,
-              alone: float = 1.0, veto: float = 1.0) -> tuple[np.ndarray, np.ndarray, str | None]:
+              alone: float = 1.0, veto: float = 1.0, seconds: np.ndarray | None = None,
+              seconded: Seconded = Seconded()) -> tuple[np.ndarray, np.ndarray, str | None]:
     """The corner classifier reads each slot: its best card, taken where the detector's own (most
     confident) card at that corner is the same and the classifier at least ``sure``; else alone,
     when at least ``alone`` probable (``alone`` 1: never) and, where the detector read another
     card, giving that card at most ``veto`` (a detector sure of the right card is often there when
-    the classifier is wrong). A slot with no index found is read only where the crops are
-    registered on the indices of most slots (REGISTERED_SLOTS). Returns per slot (13, slot order)
-    the card and the detector's most confident box there (-1 where it found none), and None, or
-    what was wrong."""
+    the classifier is wrong). Where the box classifier's read of the detector's box (``seconds``,
+    [13, 52] by slot) seconds the classifier's card, ``seconded``'s bars stand for those two. A
+    slot with no index found is read only where the crops are registered on the indices of most
+    slots (REGISTERED_SLOTS). Returns per slot (13, slot order) the card and the detector's most
+    confident box there (-1 where it found none), and None, or what was wrong."""
     cards, (boxes, detector_cards) = probs.argmax(1), slot_boxes(candidates, slots)
     registered = len(np.unique(slots)) >= REGISTERED_SLOTS
     confirmed = agreed(probs, detector_cards, sure)
-    for slot in range(13):
+    for slot in np.flatnonzero(~confirmed):
         best, seen = int(cards[slot]), int(detector_cards[slot])
         p = float(probs[slot, best])
-        sure_alone = alone < 1 and p >= alone
-        if confirmed[slot]:
-            continue
+        second = seen >= 0 and seconds is not None and agreed(seconds[slot:slot + 1], cards[slot:slot + 1], seconded.sure)[0]
+        bar, most, by = (seconded.alone, seconded.veto, ", seconded by the box classifier") if second else (alone, veto, "")
+        sure_alone = bar < 1 and p >= bar
         if seen < 0 and not (registered and sure_alone):
             return cards, boxes, f"slot {slot}: no corner index found"
         if p < sure:
@@ -270,11 +282,11 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
             continue  # sure enough alone where no index was found
         if not sure_alone:
             return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
-                                  f"{DETECTOR_CLASSES[best]} ({p:.2f} < {alone:.2f} to read it alone)")
-        if probs[slot, seen] > veto:
+                                  f"{DETECTOR_CLASSES[best]} ({p:.2f} < {bar:.2f} to read it alone{by})")
+        if probs[slot, seen] > most:
             return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
-                                  f"{DETECTOR_CLASSES[best]} ({p:.2f}) but gives {DETECTOR_CLASSES[seen]} "
-                                  f"{probs[slot, seen]:.3f} > {veto:.3f}")
+                                  f"{DETECTOR_CLASSES[best]} ({p:.2f}{by}) but gives {DETECTOR_CLASSES[seen]} "
+                                  f"{probs[slot, seen]:.3f} > {most:.3f}")
     for card in np.unique(cards):
         twice = np.flatnonzero(cards == card)
         if len(twice) > 1:

@@ -44,6 +44,9 @@ class DeckData:
 
 CORNER_SHARE = 0.3  # of the training time, for the corner classifier
 BOX_SHARE = 0.1  # ... and for the box classifier (the detector's second stage)
+# A classifier that already reads this share of the new deck's crops right, before any training on
+# them, is kept as it is and its time goes to the detector (nicu: both classifiers 0.996-1.000)
+KNOWN_ACCURACY = 0.995
 TRAINING_CROPS = ("faces", "rack", "replay")
 
 
@@ -102,6 +105,14 @@ def _corner_scores(classifier: str | Path, crops: dict[str, dict[str, Path]]) ->
     return scores
 
 
+def _box_accuracy(classifier: str | Path, crops: str | Path) -> float:
+    """The box classifier's accuracy on a folder of box crops."""
+    from .cornerdata import load_corner_crops
+
+    images, labels, _ = load_corner_crops([crops])
+    return round(float((BoxClassifier(classifier).classifier.probabilities(images).argmax(1) == labels).mean()), 4)
+
+
 def _finetune_nets(classifier: str | Path, crops: dict[str, list[str]], out: Path, minutes: float, seed: int,
                    deck_name: str, zoom: float = CornerSettings.zoom, alone: float | None = None) -> tuple[Path, float]:
     """Each net of ``classifier`` fine-tuned on the crop folders of its view (``crops``, by view
@@ -120,11 +131,13 @@ def _finetune_nets(classifier: str | Path, crops: dict[str, list[str]], out: Pat
 
 def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: int = 0,
                      data: DeckData = DeckData(), reserve_s: float = RESERVE_S, log=print,
-                     corners: str | Path = SHIPPED_ENSEMBLE, boxes: str | Path = SHIPPED_BOXES) -> dict:
+                     corners: str | Path = SHIPPED_ENSEMBLE, boxes: str | Path = SHIPPED_BOXES,
+                     known_accuracy: float | None = KNOWN_ACCURACY) -> dict:
     """Fine-tune ``model``, the corner classifier ``corners`` and the box classifier ``boxes`` on
-    the deck in ``deck_dir``; the new models (detector at full frame and rack input, corner
-    classifier, box classifier) and their figures (the detector's mAP alone and with its second
-    stage) land in ``out``."""
+    the deck in ``deck_dir`` (a classifier already reading the deck's crops ``known_accuracy``
+    right is kept as it is; None: every one fine-tuned); the new models (detector at full frame and
+    rack input, corner classifier, box classifier) and their figures (the detector's mAP alone and
+    with its second stage) land in ``out``."""
     from sim.photos import write_twin_dataset
     from .corners import CornerClassifier
     from .train import TrainSettings, export_checkpoint, train
@@ -152,10 +165,14 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     before = _scores(base, held_out)
     two_stage_before = _scores(TwoStage(base, BoxClassifier(boxes)), held_out)
     corners_before = _corner_scores(corners, crops)
+    boxes_before = _box_accuracy(boxes, box_crops[0])  # crops it never trained on
+    kept = [name for name, accuracy in (("corner classifier", corners_before[deck.name]), ("box classifier", boxes_before))
+            if known_accuracy is not None and accuracy >= known_accuracy]
     log(f"before: {json.dumps(before)}, with the second stage {json.dumps(two_stage_before)}, "
-        f"corner accuracy {json.dumps(corners_before)}")
+        f"corner accuracy {json.dumps(corners_before)}, box accuracy {boxes_before}; kept as they are: {kept or 'none'}")
     left_min = (minutes * 60 - (time.time() - started) - reserve_s) / 60
-    corner_min, box_min = CORNER_SHARE * left_min, BOX_SHARE * left_min
+    corner_min = 0.0 if "corner classifier" in kept else CORNER_SHARE * left_min
+    box_min = 0.0 if "box classifier" in kept else BOX_SHARE * left_min
     left_min -= corner_min + box_min
     settings = TrainSettings(train=[str(work / "deck"), str(work / "replay")], val=None, out=str(out),
                              epochs=1, steps_per_epoch=1_000_000, lr=1e-3, seed=seed, init=model,
@@ -163,10 +180,11 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
                              model_name="cards-detector", freeze_norm=True, extra={"finetuned_on": deck.name})
     result = train(settings, log=lambda *_: None)
     rack = export_checkpoint(Path(out) / "last.pt", Path(out) / "cards-detector-rack.onnx", RACK_HW)
-    corners_onnx, corners_s = _finetune_nets(corners, {name: [str(c[k]) for k in TRAINING_CROPS] for name, c in crops.items()},
-                                             Path(out) / "corners", corner_min, seed, deck.name, alone=base_corners.alone)
-    boxes_onnx, boxes_s = _finetune_nets(boxes, {BOX_VIEW.name: box_crops}, Path(out) / "boxes", box_min, seed, deck.name,
-                                         zoom=BOX_ZOOM)
+    corners_onnx, corners_s = (base_corners.path, 0.0) if corner_min == 0 else _finetune_nets(
+        corners, {name: [str(c[k]) for k in TRAINING_CROPS] for name, c in crops.items()}, Path(out) / "corners",
+        corner_min, seed, deck.name, alone=base_corners.alone)
+    boxes_onnx, boxes_s = (BoxClassifier(boxes).path, 0.0) if box_min == 0 else _finetune_nets(
+        boxes, {BOX_VIEW.name: box_crops}, Path(out) / "boxes", box_min, seed, deck.name, zoom=BOX_ZOOM)
     tuned = Model(result["onnx"])
     after = _scores(tuned, held_out)
     report = {"onnx": result["onnx"], "rack_onnx": str(rack), "corners_onnx": str(corners_onnx),
@@ -174,6 +192,7 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
               "before": before, "after": after, "two_stage_before": two_stage_before,
               "two_stage_after": _scores(TwoStage(tuned, BoxClassifier(boxes_onnx)), held_out),
               "corners_before": corners_before, "corners_after": _corner_scores(corners_onnx, crops),
+              "boxes_before": boxes_before, "kept": kept,
               "steps": result["history"][-1]["steps"], "train_wall_s": result["train_wall_s"] + corners_s + boxes_s,
               "wall_s": round(time.time() - started, 1)}
     (Path(out) / "finetune.json").write_text(json.dumps(report, indent=1))
@@ -181,8 +200,13 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
 
 
 def report_lines(report: dict) -> list[str]:
-    """The before -> after figures of a fine-tune's ``report``, a line per held-out set."""
-    return [f"  {name}: mAP@0.5 {report['before'][name]:.4f} -> {report['after'][name]:.4f}, with the second stage "
-            f"{report['two_stage_before'][name]:.4f} -> {report['two_stage_after'][name]:.4f}; corner classifier's "
-            f"accuracy {report['corners_before'][name]:.4f} -> {report['corners_after'][name]:.4f}"
-            for name in report["before"]]
+    """The before -> after figures of a fine-tune's ``report``, a line per held-out set, and the
+    classifiers kept as they were."""
+    lines = [f"  {name}: mAP@0.5 {report['before'][name]:.4f} -> {report['after'][name]:.4f}, with the second stage "
+             f"{report['two_stage_before'][name]:.4f} -> {report['two_stage_after'][name]:.4f}; corner classifier's "
+             f"accuracy {report['corners_before'][name]:.4f} -> {report['corners_after'][name]:.4f}"
+             for name in report["before"]]
+    if report["kept"]:
+        lines.append(f"  kept as they were, already reading the deck's crops at least {KNOWN_ACCURACY:g} right "
+                     f"(the box classifier {report['boxes_before']:.4f}): {', '.join(report['kept'])}")
+    return lines

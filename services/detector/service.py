@@ -21,8 +21,8 @@ from services.core.config import CellConfig
 from services.core.errors import BadRequest, DetectionFailed
 from services.core.zservice import Binary, Client, Service
 from .annotate import annotate
-from .boxes import BoxClassifier, TwoStage
-from .corners import (SHIPPED_ENSEMBLE, CornerClassifier, RackCorners, agreed, arbitrate, registration,
+from .boxes import SHIPPED_BOXES, BoxClassifier
+from .corners import (SHIPPED_ENSEMBLE, CornerClassifier, RackCorners, Seconded, agreed, arbitrate, registration,
                       slot_boxes, zoomed_looks)
 from .decode import Detections
 from .filters import RackRead, assign_slots, in_bands, one_per_corner, read_rack
@@ -45,18 +45,21 @@ def row_strips(bands, height: float, margin: float = STRIP_MARGIN) -> list[tuple
 
 
 class RackReader:
-    """Model + the paper's filters + the cell geometry: a rack photo in, the 13 cards out.
+    """Model + the paper's filters + the cell geometry + the corner classifier (seconded by the
+    box classifier): a rack photo in, the 13 cards out.
     Only the rows' strips of the photo go to the model, stacked into one image: the rest of
     the photo holds no index the filters would keep."""
 
-    def __init__(self, config: CellConfig, model: Model | None = None, corners: CornerClassifier | None = None):
+    def __init__(self, config: CellConfig, model: Model | None = None, corners: CornerClassifier | None = None,
+                 boxes: BoxClassifier | None = None):
         self.config = config
         settings = config.detector
         self.model = model or Model(settings.model or SHIPPED_DECKS_RACK_MODEL, runtime=settings.runtime)
         self.corner_classifier = corners or (None if settings.corners == "off" else
                                              CornerClassifier(settings.corners or SHIPPED_ENSEMBLE, settings.corner_runtime))
-        self.boxes = BoxClassifier(settings.boxes, settings.corner_runtime) if settings.boxes else None
-        self.detector = TwoStage(self.model, self.boxes) if self.boxes else self.model
+        self.boxes = boxes or (None if settings.boxes == "off" or self.corner_classifier is None else
+                               BoxClassifier(settings.boxes or SHIPPED_BOXES, settings.corner_runtime))
+        self.seconded = Seconded(settings.box_sure, settings.seconded_alone, settings.seconded_veto)
         # how sure the classifier must be to read a card against the detector: the config's, or the classifier's own
         self.corner_alone = None if self.corner_classifier is None else (
             self.corner_classifier.alone if settings.corner_alone is None else settings.corner_alone)
@@ -87,8 +90,8 @@ class RackReader:
         for top, bottom in self.strips:
             start = round(top * sy)
             spans.append((start, min(image.shape[0], start + round((bottom - top) * sy))))
-        dets = self.detector.detect(np.vstack([image[a:b] for a, b in spans]), self.config.detector.confidence,
-                                    self.config.detector.nms_iou)
+        dets = self.model.detect(np.vstack([image[a:b] for a, b in spans]), self.config.detector.confidence,
+                                 self.config.detector.nms_iou)
         starts = np.cumsum([0] + [b - a for a, b in spans])  # where each strip begins in the stack
         centre = (dets.boxes[:, 1] + dets.boxes[:, 3]) / 2
         strip = np.clip(np.searchsorted(starts, centre, side="right") - 1, 0, len(spans) - 1)
@@ -108,7 +111,7 @@ class RackReader:
         centres = (corners.boxes[:, :2] + corners.boxes[:, 2:]) / 2
         offset = registration(centres, assign_slots(corners, self.slot_pixels), self.slot_pixels)
         settings = self.config.detector
-        detector_cards = slot_boxes(candidates, slots)[1]
+        slot_box, detector_cards = slot_boxes(candidates, slots)
         probs = self.corner_classifier.probabilities(  # slots the first nets and the detector agree on, surely
             [view.crops(image, offset) for view in self.views],
             settled=lambda p: agreed(p, detector_cards, settings.corner_settled))
@@ -117,7 +120,8 @@ class RackReader:
             probs[contested] = zoomed_looks(self.corner_classifier, self.views, image, offset, contested,
                                             probs[contested], settings.corner_zooms)
         cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, self.corner_alone,
-                                         settings.corner_veto)
+                                         settings.corner_veto, self._seconds(image, candidates, slot_box, detector_cards, probs),
+                                         self.seconded)
         if problem is None:  # each card in the detector's box, or the crop's where it found none
             read = Detections(np.zeros((13, 4), np.float32), probs[np.arange(13), cards], cards)
             seen = np.flatnonzero(boxes >= 0)
@@ -129,6 +133,18 @@ class RackReader:
             return RackRead(read, np.arange(13), True, None), probs
         seen = read_rack(dets, self.bands, self.slot_pixels)  # the detector's own read, to show with the problem
         return RackRead(seen.dets, seen.slots, False, problem), probs
+
+    def _seconds(self, image: np.ndarray, candidates: Detections, slot_box: np.ndarray, detector_cards: np.ndarray,
+                 probs: np.ndarray) -> np.ndarray | None:
+        """[13, 52] by slot: the box classifier's read of the detector's box there, on the slots
+        where the detector's card and the corner classifier's do not agree (zeros elsewhere)."""
+        if self.boxes is None:
+            return None
+        asked = np.flatnonzero(~agreed(probs, detector_cards, self.config.detector.corner_sure) & (slot_box >= 0))
+        seconds = np.zeros_like(probs)
+        to_photo = np.array([image.shape[1] / self.intrinsics.width, image.shape[0] / self.intrinsics.height] * 2, np.float32)
+        seconds[asked] = self.boxes.probabilities(image, candidates.boxes[slot_box[asked]] * to_photo)
+        return seconds
 
     def read(self, image: np.ndarray) -> tuple[dict, np.ndarray]:
         started = time.perf_counter()
@@ -164,6 +180,7 @@ class RackReader:
 class LoadRequest:
     model: str = ""  # an ONNX detector the service can read ("": keep the one in use)
     corners: str = ""  # an ONNX corner classifier ("": keep the one in use)
+    boxes: str = ""  # an ONNX box classifier, the detector's second stage ("": keep the one in use)
     check_photo: str | None = None  # an image to read with them first (default: the last rack photo)
     # or several (an enrolment's rack photos): the new models must read every one the models in use read
     check_photos: tuple[str, ...] = ()
@@ -199,24 +216,26 @@ class DetectorService:
         return photos or ([self.last_photo] if self.last_photo is not None else [])
 
     def load(self, request: LoadRequest) -> dict:
-        """Load the new detector and/or corner classifier, read the check photos with them, and
-        only then use them: one check photo must be read; of several, every one the models in use
-        read (and at least one)."""
-        if not request.model and not request.corners:
-            raise BadRequest("load needs a model (a detector ONNX file) or corners (a corner classifier ONNX file)")
+        """Load the new detector, corner classifier and/or box classifier, read the check photos
+        with them, and only then use them: one check photo must be read; of several, every one the
+        models in use read (and at least one)."""
+        if not (request.model or request.corners or request.boxes):
+            raise BadRequest("load needs a model (a detector ONNX file), corners (a corner classifier ONNX file) "
+                             "or boxes (a box classifier ONNX file)")
         photos = self._check_photos(request)
         settings = self.config.detector  # a bad file below: bad_config, nothing changed
         model = Model(request.model, runtime=settings.runtime) if request.model else self.reader.model
         corners = (CornerClassifier(request.corners, settings.corner_runtime) if request.corners
                    else self.reader.corner_classifier)
-        reader = RackReader(self.config, model, corners)
+        boxes = BoxClassifier(request.boxes, settings.corner_runtime) if request.boxes else self.reader.boxes
+        reader = RackReader(self.config, model, corners, boxes)
         blank = np.zeros((self.config.camera.intrinsics.height, self.config.camera.intrinsics.width, 3), np.uint8)
         checks = [reader.read(photo)[0] for photo in photos] or [reader.read(blank)[0]]
         needed = [True] * len(photos) if len(photos) == 1 else [self.reader.read(photo)[0]["ok"] for photo in photos]
         failed = [k for k, (check, need) in enumerate(zip(checks, needed)) if need and not check["ok"]]
         if photos and (failed or not any(c["ok"] for c in checks)):
             k = failed[0] if failed else 0
-            raise DetectionFailed(f"{request.model or request.corners} could not read check photo {k + 1} of "
+            raise DetectionFailed(f"{request.model or request.corners or request.boxes} could not read check photo {k + 1} of "
                                   f"{len(photos)} ({checks[k]['problem']}); the models in use stay")
         self.reader = reader
         self.service.update_state(**self._models())
