@@ -1,9 +1,11 @@
 """Teaching the robot a deck it has never seen, per held-out deck: enrol it from 52 twin-rendered
 phone photos (one card a photo, random light and pose), fine-tune the shipped real-deck detector,
 the corner classifier and the box classifier on it within a wall-time budget, then print mAP@0.5
-(alone and with the second stage) and the corner classifier's accuracy before and after on fresh data of that deck and of the known decks, the
-enrolment's accuracy (face corners, index boxes), and the rack reads of that deck before and
-after the swap (the same photos).
+(alone and with the second stage) and the corner classifier's accuracy before and after on fresh
+data of that deck and of the known decks, the enrolment's accuracy (face corners, index boxes),
+and the rack reads of that deck before and after the swap (the same photos). The mAP is also measured on more fresh scenes than the
+fine-tune's own figures (80 a set, which vary by 0.01-0.02 from one set to the next): of the deck's
+own faces, and of each base deck.
 
     python bench/bench_enrol.py [--decks bellot nicu ...] [--minutes 20] [--photos 1000]
 """
@@ -18,14 +20,17 @@ from pathlib import Path
 
 import numpy as np
 
-from services.core.decks import FACE_PX, resolve_deck
-from services.detector.enrol import enrol_photos, face_corner_errors, index_box_errors
 from services.core.config import CellConfig
+from services.core.decks import FACE_PX, resolve_deck
+from services.detector.boxes import SHIPPED_BOXES, BoxClassifier, TwoStage
+from services.detector.enrol import enrol_photos, face_corner_errors, index_box_errors
 from services.detector.evaluation import rack_read_rates
 from services.detector.finetune import finetune_on_deck, report_lines
 from services.detector.inference import SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_MODEL, Model
 from services.detector.service import RackReader
 from sim.photos import write_card_photos
+
+from bench_detector import TRAINED_DECKS, TRAINED_STYLES, map_per_deck
 
 ROOT = Path(__file__).resolve().parent.parent
 HELD_OUT_DECKS = ("bellot", "nicu", "penguins", "spider", "warwick")
@@ -43,12 +48,35 @@ def enrolment_errors(photos: Path, truth: dict, deck_dir: Path, measured: Path) 
             f"deck's own pixels {np.mean(own <= 2):.0%})")
 
 
+def print_maps(name: str, report: dict, decks_dir: Path, scenes: int, base_scenes: int) -> None:
+    """mAP@0.5 before and after, alone and with the second stage, on fresh scenes of the deck's own
+    faces (labelled with its index.json, not the enrolled boxes) and of each base deck."""
+    before, after = Model(SHIPPED_DECKS_MODEL), Model(report["onnx"])
+    readers = {"before": before, "after": after, "before, with the second stage": TwoStage(before, BoxClassifier(SHIPPED_BOXES)),
+               "after, with the second stage": TwoStage(after, BoxClassifier(report["boxes_onnx"]))}
+    deck = map_per_deck(readers, [name], decks_dir, scenes)
+    print(f"  mAP@0.5 on {scenes} fresh scenes of {name}'s own faces: alone {deck['before'][name]:.4f} -> "
+          f"{deck['after'][name]:.4f}, with the second stage {deck['before, with the second stage'][name]:.4f} -> "
+          f"{deck['after, with the second stage'][name]:.4f}")
+    base = map_per_deck(readers, TRAINED_DECKS + TRAINED_STYLES, decks_dir, base_scenes)
+    for stage in ("", ", with the second stage"):
+        loss = {d: base[f"before{stage}"][d] - base[f"after{stage}"][d] for d in base["before"]}
+        worst = max(loss, key=loss.get)
+        print(f"  base decks ({base_scenes} fresh scenes each){stage or ', alone'}: mean mAP@0.5 "
+              f"{np.mean(list(base[f'before{stage}'].values())):.4f} -> {np.mean(list(base[f'after{stage}'].values())):.4f}; "
+              f"the most lost {worst} {base[f'before{stage}'][worst]:.4f} -> {base[f'after{stage}'][worst]:.4f} "
+              f"({-loss[worst]:+.4f})", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--decks", nargs="+", default=list(HELD_OUT_DECKS))
     parser.add_argument("--decks-dir", default=str(ROOT.parent / "shared" / "decks"))
     parser.add_argument("--minutes", type=float, default=20.0, help="budget of each fine-tune")
     parser.add_argument("--photos", type=int, default=1000, help="rack photos of each deck after the swap")
+    parser.add_argument("--scenes", type=int, default=400,
+                        help="fresh scenes of the deck's own faces (its index.json boxes) for the mAP before and after")
+    parser.add_argument("--base-scenes", type=int, default=40, help="fresh scenes of each base deck, the same before and after")
     parser.add_argument("--seed", type=int, default=2027)
     parser.add_argument("--enrol-only", action="store_true", help="measure the enrolment alone, no fine-tune")
     args = parser.parse_args()
@@ -65,8 +93,9 @@ def main() -> None:
                 continue
             r = finetune_on_deck(str(SHIPPED_DECKS_MODEL), str(deck_dir), args.minutes, str(tmp / "ft"), args.seed + k,
                                  log=lambda *_: None)
-            print(f"  fine-tune: {r['wall_s'] / 60:.1f} min in all, {r['steps']} detector steps")
+            print(f"  fine-tune: {r['wall_s'] / 60:.1f} min in all, {r['steps']} detector steps; its own figures:")
             print("\n".join(report_lines(r)))
+            print_maps(name, r, Path(args.decks_dir), args.scenes, args.base_scenes)
             config = CellConfig()
             swapped = replace(config, detector=replace(config.detector, corners=r["corners_onnx"], boxes=r["boxes_onnx"]))
             readers = {"before, with the corner check": RackReader(config, Model(SHIPPED_DECKS_RACK_MODEL)),
