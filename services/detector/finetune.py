@@ -2,11 +2,13 @@
 ``poker-detector train --from MODEL --decks DECK_DIR --minutes M``.
 
 Scenes and twin rack photos of the new deck are trained on together with scenes of the decks the
-model already knows (the shipped decks and the drawn styles), so it learns the new faces without
-forgetting the old; so are the corner classifier (on rack crops and faces) and the detector's
-second stage, the box classifier (on the scenes' index boxes). The budget covers the whole
-command: data, training, export and the before / after figures on fresh held-out scenes of the
-new deck and of the known decks.
+model already knows and may ship (the shipped decks and the drawn styles), so it learns the new
+faces without forgetting those (the decks it was trained on whose faces cannot ship are not
+replayed, and are partly forgotten: MODEL_CARD.md); so are the corner classifier (on rack crops and
+faces) and the detector's second stage, the box classifier (on the scenes' index boxes), unless
+it already reads the new deck's crops (KNOWN_ACCURACY). The budget covers the whole command: data,
+training, export and the before / after figures on fresh held-out scenes of the new deck and of
+the known decks.
 """
 from __future__ import annotations
 
