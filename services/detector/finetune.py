@@ -107,12 +107,12 @@ def _corner_scores(classifier: str | Path, crops: dict[str, dict[str, Path]]) ->
     return scores
 
 
-def _box_accuracy(classifier: str | Path, crops: str | Path) -> float:
+def _box_accuracy(classifier: BoxClassifier, crops: str | Path) -> float:
     """The box classifier's accuracy on a folder of box crops."""
     from .cornerdata import load_corner_crops
 
     images, labels, _ = load_corner_crops([crops])
-    return round(float((BoxClassifier(classifier).classifier.probabilities(images).argmax(1) == labels).mean()), 4)
+    return round(float((classifier.classifier.probabilities(images).argmax(1) == labels).mean()), 4)
 
 
 def _finetune_nets(classifier: str | Path, crops: dict[str, list[str]], out: Path, minutes: float, seed: int,
@@ -165,16 +165,18 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     box_crops = _box_data(work, deck, known, data, seed)
     base = Model(model)
     before = _scores(base, held_out)
-    two_stage_before = _scores(TwoStage(base, BoxClassifier(boxes)), held_out)
+    base_boxes = BoxClassifier(boxes)
+    two_stage_before = _scores(TwoStage(base, base_boxes), held_out)
     corners_before = _corner_scores(corners, crops)
-    boxes_before = _box_accuracy(boxes, box_crops[0])  # crops it never trained on
+    boxes_before = _box_accuracy(base_boxes, box_crops[0])  # crops it never trained on
     kept = [name for name, accuracy in (("corner classifier", corners_before[deck.name]), ("box classifier", boxes_before))
             if known_accuracy is not None and accuracy >= known_accuracy]
     log(f"before: {json.dumps(before)}, with the second stage {json.dumps(two_stage_before)}, "
         f"corner accuracy {json.dumps(corners_before)}, box accuracy {boxes_before}; kept as they are: {kept or 'none'}")
     left_min = (minutes * 60 - (time.time() - started) - reserve_s) / 60
-    corner_min = 0.0 if "corner classifier" in kept else CORNER_SHARE * left_min
-    box_min = 0.0 if "box classifier" in kept else BOX_SHARE * left_min
+    keep_corners, keep_boxes = "corner classifier" in kept, "box classifier" in kept
+    corner_min = 0.0 if keep_corners else CORNER_SHARE * left_min
+    box_min = 0.0 if keep_boxes else BOX_SHARE * left_min
     left_min -= corner_min + box_min
     settings = TrainSettings(train=[str(work / "deck"), str(work / "replay")], val=None, out=str(out),
                              epochs=1, steps_per_epoch=1_000_000, lr=1e-3, seed=seed, init=model,
@@ -182,10 +184,10 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
                              model_name="cards-detector", freeze_norm=True, extra={"finetuned_on": deck.name})
     result = train(settings, log=lambda *_: None)
     rack = export_checkpoint(Path(out) / "last.pt", Path(out) / "cards-detector-rack.onnx", RACK_HW)
-    corners_onnx, corners_s = (base_corners.path, 0.0) if corner_min == 0 else _finetune_nets(
+    corners_onnx, corners_s = (base_corners.path, 0.0) if keep_corners else _finetune_nets(
         corners, {name: [str(c[k]) for k in TRAINING_CROPS] for name, c in crops.items()}, Path(out) / "corners",
         corner_min, seed, deck.name, alone=base_corners.alone)
-    boxes_onnx, boxes_s = (BoxClassifier(boxes).path, 0.0) if box_min == 0 else _finetune_nets(
+    boxes_onnx, boxes_s = (base_boxes.path, 0.0) if keep_boxes else _finetune_nets(
         boxes, {BOX_VIEW.name: box_crops}, Path(out) / "boxes", box_min, seed, deck.name, zoom=BOX_ZOOM)
     tuned = Model(result["onnx"])
     after = _scores(tuned, held_out)
