@@ -71,7 +71,7 @@ class CameraService:
         return Binary(jpeg.tobytes(), "image/jpeg", {"width": w, "height": h, **meta, "time": time.time()})
 
     def _posted(self, image) -> None:
-        self.service.publish("frame", self._jpeg(image, posted=True))
+        self.service.publish("frame", self._jpeg(image, posted=True), block=True)
 
     def capture(self) -> Binary:
         self._asked += 1  # only the capture worker writes it

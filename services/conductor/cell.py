@@ -103,7 +103,7 @@ class ZenohCell:
         picture = hands_picture(round_state["arrangement"], f"round {round_state['round']}")
         cv2.imwrite(str(self.out_dir / "hands.png"), picture)
         ok, png = cv2.imencode(".png", picture)
-        self.service.publish("hands", Binary(png.tobytes(), "image/png", {"round": round_state["round"]}))
+        self.service.publish("hands", Binary(png.tobytes(), "image/png", {"round": round_state["round"]}), block=True)
         written = {"hands": str(self.out_dir / "hands.png")}
         with self._lock:
             annotated = self._annotated

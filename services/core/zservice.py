@@ -148,10 +148,14 @@ class Service:
         if not self._closed:
             self.session.put(f"{self.prefix}/{self.name}/event/{name}", _dumps(body), encoding=JSON)
 
-    def publish(self, suffix: str, item: Binary) -> None:
+    def publish(self, suffix: str, item: Binary, block: bool = False) -> None:
+        """Put ``item`` on ``{prefix}/{name}/{suffix}``. A stream's item may be dropped when the
+        network is congested (the next one follows); ``block=True`` waits instead, for an item
+        that comes once and must not be lost (a photo the robot posted)."""
         if not self._closed:
             self.session.put(f"{self.prefix}/{self.name}/{suffix}", item.data, encoding=item.encoding,
-                             attachment=_dumps(item.meta) if item.meta is not None else None)
+                             attachment=_dumps(item.meta) if item.meta is not None else None,
+                             congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP)
 
     # --- commands -----------------------------------------------------------------------
     def command(self, verb: str, handler: Callable, request: type | None = None,
