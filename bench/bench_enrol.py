@@ -5,9 +5,11 @@ the corner classifier and the box classifier on it within a wall-time budget, th
 data of that deck and of the known decks, the enrolment's accuracy (face corners, index boxes),
 and the rack reads of that deck before and after the swap (the same photos). The mAP is also measured on more fresh scenes than the
 fine-tune's own figures (80 a set, which vary by 0.01-0.02 from one set to the next): of the deck's
-own faces, and of each base deck.
+own faces, and of each base deck. The fine-tune replays the decks the shipped model was trained on
+(from --decks-dir; --shipped-replay: only those a user's machine has, the shipped decks and the drawn
+styles).
 
-    python bench/bench_enrol.py [--decks bellot nicu ...] [--minutes 20] [--photos 1000]
+    python bench/bench_enrol.py [--decks bellot nicu ...] [--minutes 20] [--photos 1000] [--shipped-replay]
 """
 from __future__ import annotations
 
@@ -30,7 +32,7 @@ from services.detector.inference import SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_
 from services.detector.service import RackReader
 from sim.photos import write_card_photos
 
-from bench_detector import TRAINED_DECKS, TRAINED_STYLES, map_per_deck
+from bench_detector import TRAINED_DECKS, TRAINED_STYLES, deck_spec, map_per_deck
 
 ROOT = Path(__file__).resolve().parent.parent
 HELD_OUT_DECKS = ("bellot", "nicu", "penguins", "spider", "warwick")
@@ -79,11 +81,15 @@ def main() -> None:
     parser.add_argument("--base-scenes", type=int, default=40, help="fresh scenes of each base deck, the same before and after")
     parser.add_argument("--seed", type=int, default=2027)
     parser.add_argument("--enrol-only", action="store_true", help="measure the enrolment alone, no fine-tune")
+    parser.add_argument("--keep", metavar="DIR", help="keep each deck's photos, enrolled deck and models in DIR/DECK")
+    parser.add_argument("--shipped-replay", action="store_true",
+                        help="replay only the shipped decks and drawn styles (a machine without the trained decks)")
     args = parser.parse_args()
+    replay = () if args.shipped_replay else tuple(deck_spec(d, Path(args.decks_dir)) for d in TRAINED_DECKS)
     for k, name in enumerate(args.decks):
         source = Path(args.decks_dir) / name
         with tempfile.TemporaryDirectory() as tmp:
-            tmp = Path(tmp)
+            tmp = Path(args.keep) / name if args.keep else Path(tmp)
             t = time.time()
             truth = write_card_photos(tmp / "photos", resolve_deck(str(source)), args.seed + k, progress=False)
             deck_dir = enrol_photos(tmp / "photos", tmp / "deck", progress=False)
@@ -92,8 +98,9 @@ def main() -> None:
             if args.enrol_only:
                 continue
             r = finetune_on_deck(str(SHIPPED_DECKS_MODEL), str(deck_dir), args.minutes, str(tmp / "ft"), args.seed + k,
-                                 log=lambda *_: None)
-            print(f"  fine-tune: {r['wall_s'] / 60:.1f} min in all, {r['steps']} detector steps; its own figures:")
+                                 log=lambda *_: None, replay=replay)
+            print(f"  fine-tune: {r['wall_s'] / 60:.1f} min in all, {r['steps']} detector steps, {len(r['replayed'])} "
+                  f"decks replayed; its own figures:")
             print("\n".join(report_lines(r)))
             print_maps(name, r, Path(args.decks_dir), args.scenes, args.base_scenes)
             config = CellConfig()

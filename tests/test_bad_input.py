@@ -86,6 +86,22 @@ def test_a_garbage_endpoint_on_the_command_line_is_a_usage_error():
     assert "endpoint 'garbage' is not of the form protocol/host:port" in done.stderr
 
 
+def test_a_fine_tune_with_a_bad_replay_deck_is_one_line_naming_it(tmp_path):
+    import subprocess
+
+    from services.core.decks import SHIPPED_DECKS
+    from services.detector.inference import SHIPPED_MODEL
+
+    fine_tune = ["--decks", str(SHIPPED_DECKS / "sylly"), "--from", str(SHIPPED_MODEL), "--minutes", "5",
+                 "--out", str(tmp_path / "ft")]
+    for extra, said in (([*fine_tune, "--replay", "knoll", "nowhere"], "'nowhere' is neither a deck folder"),
+                        (["--replay", "knoll"], "train --replay goes with --decks DECK_DIR")):
+        done = subprocess.run(python_command("-m", "services.detector.cli", "train", *extra), capture_output=True,
+                              text=True, timeout=120, cwd=ROOT)
+        assert done.returncode != 0 and "Traceback" not in done.stderr and said in done.stderr, done.stderr
+    assert not (tmp_path / "ft").exists()
+
+
 def test_a_broken_model_file_is_one_line_naming_it(tmp_path):
     from services.detector.inference import SHIPPED_RACK_MODEL, Model
 

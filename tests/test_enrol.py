@@ -189,9 +189,23 @@ def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path, capsys):
     CornerClassifier(report["corners_onnx"])  # loads as a corner classifier
     BoxClassifier(report["boxes_onnx"])  # ... and the second stage as a box classifier
     assert report["kept"] == [] and all(Path(report[k]).is_relative_to(tmp_path) for k in ("corners_onnx", "boxes_onnx"))
+    assert "sylly" not in report["replayed"] and {"knoll", "classic"} <= set(report["replayed"])  # not its own deck
     assert set(report["two_stage_before"]) == set(report["two_stage_after"]) == {"sylly", "known decks"}
     etas = [int(m) * 60 + int(s) for m, s in re.findall(r"eta (\d+)m(\d+)s", capsys.readouterr().err)]
     assert etas and max(etas) <= 45, max(etas)  # the progress counts down to the budget's end, not a million steps'
+
+
+def test_a_fine_tune_replays_the_decks_it_is_given_once_each_and_refuses_a_bad_one_before_writing(tmp_path):
+    from services.core.decks import SHIPPED_DECKS
+    from services.detector.finetune import finetune_on_deck, known_decks
+    from services.detector.inference import SHIPPED_MODEL
+
+    own = shutil.copytree(SHIPPED_DECKS / "knoll", tmp_path / "table-deck")
+    names = [d.name for d in known_decks(("knoll", str(own), "classic"))]
+    assert sorted(names) == sorted(set(names)) and {"knoll", "table-deck", "sylly", "classic"} <= set(names)
+    with pytest.raises(DeckError, match="'nowhere' is neither a deck folder"):
+        finetune_on_deck(str(SHIPPED_MODEL), str(own), 5, str(tmp_path / "ft"), replay=("nowhere",))
+    assert not (tmp_path / "ft").exists()  # nothing written
 
 
 @pytest.fixture

@@ -139,7 +139,7 @@ def enrol(args) -> int:
             client = Client(session, config.prefix)
         else:
             client = start_cell(config, args.listen or config.router.listen[0], stack)
-        enrol_deck(client, config, Path(args.out), args.minutes, args.model)
+        enrol_deck(client, config, Path(args.out), args.minutes, args.model, replay=tuple(args.replay or ()))
         return 0
 
 
@@ -262,6 +262,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="the deck folder to write (the models go beside it, in OUT-models)")
     p.add_argument("--minutes", type=float, default=20.0, help="the fine-tuning's wall-time budget")
     p.add_argument("--model", help="the detector to fine-tune (default: the shipped cards-decks model)")
+    p.add_argument("--replay", nargs="+", metavar="DECK",
+                   help="more decks to replay in the fine-tune (folders: the decks the model was trained on)")
     p.add_argument("--config", help="cell config (default: configs/sim.toml)")
     p.add_argument("--connect", help="a running cell's router (default: run a cell in this process)")
     p.add_argument("--listen", help="router endpoint of the cell run in this process")

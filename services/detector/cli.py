@@ -72,6 +72,8 @@ def _train(args) -> int:
         return _report(train(resume_settings(args.resume)))
     if args.deck:
         return _finetune(args)
+    if args.replay:
+        raise PokerError("train --replay goes with --decks DECK_DIR (the fine-tune on a deck)")
     data = args.data or []
     synthetic = args.synthetic
     if not data:  # the synthetic recipe of the shipped model
@@ -102,7 +104,7 @@ def _finetune(args) -> int:
 
     if not args.init or not args.minutes:
         raise PokerError("train --decks needs --from MODEL and --minutes M")
-    r = finetune_on_deck(args.init, args.deck, args.minutes, args.out, args.seed)
+    r = finetune_on_deck(args.init, args.deck, args.minutes, args.out, args.seed, replay=tuple(args.replay or ()))
     print(f"fine-tuned on {r['deck']} in {r['wall_s'] / 60:.1f} min ({r['steps']} steps): {r['onnx']}, {r['rack_onnx']}")
     print("  (mAP on fresh scenes; the corner classifier's accuracy on fresh rack photos)")
     print("\n".join(report_lines(r)))
@@ -220,6 +222,9 @@ def _command(argv: list) -> int:
     p.add_argument("--resume", metavar="LAST_PT", help="go on with a stopped run from its last.pt (its own settings)")
     p.add_argument("--decks", dest="deck", metavar="DECK_DIR", help="fine-tune --from MODEL on this deck folder, replaying the known decks")
     p.add_argument("--minutes", type=float, help="wall-time budget (with --decks: of the whole command)")
+    p.add_argument("--replay", nargs="+", metavar="DECK",
+                   help="with --decks: more decks to replay besides the shipped ones and the drawn styles "
+                        "(folders or names: the decks the --from model was trained on, so it forgets none)")
     p = sub.add_parser("export", help="export a training checkpoint (its EMA weights) to ONNX")
     p.add_argument("checkpoint")
     p.add_argument("--out", default=DEFAULT_MODEL)

@@ -2,10 +2,10 @@
 ``poker-detector train --from MODEL --decks DECK_DIR --minutes M``.
 
 Scenes and twin rack photos of the new deck are trained on together with scenes of the decks the
-model already knows and may ship (the shipped decks and the drawn styles), so it learns the new
-faces without forgetting those (the decks it was trained on whose faces cannot ship are not
-replayed, and are partly forgotten: MODEL_CARD.md); so are the corner classifier (on rack crops and
-faces) and the detector's second stage, the box classifier (on the scenes' index boxes), unless
+model already knows and may ship (the shipped decks and the drawn styles), and of any other decks
+given to replay (``--replay``: the decks the model was trained on, where this machine has them), so
+it learns the new faces without forgetting those (a deck it was trained on and does not replay is
+partly forgotten: MODEL_CARD.md); so are the corner classifier (on rack crops and faces) and the detector's second stage, the box classifier (on the scenes' index boxes), unless
 it already reads the new deck's crops (KNOWN_ACCURACY). The budget covers the whole command: data,
 training, export and the before / after figures on fresh held-out scenes of the new deck and of
 the known decks.
@@ -52,8 +52,12 @@ KNOWN_ACCURACY = 0.995
 TRAINING_CROPS = ("faces", "rack", "replay")
 
 
-def known_decks() -> tuple:
-    return tuple(resolve_deck(n) for n in shipped_deck_names()) + tuple(drawn_deck(s) for s in STYLE_NAMES)
+def known_decks(replay: tuple[str, ...] = ()) -> tuple:
+    """The decks a fine-tune replays: the shipped decks, the drawn styles and the decks ``replay``
+    names (folders or names; a bad one raises DeckError), each once."""
+    decks = [resolve_deck(n) for n in shipped_deck_names()] + [drawn_deck(s) for s in STYLE_NAMES]
+    decks += [resolve_deck(str(spec)) for spec in replay]
+    return tuple({deck.name: deck for deck in decks}.values())
 
 
 def _scores(model: Model, sets: dict[str, Path]) -> dict[str, float]:
@@ -134,10 +138,11 @@ def _finetune_nets(classifier: str | Path, crops: dict[str, list[str]], out: Pat
 def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: int = 0,
                      data: DeckData = DeckData(), reserve_s: float = RESERVE_S, log=print,
                      corners: str | Path = SHIPPED_ENSEMBLE, boxes: str | Path = SHIPPED_BOXES,
-                     known_accuracy: float | None = KNOWN_ACCURACY) -> dict:
+                     known_accuracy: float | None = KNOWN_ACCURACY, replay: tuple[str, ...] = ()) -> dict:
     """Fine-tune ``model``, the corner classifier ``corners`` and the box classifier ``boxes`` on
     the deck in ``deck_dir`` (a classifier already reading the deck's crops ``known_accuracy``
-    right is kept as it is; None: every one fine-tuned); the new models (detector at full frame and
+    right is kept as it is; None: every one fine-tuned), replaying the known decks and those
+    ``replay`` names (known_decks); the new models (detector at full frame and
     rack input, corner classifier, box classifier) and their figures (the detector's mAP alone and
     with its second stage) land in ``out``."""
     from sim.photos import write_twin_dataset
@@ -146,13 +151,13 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
 
     started = time.time()
     deck = load_deck_folder(deck_dir)
+    known = tuple(d for d in known_decks(tuple(replay)) if d.name != deck.name)
     needed_s = reserve_s + 10 + 120 * (data == DeckData())  # the default data takes two minutes to write
     if minutes * 60 <= needed_s:
         raise ConfigError(f"--minutes {minutes:g}: too short a budget (data, export and figures take "
                           f"{needed_s / 60:.1f} minutes of it)")
     work = Path(out) / "data"
-    known = known_decks()
-    log(f"fine-tuning {model} on deck {deck.name} within {minutes:g} min: writing scenes")
+    log(f"fine-tuning {model} on deck {deck.name} within {minutes:g} min, replaying {len(known)} decks: writing scenes")
     write_yolo_dataset(work / "deck", data.scenes, seed, (deck,), progress=False)
     write_yolo_dataset(work / "replay", data.replay, seed + 1, known, progress=False)
     write_twin_dataset(work / "twin", data.twin_photos, seed + 2, (deck,), progress=False)
@@ -196,7 +201,7 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
               "before": before, "after": after, "two_stage_before": two_stage_before,
               "two_stage_after": _scores(TwoStage(tuned, BoxClassifier(boxes_onnx)), held_out),
               "corners_before": corners_before, "corners_after": _corner_scores(corners_onnx, crops),
-              "boxes_before": boxes_before, "kept": kept,
+              "boxes_before": boxes_before, "kept": kept, "replayed": [d.name for d in known],
               "steps": result["history"][-1]["steps"], "train_wall_s": result["train_wall_s"] + corners_s + boxes_s,
               "wall_s": round(time.time() - started, 1)}
     (Path(out) / "finetune.json").write_text(json.dumps(report, indent=1))
