@@ -180,10 +180,11 @@ def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path, capsys):
     report = finetune_on_deck(str(SHIPPED_MODEL), str(resolve_deck("sylly").source), 0.75, str(tmp_path / "ft"),
                               data=DeckData(scenes=6, twin_photos=2, replay=6, held_out=3, face_crops=64,
                                                                  replay_crops=64, held_out_photos=1, box_scenes=4),
-                              reserve_s=15, known_accuracy=None,  # every classifier fine-tuned, even on a deck it knows
-                              log=lambda *_: None)
+                              reserve_s=15, known_accuracy=None, box_known_accuracy=None,  # every one fine-tuned
+                              blend=0.0, log=lambda *_: None)
     assert time.time() - started < 0.75 * 60 + 30  # stopped on its budget (a generous margin for a busy machine)
     assert report["steps"] >= 1 and set(report["before"]) == set(report["after"]) == {"sylly", "known decks"}
+    assert report["after"] == report["before"]  # blend 0: the detector's weights taken all the way back to the base's
     assert Model(report["onnx"]).input_hw == (480, 640) and Model(report["rack_onnx"]).input_hw == (192, 640)
     assert set(report["corners_before"]) == set(report["corners_after"]) == {"sylly", "known decks"}
     CornerClassifier(report["corners_onnx"])  # loads as a corner classifier
@@ -195,8 +196,9 @@ def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path, capsys):
     assert etas and max(etas) <= 45, max(etas)  # the progress counts down to the budget's end, not a million steps'
 
 
-def test_a_fine_tune_replays_the_decks_it_is_given_once_each_and_refuses_a_bad_one_before_writing(tmp_path):
+def test_a_fine_tune_replays_the_decks_it_is_given_once_each_and_refuses_a_bad_one_or_too_short_a_budget(tmp_path):
     from services.core.decks import SHIPPED_DECKS
+    from services.core.errors import ConfigError
     from services.detector.finetune import finetune_on_deck, known_decks
     from services.detector.inference import SHIPPED_MODEL
 
@@ -205,6 +207,10 @@ def test_a_fine_tune_replays_the_decks_it_is_given_once_each_and_refuses_a_bad_o
     assert sorted(names) == sorted(set(names)) and {"knoll", "table-deck", "sylly", "classic"} <= set(names)
     with pytest.raises(DeckError, match="'nowhere' is neither a deck folder"):
         finetune_on_deck(str(SHIPPED_MODEL), str(own), 5, str(tmp_path / "ft"), replay=("nowhere",))
+    with pytest.raises(ConfigError, match="blend 1.5: the share of the fine-tune's change to keep is between 0 and 1"):
+        finetune_on_deck(str(SHIPPED_MODEL), str(own), 20, str(tmp_path / "ft"), blend=1.5)
+    with pytest.raises(ConfigError, match="--minutes 4: too short a budget .data, export and figures take 5.7 minutes"):
+        finetune_on_deck(str(SHIPPED_MODEL), str(own), 4, str(tmp_path / "ft"))
     assert not (tmp_path / "ft").exists()  # nothing written
 
 
@@ -293,7 +299,8 @@ def test_the_cell_enrols_its_own_deck_fine_tunes_on_it_and_loads_the_new_models(
     from services.conductor.enrol import SETS, rack_photo_path
     from services.conductor.robot import enrol_deck, start_cell
     from services.core.config import SimConfig
-    from services.detector.finetune import DeckData
+    from services.detector.finetune import BLEND, DeckData
+    from services.detector.inference import Model
     from tests.conftest import free_port
 
     config = replace(CellConfig(), sim=SimConfig(deck="sylly"))
@@ -311,6 +318,7 @@ def test_the_cell_enrols_its_own_deck_fine_tunes_on_it_and_loads_the_new_models(
     assert all(state["where"] == "play" for state in world.values())  # the last set was played out of the rack
     assert detector["model"] == report["rack_onnx"] and detector["corners"] == report["corners_onnx"]
     assert detector["boxes"] == report["boxes_onnx"]
+    assert Model(report["rack_onnx"]).meta["blend"] == str(BLEND) == "0.5"  # taken half-way back to the base
     assert report["loaded"]["checked"] == 4 and rack_photo_path(tmp_path / "cell-deck", 3).exists()
     deck, truth = load_deck_folder(tmp_path / "cell-deck"), resolve_deck("sylly")
     for card in full_deck():

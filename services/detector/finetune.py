@@ -6,7 +6,9 @@ model already knows and may ship (the shipped decks and the drawn styles), and o
 given to replay (``--replay``: the decks the model was trained on, where this machine has them), so
 it learns the new faces without forgetting those (a deck it was trained on and does not replay is
 partly forgotten: MODEL_CARD.md); so are the corner classifier (on rack crops and faces) and the detector's second stage, the box classifier (on the scenes' index boxes), unless
-it already reads the new deck's crops (KNOWN_ACCURACY). The budget covers the whole command: data,
+it already reads the new deck's crops (KNOWN_ACCURACY, BOX_KNOWN_ACCURACY). The fine-tuned
+detector's weights are then taken half-way back to the base's (BLEND, WiSE-FT), which keeps the
+base decks while holding most of what was learnt of the new one. The budget covers the whole command: data,
 training, export and the before / after figures on fresh held-out scenes of the new deck and of
 the known decks.
 """
@@ -34,9 +36,11 @@ RESERVE_S = 90.0  # of the budget, kept for the export and the figures after tra
 
 @dataclass(frozen=True)
 class DeckData:
-    scenes: int = 320  # of the new deck, to train on
+    # Scenes are cheap (about 25 a second) and read from disk as needed; a fine-tune of 2,500 steps
+    # on 320 of each overfits them and forgets (a replayed style lost 0.10 mAP), so there are many
+    scenes: int = 1600  # of the new deck, to train on
     twin_photos: int = 40  # of the new deck in the rack (their corner crops train the corner classifier too)
-    replay: int = 320  # of the known decks, so nothing is forgotten
+    replay: int = 1600  # of the known decks, so nothing is forgotten
     held_out: int = 80  # fresh scenes each of the new deck and of the known decks, for the figures
     face_crops: int = 2600  # corner crops straight from the new deck's faces
     replay_crops: int = 2600  # of the known decks' faces
@@ -49,6 +53,13 @@ BOX_SHARE = 0.1  # ... and for the box classifier (the detector's second stage)
 # A classifier that already reads this share of the new deck's crops right, before any training on
 # them, is kept as it is and its time goes to the detector (nicu: both classifiers 0.996-1.000)
 KNOWN_ACCURACY = 0.995
+# ... the box classifier at this share: fine-tuned on nicu it lost up to 0.016 mAP on a base deck (knoll,
+# with the second stage), kept at 0.989 it read nicu's scenes with the tuned detector 0.987 (MODEL_CARD.md)
+BOX_KNOWN_ACCURACY = 0.98
+# the share of its own change the fine-tuned detector keeps, its weights averaged with the base's
+# (WiSE-FT): nicu at 1.0 / 0.7 / 0.5, 400 of its scenes 0.987 / 0.984 / 0.981 and the base decks' most
+# lost -0.017 / -0.022 / -0.008 (with the second stage and the base box classifier; 40 scenes each; MODEL_CARD.md)
+BLEND = 0.5
 TRAINING_CROPS = ("faces", "rack", "replay")
 
 
@@ -135,13 +146,30 @@ def _finetune_nets(classifier: str | Path, crops: dict[str, list[str]], out: Pat
     return onnx, sum(r["train_wall_s"] for r in runs)
 
 
+def _blend_with_base(checkpoint: Path, base_model: str, share: float) -> Path:
+    """The fine-tuned weights in ``checkpoint`` moved back toward ``base_model``'s, keeping ``share``
+    of their change (in place; returns ``checkpoint``)."""
+    import torch
+
+    from .train import _read_init
+
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    base, _ = _read_init(base_model)
+    state["ema"] = {k: torch.lerp(base[k].float(), v.float(), share).to(v.dtype) if v.is_floating_point() else v
+                    for k, v in state["ema"].items()}
+    torch.save(state, checkpoint)
+    return checkpoint
+
+
 def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: int = 0,
                      data: DeckData = DeckData(), reserve_s: float = RESERVE_S, log=print,
                      corners: str | Path = SHIPPED_ENSEMBLE, boxes: str | Path = SHIPPED_BOXES,
-                     known_accuracy: float | None = KNOWN_ACCURACY, replay: tuple[str, ...] = ()) -> dict:
+                     known_accuracy: float | None = KNOWN_ACCURACY, box_known_accuracy: float | None = BOX_KNOWN_ACCURACY,
+                     blend: float = BLEND, replay: tuple[str, ...] = ()) -> dict:
     """Fine-tune ``model``, the corner classifier ``corners`` and the box classifier ``boxes`` on
-    the deck in ``deck_dir`` (a classifier already reading the deck's crops ``known_accuracy``
-    right is kept as it is; None: every one fine-tuned), replaying the known decks and those
+    the deck in ``deck_dir`` (a classifier already reading the deck's crops ``known_accuracy`` right,
+    the box classifier ``box_known_accuracy``, is kept as it is; None: fine-tuned), keeping ``blend``
+    of the detector's change (1: all of it), replaying the known decks and those
     ``replay`` names (known_decks); the new models (detector at full frame and
     rack input, corner classifier, box classifier) and their figures (the detector's mAP alone and
     with its second stage) land in ``out``."""
@@ -152,7 +180,9 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     started = time.time()
     deck = load_deck_folder(deck_dir)
     known = tuple(d for d in known_decks(tuple(replay)) if d.name != deck.name)
-    needed_s = reserve_s + 10 + 120 * (data == DeckData())  # the default data takes two minutes to write
+    needed_s = reserve_s + 10 + 240 * (data == DeckData())  # the default data takes four minutes to write
+    if not 0 <= blend <= 1:
+        raise ConfigError(f"blend {blend:g}: the share of the fine-tune's change to keep is between 0 and 1")
     if minutes * 60 <= needed_s:
         raise ConfigError(f"--minutes {minutes:g}: too short a budget (data, export and figures take "
                           f"{needed_s / 60:.1f} minutes of it)")
@@ -174,8 +204,9 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     two_stage_before = _scores(TwoStage(base, base_boxes), held_out)
     corners_before = _corner_scores(corners, crops)
     boxes_before = _box_accuracy(base_boxes, box_crops[0])  # crops it never trained on
-    kept = [name for name, accuracy in (("corner classifier", corners_before[deck.name]), ("box classifier", boxes_before))
-            if known_accuracy is not None and accuracy >= known_accuracy]
+    kept = [name for name, accuracy, bar in (("corner classifier", corners_before[deck.name], known_accuracy),
+                                             ("box classifier", boxes_before, box_known_accuracy))
+            if bar is not None and accuracy >= bar]
     log(f"before: {json.dumps(before)}, with the second stage {json.dumps(two_stage_before)}, "
         f"corner accuracy {json.dumps(corners_before)}, box accuracy {boxes_before}; kept as they are: {kept or 'none'}")
     left_min = (minutes * 60 - (time.time() - started) - reserve_s) / 60
@@ -188,15 +219,18 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
                              synthetic=str(work / "twin"), synthetic_ratio=0.25, minutes=left_min,
                              model_name="cards-detector", freeze_norm=True, extra={"finetuned_on": deck.name})
     result = train(settings, log=lambda *_: None)
-    rack = export_checkpoint(Path(out) / "last.pt", Path(out) / "cards-detector-rack.onnx", RACK_HW)
+    tuned_pt = _blend_with_base(Path(out) / "cards-detector.pt", model, blend)
+    meta = {"finetuned_on": deck.name, "blend": blend}
+    onnx = export_checkpoint(tuned_pt, result["onnx"], extra=meta)
+    rack = export_checkpoint(tuned_pt, Path(out) / "cards-detector-rack.onnx", RACK_HW, extra=meta)
     corners_onnx, corners_s = (base_corners.path, 0.0) if keep_corners else _finetune_nets(
         corners, {name: [str(c[k]) for k in TRAINING_CROPS] for name, c in crops.items()}, Path(out) / "corners",
         corner_min, seed, deck.name, alone=base_corners.alone)
     boxes_onnx, boxes_s = (base_boxes.path, 0.0) if keep_boxes else _finetune_nets(
         boxes, {BOX_VIEW.name: box_crops}, Path(out) / "boxes", box_min, seed, deck.name, zoom=BOX_ZOOM)
-    tuned = Model(result["onnx"])
+    tuned = Model(onnx)
     after = _scores(tuned, held_out)
-    report = {"onnx": result["onnx"], "rack_onnx": str(rack), "corners_onnx": str(corners_onnx),
+    report = {"onnx": str(onnx), "rack_onnx": str(rack), "blend": blend, "corners_onnx": str(corners_onnx),
               "boxes_onnx": str(boxes_onnx), "deck": deck.name,
               "before": before, "after": after, "two_stage_before": two_stage_before,
               "two_stage_after": _scores(TwoStage(tuned, BoxClassifier(boxes_onnx)), held_out),
@@ -216,6 +250,8 @@ def report_lines(report: dict) -> list[str]:
              f"accuracy {report['corners_before'][name]:.4f} -> {report['corners_after'][name]:.4f}"
              for name in report["before"]]
     if report["kept"]:
-        lines.append(f"  kept as they were, already reading the deck's crops at least {KNOWN_ACCURACY:g} right "
-                     f"(the box classifier {report['boxes_before']:.4f}): {', '.join(report['kept'])}")
+        lines.append(f"  kept as they were, already reading the deck's crops right (the corner classifier at least "
+                     f"{KNOWN_ACCURACY:g}, the box classifier {BOX_KNOWN_ACCURACY:g}; it read {report['boxes_before']:.4f}): "
+                     f"{', '.join(report['kept'])}")
+    lines.append(f"  the detector keeps {report['blend']:g} of its change, its weights averaged with the base's")
     return lines

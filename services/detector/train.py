@@ -211,15 +211,16 @@ def write_metadata(path: Path, meta: dict, extra: dict | None = None) -> Path:
     return path
 
 
-def export_checkpoint(checkpoint: str | Path, out: str | Path, hw=EXPORT_HW) -> Path:
-    """Export the EMA weights of a checkpoint (``last.pt`` of a run, even an unfinished one)."""
+def export_checkpoint(checkpoint: str | Path, out: str | Path, hw=EXPORT_HW, extra: dict | None = None) -> Path:
+    """Export the EMA weights of a checkpoint (``last.pt`` of a run, even an unfinished one), with
+    ``extra`` metadata."""
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     net = CornerNet(len(DETECTOR_CLASSES), width_of(state["ema"]))
     net.load_state_dict(state["ema"])
-    extra = {"checkpoint": Path(checkpoint).name, "epoch": state.get("epoch", "")}
+    meta = {"checkpoint": Path(checkpoint).name, "epoch": state.get("epoch", ""), **(extra or {})}
     if "train_wall_s_total" in state:
-        extra["train_wall_s_total"] = round(state["train_wall_s_total"])
-    return export_onnx(net, Path(out), hw, extra=extra)
+        meta["train_wall_s_total"] = round(state["train_wall_s_total"])
+    return export_onnx(net, Path(out), hw, extra=meta)
 
 
 # --- the loop --------------------------------------------------------------------------------
