@@ -5,12 +5,12 @@ Scenes and twin rack photos of the new deck are trained on together with scenes 
 model already knows and may ship (the shipped decks and the drawn styles), and of any other decks
 given to replay (``--replay``: the decks the model was trained on, where this machine has them), so
 it learns the new faces without forgetting those (a deck it was trained on and does not replay is
-partly forgotten: MODEL_CARD.md); so are the corner classifier (on rack crops and faces) and the detector's second stage, the box classifier (on the scenes' index boxes), unless
-it already reads the new deck's crops (KNOWN_ACCURACY, BOX_KNOWN_ACCURACY). The fine-tuned
-detector's weights are then taken half-way back to the base's (BLEND, WiSE-FT), which keeps the
-base decks while holding most of what was learnt of the new one. The budget covers the whole command: data,
-training, export and the before / after figures on fresh held-out scenes of the new deck and of
-the known decks.
+partly forgotten: MODEL_CARD.md). So are the corner classifier (on rack crops and faces) and the
+detector's second stage, the box classifier (on the scenes' index boxes), unless it already reads
+the new deck's crops (KNOWN_ACCURACY, BOX_KNOWN_ACCURACY). The fine-tuned detector's weights are
+then taken half-way back to the base's (BLEND, WiSE-FT), which keeps the base decks while holding
+most of what was learnt of the new one. The budget covers the whole command: data, training, export
+and the before / after figures on fresh held-out scenes of the new deck and of the known decks.
 """
 from __future__ import annotations
 
@@ -51,7 +51,9 @@ class DeckData:
 CORNER_SHARE = 0.3  # of the training time, for the corner classifier
 BOX_SHARE = 0.1  # ... and for the box classifier (the detector's second stage)
 # A classifier that already reads this share of the new deck's crops right, before any training on
-# them, is kept as it is and its time goes to the detector (nicu: both classifiers 0.996-1.000)
+# them, is kept as it is and its time goes to the detector (nicu: both classifiers 0.996-1.000). Kept on
+# nicu, the corner classifier misread its QC as QS at 0.71 (refused); always fine-tuning it cost the
+# detector 1,100 of its 2,800 steps, nicu's mAP 0.983 -> 0.979 (MODEL_CARD.md, session 18)
 KNOWN_ACCURACY = 0.995
 # ... the box classifier at this share: fine-tuned on nicu it lost up to 0.016 mAP on a base deck (knoll,
 # with the second stage), kept at 0.989 it read nicu's scenes with the tuned detector 0.987 (MODEL_CARD.md)
