@@ -200,3 +200,26 @@ def test_a_corner_read_against_the_detector_is_taken_where_the_box_classifier_se
     assert problem == (f"slot 7: the detector read {DETECTOR_CLASSES[other]}, the corner check reads "
                        f"{DETECTOR_CLASSES[truth[7]]} (0.95, seconded by the box classifier) but gives "
                        f"{DETECTOR_CLASSES[other]} 0.030 > 0.020")
+
+
+def test_a_corner_read_against_the_detector_is_refused_where_the_box_classifier_reads_a_third_card():
+    from services.core.cards import DETECTOR_CLASSES
+    from services.detector.corners import Seconded, arbitrate
+
+    candidates, slots, probs, truth, other = _contested_slot()
+    probs[7] = 0.0
+    probs[7, truth[7]] = 0.99  # sure enough to read alone, giving the detector's card nothing
+    third = next(c for c in range(52) if c not in truth and c != other)
+    seconds = np.zeros_like(probs)
+    seconds[7, third] = 0.8
+    bars = Seconded(sure=0.45, alone=0.94, veto=0.05, objects=0.7)
+    problem = arbitrate(candidates, slots, probs, 0.3, 0.97, 0.02, seconds, bars)[2]
+    assert problem == (f"slot 7: the detector read {DETECTOR_CLASSES[other]}, the corner check reads "
+                       f"{DETECTOR_CLASSES[truth[7]]} (0.99), the box classifier {DETECTOR_CLASSES[third]} (0.80 >= 0.70)")
+    seconds[7, third] = 0.6  # unsure: it does not stop the read
+    cards, _, problem = arbitrate(candidates, slots, probs, 0.3, 0.97, 0.02, seconds, bars)
+    assert problem is None and cards.tolist() == truth.tolist()
+    seconds[7] = 0.0
+    seconds[7, other] = 0.8  # on the detector's side: two against one
+    assert "the box classifier" in arbitrate(candidates, slots, probs, 0.3, 0.97, 0.02, seconds, bars)[2]
+    assert arbitrate(candidates, slots, probs, 0.3, 0.97, 0.02, seconds, Seconded(0.45, 0.94, 0.05))[2] is None

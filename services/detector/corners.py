@@ -77,6 +77,11 @@ def corners_path(spec: str | Path) -> Path:
 # registered on the detector's boxes of at least this many slots: without them a crop may sit off
 # its index, and a detector that sees nothing is a fault to show a person, not a read.
 REGISTERED_SLOTS = 7
+# grey levels: the narrowest span :func:`stretched` spreads over the whole range; and the darkest
+# ink (1st percentile) of an index crop glare has washed out: stretched, such a crop shows noise the
+# nets read shapes into (a nicu KS read as KC at 0.97 from a crop glare had left blank)
+STRETCH_SPAN = 8.0
+STRETCH_WASHED = 40.0
 # How sure a classifier must be to read a card against the detector where its metadata does not say
 # (``corner_alone``, written by ``corners combine --alone``): a product of more nets is surer, also
 # when wrong, and needs more (MODEL_CARD.md)
@@ -227,6 +232,40 @@ def zoomed_looks(classifier: CornerClassifier, views: list[RackCorners], photo: 
     return p / p.sum(1, keepdims=True)
 
 
+def stretched(crops: np.ndarray) -> np.ndarray:
+    """Each crop's contrast stretched: its luminance's 1st to 99th percentile spread over 0-255
+    (a span under STRETCH_SPAN grey levels is spread as if it were that wide, so a blank crop's
+    noise is not blown up into strokes). What a dim photo or a glare left of an index is there in
+    faint strokes; the nets, trained on crops lit as cards usually are, read it surer stretched."""
+    out = np.empty_like(crops)
+    for k, crop in enumerate(crops):
+        grey = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY)
+        low, high = np.percentile(grey, (1, 99))
+        gain = 255.0 / max(high - low, STRETCH_SPAN)
+        out[k] = np.clip((crop.astype(np.float32) - low) * gain, 0, 255).astype(np.uint8)
+    return out
+
+
+def stretched_look(classifier: CornerClassifier, views: list[RackCorners], photo: np.ndarray, offset_px,
+                   slots: np.ndarray, looked: np.ndarray, weight: float) -> np.ndarray:
+    """[len(slots), 52]: the card probabilities of ``slots`` from the looks so far (``looked``) and
+    from one look at every view's crops :func:`stretched`, their geometric mean with the stretched
+    look weighing ``weight``; a slot whose index crop is washed out (its darkest ink, the 1st
+    percentile of its grey, at least STRETCH_WASHED) keeps its looks. Held-out calibration deals
+    (MODEL_CARD.md, session 19): 5 in 1,000 more photos read from the first, none read wrong."""
+    crops = [view.crops(photo, offset_px, slots) for view in views]
+    index = next(k for k, view in enumerate(views) if view.view is INDEX_VIEW)
+    dark = np.array([np.percentile(cv2.cvtColor(c, cv2.COLOR_BGR2GRAY), 1) for c in crops[index]])
+    faint = np.flatnonzero(dark < STRETCH_WASHED)
+    if not len(faint):
+        return looked
+    logs = np.log(np.maximum(looked, 1e-12))
+    seen = np.log(np.maximum(classifier.probabilities([stretched(c[faint]) for c in crops]), 1e-12))
+    logs[faint] = (1 - weight) * logs[faint] + weight * seen
+    p = np.exp(logs - logs.max(1, keepdims=True))
+    return p / p.sum(1, keepdims=True)
+
+
 def slot_boxes(candidates: Detections, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per slot (13): the detector's most confident box there and its card (-1 where none)."""
     boxes, cards = np.full(13, -1, np.int64), np.full(13, -1, np.int64)
@@ -247,10 +286,14 @@ def agreed(probs: np.ndarray, detector_cards: np.ndarray, sure: float) -> np.nda
 class Seconded:
     """Where the detector's second stage, the box classifier reading the detector's own box at a
     slot, reads the corner classifier's card there at least ``sure``: the corner classifier's bars
-    to read that card against the detector (``alone``, ``veto``), in place of its own."""
+    to read that card against the detector (``alone``, ``veto``), in place of its own; where it reads
+    another card surely (``objects``), no card is read there."""
     sure: float = 1.0
     alone: float = 1.0
     veto: float = 0.0
+    # a card read against the detector is refused where the box classifier reads yet another card
+    # there at least this sure (1: only where it is certain)
+    objects: float = 1.0
 
 
 def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure: float,
@@ -264,7 +307,8 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
     [13, 52] by slot) seconds the classifier's card, ``seconded``'s bars stand for those two. A
     slot with no index found is read only where the crops are registered on the indices of most
     slots (REGISTERED_SLOTS). Returns per slot (13, slot order) the card and the detector's most
-    confident box there (-1 where it found none), and None, or what was wrong."""
+    confident box there (-1 where it found none), and None, or what was wrong. A card read against the
+    detector is refused where the box classifier surely reads another (``seconded.objects``)."""
     cards, (boxes, detector_cards) = probs.argmax(1), slot_boxes(candidates, slots)
     registered = len(np.unique(slots)) >= REGISTERED_SLOTS
     confirmed = agreed(probs, detector_cards, sure)
@@ -287,8 +331,19 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
             return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
                                   f"{DETECTOR_CLASSES[best]} ({p:.2f}{by}) but gives {DETECTOR_CLASSES[seen]} "
                                   f"{probs[slot, seen]:.3f} > {most:.3f}")
+        if seconds is not None and _objects(seconds[slot], best, seconded.objects):
+            other = int(seconds[slot].argmax())
+            return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
+                                  f"{DETECTOR_CLASSES[best]} ({p:.2f}), the box classifier {DETECTOR_CLASSES[other]} "
+                                  f"({seconds[slot, other]:.2f} >= {seconded.objects:.2f})")
     for card in np.unique(cards):
         twice = np.flatnonzero(cards == card)
         if len(twice) > 1:
             return cards, boxes, f"{DETECTOR_CLASSES[card]} read in slots {twice[0]} and {twice[1]}"
     return cards, boxes, None
+
+
+def _objects(second: np.ndarray, card: int, bar: float) -> bool:
+    """The box classifier's read of a slot (``second``, 52) is another card than ``card``, at least ``bar``."""
+    best = int(second.argmax())
+    return best != card and second[best] >= bar
