@@ -298,7 +298,6 @@ def test_a_slot_the_detector_does_not_confirm_is_looked_at_again_in_wider_crops(
     from tests.test_decks import SHARED_DECKS
 
     config = CellConfig()
-    config = replace(config, detector=replace(config.detector, corner_stretched=0.0))  # the zooms alone
     one_look = RackReader(replace(config, detector=replace(config.detector, corner_zooms=())))
     zoomed = RackReader(config)
     assert config.detector.corner_zooms and all(z > 1 for z in config.detector.corner_zooms)
@@ -323,40 +322,3 @@ def test_second_looks_are_bounded_zooms_named_at_load(tmp_path):
     path.write_text("[detector]\ncorner_zooms = [1.15, 3.0]\n")
     with pytest.raises(ConfigError, match=r"detector\.corner_zooms\[1\]"):
         load_config(path)
-
-
-def test_a_dim_photos_contested_slots_are_read_again_contrast_stretched():
-    """A photo a quarter as bright as the twin lights it (a dim lamp, a shadow over the rack):
-    bellot's indices (held out of training) are faint, and one look reads few photos; with the
-    stretched look at the slots the detector does not confirm, most are read, none wrong. A crop
-    glare washed out is left as it is."""
-    from services.detector.corners import STRETCH_SPAN, stretched
-    from tests.test_decks import SHARED_DECKS
-
-    config = CellConfig()
-    plain = RackReader(replace(config, detector=replace(config.detector, corner_stretched=0.0)))
-    lifted = RackReader(config)
-    assert 0 < config.detector.corner_stretched < 1
-    deck, read = resolve_deck(str(SHARED_DECKS / "bellot")), {"plain": 0, "lifted": 0}
-    for seed in range(60, 70):
-        photo, cards = twin_rack_photo(seed, deck=deck)
-        dim = (photo.astype(np.float32) * 0.25).astype(np.uint8)
-        for name, reader in (("plain", plain), ("lifted", lifted)):
-            reply = reader.read(dim)[0]
-            assert not reply["ok"] or [c["card"] for c in reply["cards"]] == [str(c) for c in cards], (name, seed)
-            read[name] += reply["ok"]
-    assert read["plain"] <= 6 and read["lifted"] >= 8, read
-    crop = lifted.views[0].crops(dim, (0, 0), [3])
-    spread = stretched(crop)
-    assert np.ptp(crop) < 70 and np.percentile(spread, 99) >= 250 and np.percentile(spread, 1) <= 5
-    # a crop glare washed out is not stretched: its noise would be read as strokes
-    from services.detector.corners import STRETCH_WASHED, stretched_look
-    washed = (photo.astype(np.float32) * 0.3 + 255 * 0.7).astype(np.uint8)
-    assert np.percentile(lifted.views[0].crops(washed, (0, 0), [3]), 1) >= STRETCH_WASHED
-    looked = np.full((2, 52), 1 / 52, np.float32)
-    slots = np.array([3, 4])
-    assert stretched_look(lifted.corner_classifier, lifted.views, washed, (0, 0), slots, looked, 0.5) is looked
-    assert stretched_look(lifted.corner_classifier, lifted.views, dim, (0, 0), slots, looked, 0.5).max() > 0.5
-    flat = np.full((1, 72, 48, 3), 200, np.uint8)
-    flat[0, ::2] += 3  # a blank crop's noise stays noise
-    assert np.ptp(stretched(flat)) <= 3 * 255 / STRETCH_SPAN + 1

@@ -194,10 +194,6 @@ class DetectorConfig:
     # index view's crop scaled by each of these (wider: more of the card); the looks' geometric mean
     # decides (services/detector/corners.py zoomed_looks); () = one look
     corner_zooms: Annotated[tuple[float, ...], Range(0.5, 2.0)] = (1.15, 1.3)
-    # and once more with every view's crops contrast-stretched (a dim index's faint strokes spread
-    # over the whole range; not where glare washed the crop out; corners.py stretched_look), that
-    # look weighing this much in the geometric mean; 0 = no such look
-    corner_stretched: Fraction = 0.5
     # the detector's second stage in the rack read (services/detector/boxes.py): where the detector's
     # card and the corner classifier's differ at a slot, this box classifier reads the detector's box
     # there; where it reads the corner classifier's card at least ``box_sure``, that card needs only

@@ -77,11 +77,6 @@ def corners_path(spec: str | Path) -> Path:
 # registered on the detector's boxes of at least this many slots: without them a crop may sit off
 # its index, and a detector that sees nothing is a fault to show a person, not a read.
 REGISTERED_SLOTS = 7
-# grey levels: the narrowest span :func:`stretched` spreads over the whole range; and the darkest
-# ink (1st percentile) of an index crop glare has washed out: stretched, such a crop shows noise the
-# nets read shapes into (a nicu KS read as KC at 0.97 from a crop glare had left blank)
-STRETCH_SPAN = 8.0
-STRETCH_WASHED = 40.0
 # How sure a classifier must be to read a card against the detector where its metadata does not say
 # (``corner_alone``, written by ``corners combine --alone``): a product of more nets is surer, also
 # when wrong, and needs more (MODEL_CARD.md)
@@ -229,40 +224,6 @@ def zoomed_looks(classifier: CornerClassifier, views: list[RackCorners], photo: 
         crops = [view.crops(photo, offset_px, slots, zoom if view.view is INDEX_VIEW else 1.0) for view in views]
         logs.append(np.log(np.maximum(classifier.probabilities(crops), 1e-12)))
     p = np.exp(np.mean(logs, 0))
-    return p / p.sum(1, keepdims=True)
-
-
-def stretched(crops: np.ndarray) -> np.ndarray:
-    """Each crop's contrast stretched: its luminance's 1st to 99th percentile spread over 0-255
-    (a span under STRETCH_SPAN grey levels is spread as if it were that wide, so a blank crop's
-    noise is not blown up into strokes). What a dim photo or a glare left of an index is there in
-    faint strokes; the nets, trained on crops lit as cards usually are, read it surer stretched."""
-    out = np.empty_like(crops)
-    for k, crop in enumerate(crops):
-        grey = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY)
-        low, high = np.percentile(grey, (1, 99))
-        gain = 255.0 / max(high - low, STRETCH_SPAN)
-        out[k] = np.clip((crop.astype(np.float32) - low) * gain, 0, 255).astype(np.uint8)
-    return out
-
-
-def stretched_look(classifier: CornerClassifier, views: list[RackCorners], photo: np.ndarray, offset_px,
-                   slots: np.ndarray, looked: np.ndarray, weight: float) -> np.ndarray:
-    """[len(slots), 52]: the card probabilities of ``slots`` from the looks so far (``looked``) and
-    from one look at every view's crops :func:`stretched`, their geometric mean with the stretched
-    look weighing ``weight``; a slot whose index crop is washed out (its darkest ink, the 1st
-    percentile of its grey, at least STRETCH_WASHED) keeps its looks. Held-out calibration deals
-    (MODEL_CARD.md, session 19): 5 in 1,000 more photos read from the first, none read wrong."""
-    crops = [view.crops(photo, offset_px, slots) for view in views]
-    index = next(k for k, view in enumerate(views) if view.view is INDEX_VIEW)
-    dark = np.array([np.percentile(cv2.cvtColor(c, cv2.COLOR_BGR2GRAY), 1) for c in crops[index]])
-    faint = np.flatnonzero(dark < STRETCH_WASHED)
-    if not len(faint):
-        return looked
-    logs = np.log(np.maximum(looked, 1e-12))
-    seen = np.log(np.maximum(classifier.probabilities([stretched(c[faint]) for c in crops]), 1e-12))
-    logs[faint] = (1 - weight) * logs[faint] + weight * seen
-    p = np.exp(logs - logs.max(1, keepdims=True))
     return p / p.sum(1, keepdims=True)
 
 

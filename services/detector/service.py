@@ -23,7 +23,7 @@ from services.core.zservice import Binary, Client, Service
 from .annotate import annotate
 from .boxes import SHIPPED_BOXES, BoxClassifier
 from .corners import (SHIPPED_ENSEMBLE, CornerClassifier, RackCorners, Seconded, agreed, arbitrate, registration,
-                      slot_boxes, stretched_look, zoomed_looks)
+                      slot_boxes, zoomed_looks)
 from .decode import Detections
 from .filters import RackRead, assign_slots, in_bands, one_per_corner, read_rack
 from .inference import SHIPPED_DECKS_RACK_MODEL, Model
@@ -119,9 +119,6 @@ class RackReader:
         if len(contested) and settings.corner_zooms:  # a second look at the slots the detector does not confirm
             probs[contested] = zoomed_looks(self.corner_classifier, self.views, image, offset, contested,
                                             probs[contested], settings.corner_zooms)
-        if len(contested) and settings.corner_stretched:  # and a look at their faint strokes made plain
-            probs[contested] = stretched_look(self.corner_classifier, self.views, image, offset, contested,
-                                              probs[contested], settings.corner_stretched)
         cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, self.corner_alone,
                                          settings.corner_veto, self._seconds(image, candidates, slot_box, detector_cards, probs),
                                          self.seconded)
