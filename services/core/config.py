@@ -184,7 +184,9 @@ class DetectorConfig:
     # ensemble (cards-corners-ensemble, two nets a view), "cards-corners" = the shipped single nets (one
     # a view), or a path; "off" = the detector alone (the paper's rule)
     corners: str = ""
-    corner_sure: Fraction = 0.3
+    # 0.3 until session 19, which accepted a QC as the KC the detector and the classifier read at
+    # 0.43 and 0.47 (MODEL_CARD.md)
+    corner_sure: Fraction = 0.5
     corner_alone: Fraction | None = None
     corner_veto: Fraction = 0.02
     # a slot whose card the first net of each view and the detector agree on at least this sure is
