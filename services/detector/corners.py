@@ -292,8 +292,8 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
             return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
                                   f"{DETECTOR_CLASSES[best]} ({p:.2f}{by}) but gives {DETECTOR_CLASSES[seen]} "
                                   f"{probs[slot, seen]:.3f} > {most:.3f}")
-        if seconds is not None and _objects(seconds[slot], best, seconded.objects):
-            other = int(seconds[slot].argmax())
+        other = best if seconds is None else int(seconds[slot].argmax())  # the box classifier's card there
+        if other != best and seconds[slot, other] >= seconded.objects:
             return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
                                   f"{DETECTOR_CLASSES[best]} ({p:.2f}), the box classifier {DETECTOR_CLASSES[other]} "
                                   f"({seconds[slot, other]:.2f} >= {seconded.objects:.2f})")
@@ -303,8 +303,3 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
             return cards, boxes, f"{DETECTOR_CLASSES[card]} read in slots {twice[0]} and {twice[1]}"
     return cards, boxes, None
 
-
-def _objects(second: np.ndarray, card: int, bar: float) -> bool:
-    """The box classifier's read of a slot (``second``, 52) is another card than ``card``, at least ``bar``."""
-    best = int(second.argmax())
-    return best != card and second[best] >= bar
