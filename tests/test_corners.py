@@ -3,6 +3,7 @@ alone where it is sure, else only confirming the detector's card."""
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -168,10 +169,10 @@ def test_crops_of_the_card_face_view_show_the_upper_half_and_views_are_never_mix
 
 def test_typeset_indices_are_inked_as_their_suits_inside_their_box_and_written_with_their_cards(tmp_path):
     from services.detector.cornerdata import load_corner_crops
-    from services.detector.fontcorners import font_files, suit_fonts, typeset_corner, write_font_crops
+    from services.detector.fontcorners import font_families, font_files, suit_fonts, typeset_corner, write_font_crops
 
-    fonts = font_files()
-    signs = suit_fonts(tuple(fonts))
+    files = tuple(font_files())
+    fonts, signs = font_families(files), suit_fonts(files)
     assert signs, "no installed font draws the four suit signs"
     rng = np.random.default_rng(4)
     for card in ("10H", "QD", "AS", "7C", "KH", "2S") * 4:
@@ -187,6 +188,19 @@ def test_typeset_indices_are_inked_as_their_suits_inside_their_box_and_written_w
     again, _, _ = load_corner_crops([write_font_crops(tmp_path / "again", 30, 9, progress=False)])
     assert crops.shape == (30, INDEX_VIEW.size_px[1], INDEX_VIEW.size_px[0], 3) and np.array_equal(crops, again)
     assert classes.max() < 52 and set(decks) == {"typeset"} and (out / "samples.png").exists()
+
+
+def test_typeset_ranks_come_from_fonts_that_draw_them_picked_family_first_and_suits_from_fonts_that_draw_them_right():
+    from services.detector.fontcorners import font_families, suit_fonts
+
+    dingbats = tuple(Path("/usr/share/fonts").rglob("D050000L.otf"))  # fonts-urw-base35: no letters, only signs
+    nimbus = tuple(sorted(Path("/usr/share/fonts").rglob("NimbusSans-*.otf")))
+    assert dingbats and len(nimbus) == 4
+    assert font_families(nimbus) == (nimbus,)
+    with pytest.raises(ConfigError, match="none of the 1 fonts draws the 13 ranks"):
+        font_families(dingbats)
+    free_serif = tuple(sorted(Path("/usr/share/fonts").rglob("FreeSerif*.ttf")))  # fonts-freefont-ttf
+    assert [p.name for p in suit_fonts(free_serif)] == ["FreeSerif.ttf", "FreeSerifItalic.ttf"]  # Bold swaps spade and club
 
 
 def test_no_fonts_is_refused_naming_where_they_were_looked_for(tmp_path):

@@ -196,15 +196,18 @@ def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path, capsys):
     assert etas and max(etas) <= 45, max(etas)  # the progress counts down to the budget's end, not a million steps'
 
 
-def test_a_fine_tune_replays_the_decks_it_is_given_once_each_and_refuses_a_bad_one_or_too_short_a_budget(tmp_path):
+def test_a_fine_tune_replays_the_decks_it_is_given_once_each_and_refuses_a_bad_one_a_name_met_twice_or_too_short_a_budget(tmp_path):
     from services.core.decks import SHIPPED_DECKS
     from services.core.errors import ConfigError
     from services.detector.finetune import finetune_on_deck, known_decks
     from services.detector.inference import SHIPPED_MODEL
 
     own = shutil.copytree(SHIPPED_DECKS / "knoll", tmp_path / "table-deck")
-    names = [d.name for d in known_decks(("knoll", str(own), "classic"))]
+    names = [d.name for d in known_decks(("knoll", str(SHIPPED_DECKS / "knoll"), str(own), "classic"))]
     assert sorted(names) == sorted(set(names)) and {"knoll", "table-deck", "sylly", "classic"} <= set(names)
+    twin = shutil.copytree(own, tmp_path / "other" / "knoll")
+    with pytest.raises(DeckError, match=f"two decks named 'knoll' to replay: .*shipped_decks/knoll and {twin}"):
+        known_decks((str(twin),))
     with pytest.raises(DeckError, match="'nowhere' is neither a deck folder"):
         finetune_on_deck(str(SHIPPED_MODEL), str(own), 5, str(tmp_path / "ft"), replay=("nowhere",))
     with pytest.raises(ConfigError, match="blend 1.5: the share of the fine-tune's change to keep is between 0 and 1"):

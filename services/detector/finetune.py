@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from services.core.cardface import STYLE_NAMES
-from services.core.decks import drawn_deck, load_deck_folder, resolve_deck, shipped_deck_names
+from services.core.decks import DeckError, drawn_deck, load_deck_folder, resolve_deck, shipped_deck_names
 from services.core.errors import ConfigError
 from .boxes import BOX_ZOOM, SHIPPED_BOXES, BoxClassifier, TwoStage
 from .corners import BOX_VIEW, SHIPPED_ENSEMBLE
@@ -67,10 +67,17 @@ TRAINING_CROPS = ("faces", "rack", "replay")
 
 def known_decks(replay: tuple[str, ...] = ()) -> tuple:
     """The decks a fine-tune replays: the shipped decks, the drawn styles and the decks ``replay``
-    names (folders or names; a bad one raises DeckError), each once."""
+    names (folders or names; a bad one raises DeckError), each once. Decks are told apart by name
+    in the fine-tune's data, so two folders of one name are refused."""
     decks = [resolve_deck(n) for n in shipped_deck_names()] + [drawn_deck(s) for s in STYLE_NAMES]
     decks += [resolve_deck(str(spec)) for spec in replay]
-    return tuple({deck.name: deck for deck in decks}.values())
+    known: dict[str, object] = {}
+    for deck in decks:
+        first = known.setdefault(deck.name, deck)
+        if Path(first.source).resolve() != Path(deck.source).resolve():
+            raise DeckError(f"two decks named {deck.name!r} to replay: {first.source} and {deck.source} "
+                            "(rename one folder)")
+    return tuple(known.values())
 
 
 def _scores(model: Model, sets: dict[str, Path]) -> dict[str, float]:
@@ -219,11 +226,11 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     settings = TrainSettings(train=[str(work / "deck"), str(work / "replay")], val=None, out=str(out),
                              epochs=1, steps_per_epoch=1_000_000, lr=1e-3, seed=seed, init=model,
                              synthetic=str(work / "twin"), synthetic_ratio=0.25, minutes=left_min,
-                             model_name="cards-detector", freeze_norm=True, extra={"finetuned_on": deck.name})
+                             model_name="cards-detector", freeze_norm=True, onnx=False)
     result = train(settings, log=lambda *_: None)
-    tuned_pt = _blend_with_base(Path(out) / "cards-detector.pt", model, blend)
+    tuned_pt = _blend_with_base(Path(result["pt"]), model, blend)
     meta = {"finetuned_on": deck.name, "blend": blend}
-    onnx = export_checkpoint(tuned_pt, result["onnx"], extra=meta)
+    onnx = export_checkpoint(tuned_pt, Path(out) / "cards-detector.onnx", extra=meta)
     rack = export_checkpoint(tuned_pt, Path(out) / "cards-detector-rack.onnx", RACK_HW, extra=meta)
     corners_onnx, corners_s = (base_corners.path, 0.0) if keep_corners else _finetune_nets(
         corners, {name: [str(c[k]) for k in TRAINING_CROPS] for name, c in crops.items()}, Path(out) / "corners",

@@ -27,8 +27,10 @@ from .cornerdata import fine_px_per_mm, jittered, view_corner, _write_part
 from .corners import BOX_VIEW, INDEX_VIEW, View
 
 FONT_DIRS = ("/usr/share/fonts", "/usr/local/share/fonts")
-NOT_TEXT = ("math", "symbol", "d050000l", "dingbat", "emoji")  # font files whose letters are not letters
+NOT_TEXT = ("math", "symbol", "d050000l", "dingbat", "emoji", "keyboard", "initials")  # font files whose letters are not letters
+RANKS = ("A", "2", "3", "4", "5", "6", "7", "8", "9", "10", "J", "Q", "K")
 SUIT_SIGNS = {"S": "\u2660", "H": "\u2665", "D": "\u2666", "C": "\u2663"}
+SWAPPED_SIGNS = ("FreeSerifBold.", "FreeSerifBoldItalic.")  # GNU FreeFont: these draw the spade at U+2663 and the club at U+2660
 DRAW = 4  # drawn at four times the fine scale, then area-averaged down
 CORNER_MM = (36.0, 52.0)  # the part of the card drawn: every crop around an index lies inside it
 
@@ -61,18 +63,49 @@ def _glyph_mask(text: str, path: str, size: int = 96) -> np.ndarray | None:
     return mask[ys.min():ys.max() + 1, xs.min():xs.max() + 1] if len(ys) else None
 
 
+def _shape(mask: np.ndarray) -> bytes:
+    return cv2.resize(mask, (16, 16)).tobytes()
+
+
+def _missing(path: Path) -> bytes | None:
+    """The shape the font draws for a code point no font has (its "missing" box), if any."""
+    mask = _glyph_mask("\U000F0000", str(path))
+    return None if mask is None else _shape(mask)
+
+
 @lru_cache(maxsize=None)
-def suit_fonts(files: tuple[Path, ...]) -> tuple[Path, ...]:
-    """The fonts among ``files`` that draw the four suit signs as four different shapes."""
-    found = []
+def font_families(files: tuple[Path, ...]) -> tuple[tuple[Path, ...], ...]:
+    """The fonts among ``files`` that draw the 13 ranks as 13 shapes, none their "missing" box,
+    grouped by family. A crop's font is picked family first: one family installed as 38 files is
+    then no likelier than another installed as one."""
+    families: dict[str, list[Path]] = {}
     for path in files:
-        masks = [_glyph_mask(sign, str(path)) for sign in SUIT_SIGNS.values()]
-        missing = _glyph_mask("\U000F0000", str(path))  # a code point no font has: its "missing" box
+        masks = [_glyph_mask(rank, str(path)) for rank in RANKS]
         if any(m is None for m in masks):
             continue
-        shapes = {cv2.resize(m, (16, 16)).tobytes() for m in masks}
-        if len(shapes) == 4 and (missing is None or all(cv2.resize(m, (16, 16)).tobytes() !=
-                                                        cv2.resize(missing, (16, 16)).tobytes() for m in masks)):
+        shapes = {_shape(m) for m in masks}
+        family = _font(str(path), 96).getname()[0]
+        if len(shapes) == len(RANKS) and _missing(path) not in shapes and not any(
+                word in family.lower() for word in NOT_TEXT):
+            families.setdefault(family, []).append(path)
+    if not families:
+        raise ConfigError(f"none of the {len(files)} fonts draws the 13 ranks")
+    return tuple(tuple(f) for _, f in sorted(families.items()))
+
+
+@lru_cache(maxsize=None)
+def suit_fonts(files: tuple[Path, ...]) -> tuple[Path, ...]:
+    """The fonts among ``files`` that draw the four suit signs as four different shapes (and not
+    swapped, as SWAPPED_SIGNS are)."""
+    found = []
+    for path in files:
+        if path.name.startswith(SWAPPED_SIGNS):
+            continue
+        masks = [_glyph_mask(sign, str(path)) for sign in SUIT_SIGNS.values()]
+        if any(m is None for m in masks):
+            continue
+        shapes = {_shape(m) for m in masks}
+        if len(shapes) == 4 and _missing(path) not in shapes:
             found.append(path)
     return tuple(found)
 
@@ -127,9 +160,10 @@ def _paste(canvas: np.ndarray, mask: np.ndarray, x: int, y: int, colour) -> None
     canvas[y0:y1, x0:x1] = canvas[y0:y1, x0:x1] * (1 - a) + np.asarray(colour, np.float32) * a
 
 
-def typeset_corner(card: str, fonts: list[Path], signs: tuple[Path, ...], rng: np.random.Generator
+def typeset_corner(card: str, fonts: tuple[tuple[Path, ...], ...], signs: tuple[Path, ...], rng: np.random.Generator
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A card's top-left corner with its index made up from ``fonts`` (and suit signs from
+    """A card's top-left corner with its index made up from ``fonts`` (families, as
+    :func:`font_families` groups them; suit signs from
     ``signs``, or drawn): BGR image and alpha at the index view's fine scale, and the index's box (x1, y1,
     x2, y2 px)."""
     mm = fine_px_per_mm(INDEX_VIEW) * DRAW
@@ -141,7 +175,8 @@ def typeset_corner(card: str, fonts: list[Path], signs: tuple[Path, ...], rng: n
     red = suit in "HD"
     ink = (rng.uniform(0, 70), rng.uniform(0, 50), rng.uniform(160, 240)) if red else (rng.uniform(0, 60),) * 3
 
-    font = str(fonts[int(rng.integers(len(fonts)))])
+    family = fonts[int(rng.integers(len(fonts)))]
+    font = str(family[int(rng.integers(len(family)))])
     rank_mask = _glyph_mask(rank, font, 160)
     rank_h = rng.uniform(5.0, 11.0) * mm
     squeeze = rng.uniform(0.45, 0.85) if rank == "10" else rng.uniform(0.8, 1.15)
@@ -199,13 +234,13 @@ def _clutter(canvas: np.ndarray, index_right: float, suit: str, ink, mm: float, 
             cv2.fillPoly(canvas, [points], rng.uniform(0, 255, 3).tolist(), cv2.LINE_AA)
 
 
-def font_crop(card: str, fonts: list[Path], signs: tuple[Path, ...], rng: np.random.Generator) -> np.ndarray:
+def font_crop(card: str, fonts: tuple[tuple[Path, ...], ...], signs: tuple[Path, ...], rng: np.random.Generator) -> np.ndarray:
     """One crop of ``card`` typeset afresh (:func:`typeset_corner`), as the rack photo shows it."""
     image, alpha, box = typeset_corner(card, fonts, signs, rng)
     return view_corner(image, alpha, (box[:2] + box[2:]) / 2, rng)
 
 
-def font_box_crop(card: str, fonts: list[Path], signs: tuple[Path, ...], rng: np.random.Generator) -> np.ndarray:
+def font_box_crop(card: str, fonts: tuple[tuple[Path, ...], ...], signs: tuple[Path, ...], rng: np.random.Generator) -> np.ndarray:
     """One crop of the box view of ``card`` typeset afresh: the corner turned and sized as a
     scene's cards are (most nearly upright, some upside down, the rest at any angle; the index's
     longer side 20-65 px), on a random ground, lit and noised, cut about its box as a detector
@@ -239,8 +274,8 @@ def write_font_crops(out: str | Path, count: int, seed: int, progress: bool = Tr
         raise ConfigError(f"typeset crops are of the {' and '.join(FONT_CROPS)} views, not {view.name}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    fonts = font_files()
-    signs = suit_fonts(tuple(fonts))
+    files = tuple(font_files())
+    fonts, signs = font_families(files), suit_fonts(files)
     rng = np.random.default_rng(seed)
     crops, classes = [], []
     for k in range(count):
@@ -248,7 +283,7 @@ def write_font_crops(out: str | Path, count: int, seed: int, progress: bool = Tr
         crops.append(FONT_CROPS[view.name](DETECTOR_CLASSES[cls], fonts, signs, rng))
         classes.append(cls)
         if progress and (k + 1) % 500 == 0:
-            print(f"\rtypeset crops {k + 1}/{count} ({len(fonts)} fonts, {len(signs)} with suit signs)",
+            print(f"\rtypeset crops {k + 1}/{count} ({sum(map(len, fonts))} fonts of {len(fonts)} families, {len(signs)} with suit signs)",
                   end="", file=sys.stderr, flush=True)
     _write_part(out, 0, crops, classes, ["typeset"] * count, view)
     if progress:

@@ -54,6 +54,7 @@ class TrainSettings:
     export_hw: tuple[int, int] = EXPORT_HW
     model_name: str = "cards-detector"
     freeze_norm: bool = False  # keep the --from model's normalisation statistics (short fine-tunes on little data)
+    onnx: bool = True  # export the ONNX model at the end (a fine-tune that blends the weights first exports its own)
     extra: dict = field(default_factory=dict)
 
 
@@ -356,12 +357,14 @@ def train(settings: TrainSettings, log=print) -> dict:
         if budget_s and time.time() - started >= budget_s:
             break
     wall_s = time.time() - started
-    onnx_path = export_onnx(ema, out / f"{s.model_name}.onnx", s.export_hw,
-                            extra={"seed": s.seed, "epochs": s.epochs, "train_wall_s": round(wall_s),
-                                   "train_wall_s_total": round(prior_wall_s + wall_s), **s.extra})
+    onnx_path = out / f"{s.model_name}.onnx"
+    if s.onnx:
+        export_onnx(ema, onnx_path, s.export_hw, extra={"seed": s.seed, "epochs": s.epochs, "train_wall_s": round(wall_s),
+                                                        "train_wall_s_total": round(prior_wall_s + wall_s), **s.extra})
     torch.save({"ema": ema.state_dict(), "width": s.width, "train_wall_s_total": prior_wall_s + wall_s},
                out / f"{s.model_name}.pt")
-    return {"onnx": str(onnx_path), "history": history, "train_wall_s": round(wall_s, 1)}
+    return {"onnx": str(onnx_path) if s.onnx else None, "pt": str(out / f"{s.model_name}.pt"), "history": history,
+            "train_wall_s": round(wall_s, 1)}
 
 
 def _progress(epoch, epochs, i, steps, means, done, left, elapsed, clock: tuple[float, float] | None = None) -> None:
