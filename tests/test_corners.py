@@ -138,6 +138,8 @@ def test_crops_are_written_in_whole_parts_and_a_stopped_run_goes_on_after_them(t
     deck = (resolve_deck("knoll"),)
     out = write_corner_crops({INDEX_VIEW: tmp_path / "crops"}, 2, 5, deck, progress=False)[INDEX_VIEW]
     first = (out / "part-0000.npz").read_bytes()
+    (out / "part-0001.tmp.npz").write_bytes(first[:100])  # a part a stopped run left half-written
+    assert load_corner_crops([out])[0].shape[0] == 26  # neither read nor counted as written
     write_corner_crops({INDEX_VIEW: out}, PART_PHOTOS + 1, 5, deck, progress=False)  # part 0 kept, part 1 added
     assert (out / "part-0000.npz").read_bytes() == first and (out / "part-0001.npz").exists()
     crops, classes, decks = load_corner_crops([out])

@@ -133,7 +133,8 @@ def _write_part(out: Path, part: int, crops: list, classes: list, names: list, v
 
 
 def _parts(out: Path) -> list[Path]:
-    return sorted(out.glob("part-*.npz"))
+    """The whole parts in ``out`` (not one being written, or left half-written by a stopped run)."""
+    return sorted(p for p in out.glob("part-*.npz") if not p.name.endswith(".tmp.npz"))
 
 
 def write_corner_crops(outs: dict[View, Path], photos: int, seed: int, decks: tuple[Deck, ...],
