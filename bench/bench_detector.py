@@ -161,7 +161,8 @@ def main() -> None:
     parser.add_argument("--corners", default="", help="the corner classifier (default: the shipped one)")
     parser.add_argument("--time-also", default="", metavar="ONNX", help="time a read checked by this classifier too")
     parser.add_argument("--read-also", default="", metavar="ONNX",
-                        help="read the held-out decks' photos checked by this classifier too (the same photos)")
+                        help="read the held-out decks' photos checked by this classifier too, seconded as the "
+                             "default is (the same photos)")
     parser.add_argument("--boxes", default=str(SHIPPED_BOXES),
                         help="the second stage: reading each box again for the mAP, and seconding the corner check "
                              "in the rack reads ('' for the detector alone)")
@@ -228,9 +229,9 @@ def default_table(photos: int, seed: int) -> None:
 
 def rack_reads(rack_model: Model, photos: int, seed: int, decks_dir: Path, corners: str = "", also: str = "",
                boxes: str = "") -> None:
-    """The held-out decks' rack reads by the detector alone, with the corner check (and, where
-    given, with another classifier's check), and with the corner check seconded by the box
-    classifier ``boxes`` (the default read), the same photos."""
+    """The held-out decks' rack reads by the detector alone, with the corner check, with the corner
+    check seconded by the box classifier ``boxes`` (the default read) and, where given, with
+    another classifier's check seconded alike; the same photos."""
     config = CellConfig()
 
     def checked(classifier: str, second_stage: str = "off") -> RackReader:
@@ -238,11 +239,11 @@ def rack_reads(rack_model: Model, photos: int, seed: int, decks_dir: Path, corne
                           rack_model)
 
     readers = {"detector alone": checked("off"), "with the corner check": checked(corners)}
-    if also:
-        readers[f"checked by {also}"] = checked(also)
     if boxes:
         readers[f"with the corner check seconded by the second stage ({Path(boxes).stem}; the default)"] = \
             checked(corners, boxes)
+    if also:
+        readers[f"checked by {also}" + (" and seconded" if boxes else "")] = checked(also, boxes or "off")
     per_deck = max(1, photos // len(HELD_OUT_DECKS))
     totals = {name: np.zeros(3) for name in readers}
     for k, name in enumerate(HELD_OUT_DECKS):
