@@ -152,9 +152,10 @@ def test_the_rack_read_is_seconded_by_the_second_stage_and_a_wrong_file_is_refus
     assert RackReader(replace(config, detector=replace(config.detector, boxes="off"))).boxes is None
 
 
-def _contested_slot(seed: int = 22):
+def _contested_slot(seed: int = 22, same_rank: bool = False):
     """A twin rack photo's candidates, slots and corner probabilities, with the detector made to
-    read another card at slot 7 and the corner classifier 0.95 sure of the true one there."""
+    read another card at slot 7 (``same_rank``: the true card's rank in another suit) and the corner
+    classifier 0.95 sure of the true one there."""
     from services.core.cards import DETECTOR_CLASSES
     from services.core.config import CellConfig
     from services.detector.decode import Detections
@@ -167,7 +168,8 @@ def _contested_slot(seed: int = 22):
     truth = np.array([DETECTOR_CLASSES.index(str(c)) for c in cards])
     candidates = in_bands(reader.detect(photo), reader.bands)
     slots = assign_slots(candidates, reader.slot_pixels)
-    other = next(c for c in range(52) if c not in truth)
+    rank = DETECTOR_CLASSES[truth[7]][:-1]
+    other = next(c for c in range(52) if c not in truth and (DETECTOR_CLASSES[c][:-1] == rank or not same_rank))
     classes = candidates.classes.copy()
     classes[slots == 7] = other
     probs = np.eye(52, dtype=np.float32)[truth]
@@ -223,3 +225,25 @@ def test_a_corner_read_against_the_detector_is_refused_where_the_box_classifier_
     seconds[7, other] = 0.8  # on the detector's side: two against one
     assert "the box classifier" in arbitrate(candidates, slots, probs, 0.3, 0.97, 0.02, seconds, bars)[2]
     assert arbitrate(candidates, slots, probs, 0.3, 0.97, 0.02, seconds, Seconded(0.45, 0.94, 0.05))[2] is None
+
+
+def test_a_corner_read_that_gives_the_detectors_rank_another_suit_needs_the_classifier_surer():
+    from services.core.cards import DETECTOR_CLASSES
+    from services.detector.corners import Seconded, arbitrate
+
+    bars = Seconded(sure=0.45, alone=0.94, veto=0.05, objects=0.7)
+    for same_rank in (True, False):
+        candidates, slots, probs, truth, other = _contested_slot(same_rank=same_rank)
+        probs[7] = 0.0
+        probs[7, truth[7]] = 0.985  # over the seconded bar
+        seconds = np.zeros_like(probs)
+        seconds[7, truth[7]] = 0.9
+        cards, _, problem = arbitrate(candidates, slots, probs, 0.5, 0.97, 0.02, seconds, bars, suit=0.99)
+        if not same_rank:  # another rank: the bar of a suit does not apply
+            assert problem is None and cards.tolist() == truth.tolist()
+            continue
+        assert problem == (f"slot 7: the detector read {DETECTOR_CLASSES[other]}, the corner check reads "
+                           f"{DETECTOR_CLASSES[truth[7]]} (0.985 < 0.990 to change the suit, seconded by the box classifier)")
+        probs[7, truth[7]] = 0.995
+        cards, _, problem = arbitrate(candidates, slots, probs, 0.5, 0.97, 0.02, seconds, bars, suit=0.99)
+        assert problem is None and cards.tolist() == truth.tolist()

@@ -208,6 +208,10 @@ class DetectorConfig:
     # where the corner classifier reads a card against the detector and the box classifier reads yet
     # another at least this sure, the slot is not read (1: only a certain box read stops it)
     box_objects: Fraction = 0.7
+    # a card read against the detector with the detector's rank in another suit needs the corner
+    # classifier at least this sure: the small suit signs of an index are where the classifiers err
+    # alike (a spider JS read as JC at 0.988, the box classifier 0.91; MODEL_CARD.md, session 20)
+    suit_alone: Fraction = 0.99
     # The rows of the rack's visible corner indices in the photo, as [y_min, y_max] pixel bands.
     y_bands: tuple[tuple[float, float], ...] = ()
     annotated_dir: str = "runs/detector"

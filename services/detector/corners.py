@@ -259,7 +259,7 @@ class Seconded:
 
 def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure: float,
               alone: float = 1.0, veto: float = 1.0, seconds: np.ndarray | None = None,
-              seconded: Seconded = Seconded()) -> tuple[np.ndarray, np.ndarray, str | None]:
+              seconded: Seconded = Seconded(), suit: float = 0.0) -> tuple[np.ndarray, np.ndarray, str | None]:
     """The corner classifier reads each slot: its best card, taken where the detector's own (most
     confident) card at that corner is the same and the classifier at least ``sure``; else alone,
     when at least ``alone`` probable (``alone`` 1: never) and, where the detector read another
@@ -269,7 +269,8 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
     slot with no index found is read only where the crops are registered on the indices of most
     slots (REGISTERED_SLOTS). Returns per slot (13, slot order) the card and the detector's most
     confident box there (-1 where it found none), and None, or what was wrong. A card read against the
-    detector is refused where the box classifier surely reads another (``seconded.objects``)."""
+    detector is refused where the box classifier surely reads another (``seconded.objects``), and one
+    of the detector's rank in another suit needs the classifier at least ``suit`` sure."""
     cards, (boxes, detector_cards) = probs.argmax(1), slot_boxes(candidates, slots)
     registered = len(np.unique(slots)) >= REGISTERED_SLOTS
     confirmed = agreed(probs, detector_cards, sure)
@@ -292,6 +293,9 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
             return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
                                   f"{DETECTOR_CLASSES[best]} ({p:.2f}{by}) but gives {DETECTOR_CLASSES[seen]} "
                                   f"{probs[slot, seen]:.3f} > {most:.3f}")
+        if p < suit and DETECTOR_CLASSES[best][:-1] == DETECTOR_CLASSES[seen][:-1]:
+            return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
+                                  f"{DETECTOR_CLASSES[best]} ({p:.3f} < {suit:.3f} to change the suit{by})")
         other = best if seconds is None else int(seconds[slot].argmax())  # the box classifier's card there
         if other != best and seconds[slot, other] >= seconded.objects:
             return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
