@@ -247,3 +247,15 @@ def test_a_corner_read_that_gives_the_detectors_rank_another_suit_needs_the_clas
         probs[7, truth[7]] = 0.995
         cards, _, problem = arbitrate(candidates, slots, probs, 0.5, 0.97, 0.02, seconds, bars, suit=0.99)
         assert problem is None and cards.tolist() == truth.tolist()
+
+
+def test_the_bar_of_a_suit_is_the_classifiers_own_unless_the_config_sets_one():
+    from dataclasses import replace
+
+    from services.core.config import CellConfig
+    from services.detector.service import RackReader
+
+    config = CellConfig()
+    assert RackReader(config).suit_alone == 0.99  # the shipped ensemble's metadata
+    assert RackReader(replace(config, detector=replace(config.detector, corners="cards-corners"))).suit_alone == 0.0
+    assert RackReader(replace(config, detector=replace(config.detector, suit_alone=0.5))).suit_alone == 0.5

@@ -248,10 +248,11 @@ def test_a_short_training_run_learns_writes_its_curves_combines_with_another_vie
 
     torch.manual_seed(5)
     other = export_corners({"index": [CornerNet(12)]}, tmp_path / "other.onnx")  # another net of the index view
-    ensemble = CornerClassifier(combine_corners([index_only, other, first["onnx"]], tmp_path / "ensemble.onnx", alone=0.97))
+    ensemble = CornerClassifier(combine_corners([index_only, other, first["onnx"]], tmp_path / "ensemble.onnx", alone=0.97,
+                                                suit=0.99))
     assert ensemble.views == [INDEX_VIEW, face] and ensemble.nets == {"index": 2, "face": 1}
     # the surer product of more nets carries its own bar for reading against the detector; the config can still set one
-    assert ensemble.alone == 0.97 and combined.alone == ALONE
+    assert ensemble.alone == 0.97 and combined.alone == ALONE and ensemble.suit == 0.99 and combined.suit == 0.0
     config = CellConfig()
     assert RackReader(config, corners=ensemble).corner_alone == 0.97
     assert RackReader(replace(config, detector=replace(config.detector, corner_alone=0.9)), corners=ensemble).corner_alone == 0.9
@@ -328,7 +329,7 @@ def test_a_slot_the_detector_does_not_confirm_is_looked_at_again_in_wider_crops(
             reply = reader.read(photo)[0]
             assert not reply["ok"] or [c["card"] for c in reply["cards"]] == truth, (name, seed)
             read[name] += reply["ok"]
-    assert read["one look"] <= 17 and read["zoomed"] == 20, read
+    assert read["one look"] < read["zoomed"] == 20, read  # session 20's ensemble: 18 with one look (19: 17)
 
 
 def test_second_looks_are_bounded_zooms_named_at_load(tmp_path):

@@ -181,7 +181,7 @@ class DetectorConfig:
     # alone at least ``corner_alone`` probable, giving the detector's other card there at most
     # ``corner_veto`` (``corner_alone`` 1: always the detector's too; absent: the classifier's own,
     # its metadata ``corner_alone``, as sure as its nets' product must be to be as safe); "" = the shipped
-    # ensemble (cards-corners-ensemble, two nets a view), "cards-corners" = the shipped single nets (one
+    # ensemble (cards-corners-ensemble: three index nets, two face nets), "cards-corners" = the shipped single nets (one
     # a view), or a path; "off" = the detector alone (the paper's rule)
     corners: str = ""
     # 0.3 until session 19, which accepted a QC as the KC the detector and the classifier read at
@@ -210,8 +210,9 @@ class DetectorConfig:
     box_objects: Fraction = 0.7
     # a card read against the detector with the detector's rank in another suit needs the corner
     # classifier at least this sure: the small suit signs of an index are where the classifiers err
-    # alike (a spider JS read as JC at 0.988, the box classifier 0.91; MODEL_CARD.md, session 20)
-    suit_alone: Fraction = 0.99
+    # alike (a spider JS read as JC at 0.988, the box classifier 0.91; MODEL_CARD.md, session 20);
+    # absent: the classifier's own, its metadata ``suit_alone`` (the shipped ensemble's 0.99; none: 0)
+    suit_alone: Fraction | None = None
     # The rows of the rack's visible corner indices in the photo, as [y_min, y_max] pixel bands.
     y_bands: tuple[tuple[float, float], ...] = ()
     annotated_dir: str = "runs/detector"

@@ -155,7 +155,7 @@ def _corners(args) -> int:
     if args.action == "combine":
         if not args.classifiers or len(args.classifiers) < 2 or not args.out.endswith(".onnx"):
             raise PokerError("corners combine needs --classifiers A.onnx B.onnx ... and --out X.onnx")
-        out = combine_corners(args.classifiers, args.out, args.alone)
+        out = combine_corners(args.classifiers, args.out, args.alone, args.suit)
         from .corners import CornerClassifier
 
         print(f"wrote {out} (nets of each view: {CornerClassifier(out).nets})")
@@ -247,6 +247,8 @@ def _command(argv: list) -> int:
     p.add_argument("--alone", type=float, metavar="P",
                    help="combine: how sure the combined classifier must be to read a card against the detector "
                         "(calibrated on deals held out of its training; default 0.85)")
+    p.add_argument("--suit", type=float, metavar="P",
+                   help="combine: how sure it must be to give the detector's rank another suit (default: no bar)")
     p.add_argument("--decks", nargs="+", metavar="DECK", help="synth: deck folders or shipped deck names")
     p.add_argument("--styles", help="synth: comma-separated drawn card styles")
     p.add_argument("--photos", type=int, default=400, help="synth: twin rack photos (13 crops each)")

@@ -61,9 +61,9 @@ INDEX_VIEW = VIEWS["index"]
 BOX_VIEW = VIEWS["box"]
 # one net a view (``detector.corners = "cards-corners"``)
 SHIPPED_CORNERS = Path(__file__).with_name("weights") / "cards-corners.onnx"
-# two nets a view, the default: with the zoomed second looks (``zoomed_looks``) 96.6 % of 1,000
-# held-out photos read from the first photo, 99.9 % within three and no wrong read accepted, where
-# the single nets read 91.1 / 99.0 / 0 (MODEL_CARD.md, session 15)
+# the default: three index nets and two face nets; with the zoomed second looks (``zoomed_looks``)
+# and the box classifier's seconding, 97.7 % of 1,000 held-out photos read from the first photo and
+# 99.8 % within three (MODEL_CARD.md, session 20; two nets a view, session 15's, 96.8 / 99.7)
 SHIPPED_ENSEMBLE = SHIPPED_CORNERS.with_name("cards-corners-ensemble.onnx")
 
 
@@ -159,6 +159,7 @@ class CornerClassifier:
         counts = meta.get("nets", ",".join("1" * len(names))).split(",")
         self.nets = {v.name: int(n) for v, n in zip(self.views, counts)}  # each view's ensemble
         self.alone = probability(meta.get("corner_alone", ALONE), f"{self.path}: metadata corner_alone")
+        self.suit = probability(meta["suit_alone"], f"{self.path}: metadata suit_alone") if "suit_alone" in meta else 0.0
         self.runtime = runtime
         self.stages = [open_net(self.path, runtime, part) for part in _stages(self.path, [v.name for v in self.views])]
         self._lock = threading.Lock()

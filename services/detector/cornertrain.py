@@ -147,13 +147,15 @@ def _same_weights(a: dict, b: dict) -> bool:
     return a.keys() == b.keys() and all(a[k].shape == b[k].shape and torch.equal(a[k], b[k]) for k in a)
 
 
-def combine_corners(paths, out: str | Path, alone: float | None = None) -> Path:
+def combine_corners(paths, out: str | Path, alone: float | None = None, suit: float | None = None) -> Path:
     """One classifier reading every net of the classifiers at ``paths``: nets of one view become
     an ensemble; a net met twice is refused (it would only double its own certainty). ``alone``:
     how sure it must be to read a card against the detector (metadata ``corner_alone``; the
-    reader's ALONE when None)."""
-    if alone is not None:
-        probability(alone, "--alone")
+    reader's ALONE when None); ``suit``: how sure to give the detector's rank another suit (metadata
+    ``suit_alone``; none when None)."""
+    for value, what in ((alone, "--alone"), (suit, "--suit")):
+        if value is not None:
+            probability(value, what)
     weights: dict[str, list[dict]] = {}
     for path in paths:
         for name, members in corner_nets(path).items():
@@ -161,7 +163,8 @@ def combine_corners(paths, out: str | Path, alone: float | None = None) -> Path:
                 if any(_same_weights(member, other) for other in weights.get(name, [])):
                     raise ConfigError(f"{path}: a net of the {name} view met twice")
                 weights.setdefault(name, []).append(member)
-    extra = {"combined": ",".join(map(str, paths)), **({} if alone is None else {"corner_alone": f"{alone:g}"})}
+    extra = {"combined": ",".join(map(str, paths)), **({} if alone is None else {"corner_alone": f"{alone:g}"}),
+             **({} if suit is None else {"suit_alone": f"{suit:g}"})}
     return export_corners({name: [_net(w) for w in members] for name, members in weights.items()}, Path(out), extra)
 
 

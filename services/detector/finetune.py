@@ -140,9 +140,10 @@ def _box_accuracy(classifier: BoxClassifier, crops: str | Path) -> float:
 
 
 def _finetune_nets(classifier: str | Path, crops: dict[str, list[str]], out: Path, minutes: float, seed: int,
-                   deck_name: str, zoom: float = CornerSettings.zoom, alone: float | None = None) -> tuple[Path, float]:
+                   deck_name: str, zoom: float = CornerSettings.zoom, alone: float | None = None,
+                   suit: float | None = None) -> tuple[Path, float]:
     """Each net of ``classifier`` fine-tuned on the crop folders of its view (``crops``, by view
-    name), the budget shared among them, then combined again (keeping the ensemble's bar ``alone``);
+    name), the budget shared among them, then combined again (keeping the ensemble's bars ``alone`` and ``suit``);
     returns the new classifier and the training's wall seconds."""
     members = [(name, k, net_width(weights)) for name, nets in corner_nets(classifier).items()
                for k, weights in enumerate(nets)]
@@ -150,7 +151,7 @@ def _finetune_nets(classifier: str | Path, crops: dict[str, list[str]], out: Pat
                                          seed=seed, width=width, init=classifier, member=k, minutes=minutes / len(members),
                                          zoom=zoom, extra={"finetuned_on": deck_name}), log=lambda *_: None)
             for name, k, width in members]
-    onnx = combine_corners([r["onnx"] for r in runs], out / "cards-corners.onnx", alone) if len(runs) > 1 \
+    onnx = combine_corners([r["onnx"] for r in runs], out / "cards-corners.onnx", alone, suit) if len(runs) > 1 \
         else Path(runs[0]["onnx"])
     return onnx, sum(r["train_wall_s"] for r in runs)
 
@@ -234,7 +235,7 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     rack = export_checkpoint(tuned_pt, Path(out) / "cards-detector-rack.onnx", RACK_HW, extra=meta)
     corners_onnx, corners_s = (base_corners.path, 0.0) if keep_corners else _finetune_nets(
         corners, {name: [str(c[k]) for k in TRAINING_CROPS] for name, c in crops.items()}, Path(out) / "corners",
-        corner_min, seed, deck.name, alone=base_corners.alone)
+        corner_min, seed, deck.name, alone=base_corners.alone, suit=base_corners.suit or None)
     boxes_onnx, boxes_s = (base_boxes.path, 0.0) if keep_boxes else _finetune_nets(
         boxes, {BOX_VIEW.name: box_crops}, Path(out) / "boxes", box_min, seed, deck.name, zoom=BOX_ZOOM)
     tuned = Model(onnx)

@@ -63,6 +63,8 @@ class RackReader:
         # how sure the classifier must be to read a card against the detector: the config's, or the classifier's own
         self.corner_alone = None if self.corner_classifier is None else (
             self.corner_classifier.alone if settings.corner_alone is None else settings.corner_alone)
+        self.suit_alone = None if self.corner_classifier is None else (
+            self.corner_classifier.suit if settings.suit_alone is None else settings.suit_alone)
         geometry = Geometry(config.cell)
         intrinsics = config.camera.intrinsics
         self.corners = RackCorners(geometry, intrinsics)  # where an index unseen is shown
@@ -121,7 +123,7 @@ class RackReader:
                                             probs[contested], settings.corner_zooms)
         cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, self.corner_alone,
                                          settings.corner_veto, self._seconds(image, candidates, slot_box, detector_cards, probs),
-                                         self.seconded, settings.suit_alone)
+                                         self.seconded, self.suit_alone)
         if problem is None:  # each card in the detector's box, or the crop's where it found none
             read = Detections(np.zeros((13, 4), np.float32), probs[np.arange(13), cards], cards)
             seen = np.flatnonzero(boxes >= 0)
