@@ -63,14 +63,15 @@ def _glyph_mask(text: str, path: str, size: int = 96) -> np.ndarray | None:
     return mask[ys.min():ys.max() + 1, xs.min():xs.max() + 1] if len(ys) else None
 
 
-def _shape(mask: np.ndarray) -> bytes:
-    return cv2.resize(mask, (16, 16)).tobytes()
-
-
-def _missing(path: Path) -> bytes | None:
-    """The shape the font draws for a code point no font has (its "missing" box), if any."""
-    mask = _glyph_mask("\U000F0000", str(path))
-    return None if mask is None else _shape(mask)
+def _draws_apart(path: Path, texts: tuple[str, ...]) -> bool:
+    """Whether the font draws each of ``texts`` as a shape of its own, none of them the box it
+    draws for a code point no font has (its "missing" glyph)."""
+    masks = [_glyph_mask(text, str(path)) for text in texts]
+    if any(m is None for m in masks):
+        return False
+    shapes = {cv2.resize(m, (16, 16)).tobytes() for m in masks}
+    missing = _glyph_mask("\U000F0000", str(path))
+    return len(shapes) == len(texts) and (missing is None or cv2.resize(missing, (16, 16)).tobytes() not in shapes)
 
 
 @lru_cache(maxsize=None)
@@ -80,13 +81,8 @@ def font_families(files: tuple[Path, ...]) -> tuple[tuple[Path, ...], ...]:
     then no likelier than another installed as one."""
     families: dict[str, list[Path]] = {}
     for path in files:
-        masks = [_glyph_mask(rank, str(path)) for rank in RANKS]
-        if any(m is None for m in masks):
-            continue
-        shapes = {_shape(m) for m in masks}
         family = _font(str(path), 96).getname()[0]
-        if len(shapes) == len(RANKS) and _missing(path) not in shapes and not any(
-                word in family.lower() for word in NOT_TEXT):
+        if _draws_apart(path, RANKS) and not any(word in family.lower() for word in NOT_TEXT):
             families.setdefault(family, []).append(path)
     if not families:
         raise ConfigError(f"none of the {len(files)} fonts draws the 13 ranks")
@@ -97,17 +93,7 @@ def font_families(files: tuple[Path, ...]) -> tuple[tuple[Path, ...], ...]:
 def suit_fonts(files: tuple[Path, ...]) -> tuple[Path, ...]:
     """The fonts among ``files`` that draw the four suit signs as four different shapes (and not
     swapped, as SWAPPED_SIGNS are)."""
-    found = []
-    for path in files:
-        if path.name.startswith(SWAPPED_SIGNS):
-            continue
-        masks = [_glyph_mask(sign, str(path)) for sign in SUIT_SIGNS.values()]
-        if any(m is None for m in masks):
-            continue
-        shapes = {_shape(m) for m in masks}
-        if len(shapes) == 4 and _missing(path) not in shapes:
-            found.append(path)
-    return tuple(found)
+    return tuple(p for p in files if not p.name.startswith(SWAPPED_SIGNS) and _draws_apart(p, tuple(SUIT_SIGNS.values())))
 
 
 def drawn_suit(suit: str, size_px: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
