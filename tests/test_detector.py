@@ -317,3 +317,33 @@ def test_onnx_runtime_and_opencv_dnn_read_the_same_model_alike(tmp_path):
     a, b = reads["onnxruntime"], reads["opencv"]
     assert a["ok"] and [c["card"] for c in a["cards"]] == [c["card"] for c in b["cards"]] == [str(c) for c in cards]
     assert np.allclose([c["confidence"] for c in a["cards"]], [c["confidence"] for c in b["cards"]], atol=1e-3)
+
+
+class _Watching:
+    """A rack reader that notes a digest of each photo it is given; ``refuse``: it then refuses the
+    photo, as a reader that never reads would, so that every deal takes all its photos."""
+
+    def __init__(self, reader=None):
+        self.reader, self.seen = reader, []
+
+    def read(self, photo):
+        import hashlib
+
+        self.seen.append(hashlib.sha1(photo.tobytes()).hexdigest())
+        return self.reader.read(photo) if self.reader else ({"ok": False, "problem": "refused"}, None)
+
+
+def test_the_rack_read_bench_deals_each_reader_the_same_photos_whichever_readers_ran():
+    """A reader's figures are comparable across runs with other readers: another reader taking more
+    photos of a deal does not change the deals that follow."""
+    from services.core.config import CellConfig
+    from services.detector.evaluation import rack_read_rates
+    from services.detector.service import RackReader
+
+    reader = RackReader(CellConfig())
+    alone, beside = _Watching(reader), _Watching(reader)
+    rack_read_rates({"reader": alone}, 2, seed=7, progress=False)
+    refusing = _Watching()
+    rates = rack_read_rates({"refusing": refusing, "reader": beside}, 2, seed=7, progress=False)
+    assert len(refusing.seen) == 6 and rates["refusing"]["first_photo_rate"] == 0
+    assert beside.seen == alone.seen and len(set(alone.seen)) == len(alone.seen)

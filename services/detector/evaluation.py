@@ -63,7 +63,9 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
     config's; cards sitting as real ones do; random light and optics with ``light``): how often
     each of ``readers`` (name -> RackReader) reads the 13 cards exactly right from the first
     photo, and within ``attempts`` photos (nudging the camera as the conductor does), and how often
-    it accepted a wrong read (each named: slot, card read, card there). Every reader sees the same photos."""
+    it accepted a wrong read (each named: slot, card read, card there). Every reader sees the same photos,
+    and each deal's photos come from its own generator (``seed``, deal number), so a deal is the same
+    whichever other readers ran and however many photos they took."""
     from services.core.cell import NUDGES
     from sim.photos import nudged_camera
     from services.core import optics
@@ -73,10 +75,10 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
     config = config or CellConfig()
     faces = resolve_deck(deck or config.sim.deck)
     twin = Twin(config)
-    rng = np.random.default_rng(seed)
     tallies = {name: {"first": 0, "within": 0, "wrong": 0, "times": [], "failures": [], "wrong_reads": []} for name in readers}
     try:
         for k in range(photos):
+            rng = np.random.default_rng([seed, k])
             cards = twin.deal(seed=int(rng.integers(1 << 31)), deck=faces)
             twin.fill_rack(cards, rng)
             truth = {slot: str(card) for slot, card in enumerate(cards)}
