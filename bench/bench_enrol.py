@@ -32,7 +32,7 @@ from services.detector.inference import SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_
 from services.detector.service import RackReader
 from sim.photos import write_card_photos
 
-from bench_detector import TRAINED_DECKS, TRAINED_STYLES, deck_spec, map_per_deck
+from bench_detector import TRAINED_DECKS, TRAINED_STYLES, WRONG_READS_SHOWN, deck_spec, map_per_deck
 
 ROOT = Path(__file__).resolve().parent.parent
 HELD_OUT_DECKS = ("bellot", "nicu", "penguins", "spider", "warwick")
@@ -112,7 +112,8 @@ def main() -> None:
             rates = rack_read_rates(readers, args.photos, args.seed + 100 + k, deck=str(source), progress=False)
             for reader, rack in rates.items():
                 print(f"  rack photos of {name} ({args.photos}), {reader}: first photo {rack['first_photo_rate']:.1%}, "
-                      f"within 3 {rack['within_3_rate']:.1%}, wrong accepted {rack['wrong_accepted']}", flush=True)
+                      f"within 3 {rack['within_3_rate']:.1%}, wrong accepted {rack['wrong_accepted']}"
+                      + "".join(f"\n    accepted a wrong read: {w}" for w in rack["wrong_reads"][:WRONG_READS_SHOWN]), flush=True)
 
 
 if __name__ == "__main__":

@@ -63,7 +63,7 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
     config's; cards sitting as real ones do; random light and optics with ``light``): how often
     each of ``readers`` (name -> RackReader) reads the 13 cards exactly right from the first
     photo, and within ``attempts`` photos (nudging the camera as the conductor does), and how often
-    it accepted a wrong read (each named: slot, card read, card there). Every reader sees the same photos,
+    it accepted a wrong read (each named: deal, photo, slot, card read, card there). Every reader sees the same photos,
     and each deal's photos come from its own generator (``seed``, deal number), so a deal is the same
     whichever other readers ran and however many photos they took."""
     from services.core.cell import NUDGES
@@ -91,7 +91,7 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
                 return shots[attempt]
 
             for name, reader in readers.items():
-                _score_deal(reader, shot, truth, attempts, tallies[name])
+                _score_deal(reader, shot, truth, attempts, tallies[name], k)
             if progress:
                 print(f"\rrack photos {k + 1}/{photos}: " + "; ".join(
                     f"{n} first {t['first']}, within {attempts} {t['within']}, wrong {t['wrong']}"
@@ -107,7 +107,7 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
             for name, t in tallies.items()}
 
 
-def _score_deal(reader, shot, truth: dict, attempts: int, tally: dict) -> None:
+def _score_deal(reader, shot, truth: dict, attempts: int, tally: dict, deal: int) -> None:
     for attempt in range(attempts):
         t = time.perf_counter()
         reply, _ = reader.read(shot(attempt))
@@ -119,7 +119,7 @@ def _score_deal(reader, shot, truth: dict, attempts: int, tally: dict) -> None:
         read = {c["slot"]: c for c in reply["cards"]}
         if {slot: c["card"] for slot, c in read.items()} != truth:
             tally["wrong"] += 1
-            tally["wrong_reads"].append(f"photo {attempt + 1}: " + ", ".join(
+            tally["wrong_reads"].append(f"deal {deal}, photo {attempt + 1}: " + ", ".join(
                 f"slot {slot} read {c['card']} (confidence {c['confidence']:.2f}"
                 + (f", corner check {c['corner']['p']:.2f}" if "corner" in c else "") + f"), is {truth.get(slot)}"
                 for slot, c in sorted(read.items()) if truth.get(slot) != c["card"]))

@@ -44,17 +44,18 @@ class DeckData:
     held_out: int = 80  # fresh scenes each of the new deck and of the known decks, for the figures
     face_crops: int = 2600  # corner crops straight from the new deck's faces
     replay_crops: int = 2600  # of the known decks' faces
-    held_out_photos: int = 10  # fresh twin rack photos each of the new deck and the known decks: corner accuracy
+    held_out_photos: int = 20  # fresh twin rack photos each of the new deck and the known decks: corner accuracy
     box_scenes: int = 600  # of the new deck and as many of the known decks: their index boxes train the box classifier
 
 
 CORNER_SHARE = 0.3  # of the training time, for the corner classifier
 BOX_SHARE = 0.1  # ... and for the box classifier (the detector's second stage)
 # A classifier that already reads this share of the new deck's crops right, before any training on
-# them, is kept as it is and its time goes to the detector (nicu: both classifiers 0.996-1.000). Kept on
-# nicu, the corner classifier misread its QC as QS at 0.71 (refused); always fine-tuning it cost the
-# detector 1,100 of its 2,800 steps, nicu's mAP 0.983 -> 0.979 (MODEL_CARD.md, session 18)
-KNOWN_ACCURACY = 0.995
+# them, is kept as it is and its time goes to the detector. Fine-tuning the corner classifier cost the
+# detector 1,100 of its 2,800 steps (nicu's mAP 0.983 -> 0.979, session 18) and read no better after the
+# swap: the five nets read nicu's held-out crops 0.9923; on 1,200 nicu deals, fine-tuned / kept,
+# 96.5 / 96.6 % from the first photo, 4 / 2 wrong reads (MODEL_CARD.md, session 21)
+KNOWN_ACCURACY = 0.99
 # ... the box classifier at this share: fine-tuned on nicu it lost up to 0.016 mAP on a base deck (knoll,
 # with the second stage), kept at 0.989 it read nicu's scenes with the tuned detector 0.987 (MODEL_CARD.md)
 BOX_KNOWN_ACCURACY = 0.98
