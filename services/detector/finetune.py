@@ -52,10 +52,11 @@ CORNER_SHARE = 0.3  # of the training time, for the corner classifier
 BOX_SHARE = 0.1  # ... and for the box classifier (the detector's second stage)
 # A classifier that already reads this share of the new deck's crops right, before any training on
 # them, is kept as it is and its time goes to the detector. Fine-tuning the corner classifier cost the
-# detector 1,100 of its 2,800 steps (nicu's mAP 0.983 -> 0.979, session 18) and read no better after the
-# swap: the five nets read nicu's held-out crops 0.9923; on 1,200 nicu deals, fine-tuned / kept,
-# 96.5 / 96.6 % from the first photo, 4 / 2 wrong reads (MODEL_CARD.md, session 21)
-KNOWN_ACCURACY = 0.99
+# detector 1,100 of its 2,800 steps (nicu's mAP 0.983 -> 0.979, session 18), and where it read the deck's
+# crops 0.989-0.992 (the five nets on nicu) it read no better after the swap: on 1,200 nicu deals,
+# fine-tuned / kept, 96.5 / 96.6 % from the first photo, 4 / 2 wrong reads. Where it read 0.939 (session
+# 9's on nicu), fine-tuning took the rack reads from 81 to 92 % (MODEL_CARD.md, session 21)
+KNOWN_ACCURACY = 0.98
 # ... the box classifier at this share: fine-tuned on nicu it lost up to 0.016 mAP on a base deck (knoll,
 # with the second stage), kept at 0.989 it read nicu's scenes with the tuned detector 0.987 (MODEL_CARD.md)
 BOX_KNOWN_ACCURACY = 0.98
