@@ -13,7 +13,7 @@ from services.conductor.journal import Journal
 from services.conductor.robot import start_cell
 from services.core.cards import parse_card
 from services.core.config import load_config
-from services.core.errors import NoSuchService, RemoteError
+from services.core.errors import NoSuchService, RemoteError, Timeout
 from services.core.zservice import Client, wait_until
 from sim.twin import world_path
 from conftest import free_port
@@ -57,6 +57,18 @@ def answering(client: Client, service: str) -> bool:
         return False
 
 
+def serving(client: Client, service: str, verb: str) -> bool:
+    """Whether ``service`` serves ``verb`` yet: a service is alive and shows its state before it
+    declares its verbs, and names them all in its reply to one it lacks."""
+    try:
+        client.call(service, "no-such-verb", timeout=1.0)
+    except RemoteError as exc:
+        return exc.code == "unknown_command" and verb in exc.message.split("its commands: ")[-1].split(", ")
+    except (NoSuchService, Timeout):
+        return False
+    return False
+
+
 def restart(procs: Processes, arm: subprocess.Popen, config_path: Path, client: Client) -> None:
     """Kill the arm (with the twin it hosts) and start it again; back once both answer again.
     The killed process's liveliness tokens linger a moment, so they are waited out first."""
@@ -86,7 +98,7 @@ def arm_apart(stack: ExitStack, config_path: Path, endpoint: str, seed: int):
     procs = Processes(stack)
     client = start_cell(config, endpoint, stack, services=("camera", "detector", "strategy", "conductor"))
     arm = procs.spawn("arm", config_path)
-    assert wait_until(lambda: client.alive("arm") and client.alive("sim"), 30)
+    assert wait_until(lambda: serving(client, "arm", "get_card") and serving(client, "sim", "deal"), 30, 0.1)
     dealt = client.call("sim", "deal", {"seed": seed})["dealt"]
     client.call("conductor", "start", {"cards": dealt})
     return config, procs, client, arm, dealt
@@ -166,7 +178,7 @@ def test_a_restarted_arm_keeps_the_twins_world(tmp_path):
         procs = Processes(stack)
         client = start_cell(config, endpoint, stack, services=())
         arm = procs.spawn("arm", config_path)
-        assert wait_until(lambda: client.alive("sim"), 30)
+        assert wait_until(lambda: serving(client, "arm", "get_card") and serving(client, "sim", "deal"), 30, 0.1)
         client.call("sim", "deal", {"seed": 5})
         for slot in range(3):
             client.call("arm", "get_card", {"slot": slot}, timeout=60)
