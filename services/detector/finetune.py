@@ -55,7 +55,7 @@ BOX_SHARE = 0.1  # ... and for the box classifier (the detector's second stage)
 # detector 1,100 of its 2,800 steps (nicu's mAP 0.983 -> 0.979, session 18), and where it read the deck's
 # crops 0.989-0.992 (the five nets on nicu) it read no better after the swap: on 1,200 nicu deals,
 # fine-tuned / kept, 96.5 / 96.6 % from the first photo, 4 / 2 wrong reads. Where it read 0.939 (session
-# 9's on nicu), fine-tuning took the rack reads from 81 to 92 % (MODEL_CARD.md, session 21)
+# 9's on bellot), fine-tuning it and the detector took the rack reads from 81 to 92 % (MODEL_CARD.md, session 21)
 KNOWN_ACCURACY = 0.98
 # ... the box classifier at this share: fine-tuned on nicu it lost up to 0.016 mAP on a base deck (knoll,
 # with the second stage), kept at 0.989 it read nicu's scenes with the tuned detector 0.987 (MODEL_CARD.md)
