@@ -259,3 +259,50 @@ def test_the_bar_of_a_suit_is_the_classifiers_own_unless_the_config_sets_one():
     assert RackReader(config).suit_alone == 0.99  # the shipped ensemble's metadata
     assert RackReader(replace(config, detector=replace(config.detector, corners="cards-corners"))).suit_alone == 0.0
     assert RackReader(replace(config, detector=replace(config.detector, suit_alone=0.5))).suit_alone == 0.5
+
+
+def _card_indices(names):
+    from services.core.cards import DETECTOR_CLASSES
+
+    return np.array([DETECTOR_CLASSES.index(n) for n in names])
+
+
+def test_a_black_read_inked_as_red_as_the_photos_hearts_is_flagged():
+    """Against the photo's other hearts and spades: a spade read where the ink is red is flagged;
+    a black card inked black is not; nor is anything where the hearts are not redder than the
+    spades (a deck whose colours the measure does not part), nor a four-colour deck's green clubs."""
+    from services.detector.corners import red_black_reads
+
+    cards = _card_indices(["QS", "2H", "4H", "2S", "5C", "10H", "3C", "KS", "6D", "7C", "8S", "9H", "JD"])
+    redness = np.array([0.81, 0.78, 0.8, -0.01, -0.01, 0.78, -0.01, 0.0, 0.78, -0.4, 0.02, 0.79, np.nan])
+    assert red_black_reads(cards, redness) == [0]  # the QS, left out of its own reference
+    redness[0] = 0.1
+    assert red_black_reads(cards, redness) == []
+    assert red_black_reads(cards, np.where(np.isin(np.arange(13), [1, 2, 5, 11]), 0.1, redness)) == []
+    assert red_black_reads(cards[:2], redness[:2]) == []  # no other spade to compare with
+
+
+@pytest.mark.parametrize("deck", ["nicu", "warwick"])
+def test_the_rank_ink_of_twin_photos_parts_red_cards_from_black_ones(deck):
+    """Under the twin's random light, the ink of every red rank the reader boxes is redder than
+    every black one's; and a red card there read as a spade would be flagged."""
+    from services.core import optics
+    from services.core.cards import DETECTOR_CLASSES
+    from services.core.config import CellConfig
+    from services.detector.corners import rank_redness, red_black_reads
+    from services.detector.service import RackReader
+    from tests.conftest import twin_rack_photo
+
+    reader = RackReader(CellConfig())
+    photo, cards = twin_rack_photo(3, deck=resolve_deck(str(SHARED_DECKS / deck)))
+    photo = optics.realistic(np.random.default_rng(3), photo)
+    reply, _ = reader.read(photo)
+    assert reply["ok"] and [c["card"] for c in reply["cards"]] == [str(c) for c in cards]
+    redness = rank_redness(photo, np.array([c["box"] for c in reply["cards"]]))
+    red = np.array([str(c)[-1] in "HD" for c in cards])
+    assert redness[red].min() > 0.2 > 0.1 > redness[~red].max()
+    read = _card_indices([str(c) for c in cards])
+    assert red_black_reads(read, redness) == []
+    diamond = int(np.flatnonzero([str(c)[-1] == "D" for c in cards])[0])
+    read[diamond] = next(k for k in range(52) if DETECTOR_CLASSES[k][-1] == "S" and k not in read)
+    assert red_black_reads(read, redness) == [diamond]

@@ -213,6 +213,9 @@ class DetectorConfig:
     # alike (a spider JS read as JC at 0.988, the box classifier 0.91; MODEL_CARD.md, session 20);
     # absent: the classifier's own, its metadata ``suit_alone`` (the shipped ensemble's 0.99; none: 0)
     suit_alone: Fraction | None = None
+    # a slot read as a black suit is refused where its rank is inked as red as the photo's hearts
+    # (corners.INK_GAP; off: false)
+    ink_check: bool = True
     # The rows of the rack's visible corner indices in the photo, as [y_min, y_max] pixel bands.
     y_bands: tuple[tuple[float, float], ...] = ()
     annotated_dir: str = "runs/detector"

@@ -83,6 +83,50 @@ REGISTERED_SLOTS = 7
 ALONE = 0.85
 
 
+# A slot read as a black suit whose rank is inked as red as the photo's hearts is refused, where the
+# hearts are at least this much redder than the spades (off otherwise: konqi-modern's are not). Glare
+# can leave a red index half a diamond that detector and classifier read as a sure spade (a nicu QD
+# read as QS at 1.00); no read photo of 8 decks was flagged wrongly (MODEL_CARD.md, session 21)
+INK_GAP = 0.2
+
+
+def rank_redness(photo: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """[N]: how red the ink of each box's rank is (its top half; x1 y1 x2 y2, pixels of the BGR
+    ``photo``): the median over its dark pixels of red less the larger of green and blue, each
+    channel taken against the box's paper (its brightest tenth) so the light's colour cancels; NaN
+    where a box holds no ink."""
+    out = np.full(len(boxes), np.nan)
+    for k, (x1, y1, x2, y2) in enumerate(boxes):
+        box = photo[max(int(y1), 0):max(int(y1 + (y2 - y1) / 2), 0), max(int(x1), 0):max(int(np.ceil(x2)), 0)]
+        if box.size == 0:
+            continue
+        f = box.reshape(-1, 3).astype(np.float32)
+        grey = f.sum(1)
+        brightest = np.partition(grey, int(0.9 * (len(grey) - 1)))[int(0.9 * (len(grey) - 1))]
+        paper = f[grey >= brightest].mean(0)
+        ink = grey < 0.7 * paper.sum()
+        if ink.sum() >= 5:
+            n = f[ink] / np.maximum(paper, 1)
+            out[k] = float(np.median(n[:, 2] - np.maximum(n[:, 1], n[:, 0])))
+    return out
+
+
+def red_black_reads(cards: np.ndarray, redness: np.ndarray, gap: float = INK_GAP) -> list[int]:
+    """The slots whose card (DETECTOR_CLASSES index) is of a black suit but whose rank ``redness``
+    is past half-way from the photo's other spades to its other hearts, where those differ by ``gap``."""
+    suits = np.array([DETECTOR_CLASSES[c][-1] for c in cards])
+    known = ~np.isnan(redness)
+    flagged = []
+    for slot in np.flatnonzero(np.isin(suits, ["S", "C"]) & known):
+        others = known & (np.arange(len(cards)) != slot)
+        hearts, spades = redness[others & (suits == "H")], redness[others & (suits == "S")]
+        if len(hearts) and len(spades):
+            h, s = float(np.median(hearts)), float(np.median(spades))
+            if h - s >= gap and redness[slot] >= (h + s) / 2:
+                flagged.append(int(slot))
+    return flagged
+
+
 def corner_quad(card_pose: np.ndarray, geometry: Geometry, intrinsics: Intrinsics, view: View) -> np.ndarray:
     """[4, 2] pixels of the photo at the photo pose (top-left, top-right, bottom-right, bottom-left)
     of the ``view``'s rectangle of a card at ``card_pose``."""

@@ -22,8 +22,8 @@ from services.core.errors import BadRequest, DetectionFailed
 from services.core.zservice import Binary, Client, Service
 from .annotate import annotate
 from .boxes import SHIPPED_BOXES, BoxClassifier
-from .corners import (SHIPPED_ENSEMBLE, CornerClassifier, RackCorners, Seconded, agreed, arbitrate, registration,
-                      slot_boxes, zoomed_looks)
+from .corners import (SHIPPED_ENSEMBLE, CornerClassifier, RackCorners, Seconded, agreed, arbitrate, rank_redness,
+                      red_black_reads, registration, slot_boxes, zoomed_looks)
 from .decode import Detections
 from .filters import RackRead, assign_slots, in_bands, one_per_corner, read_rack
 from .inference import SHIPPED_DECKS_RACK_MODEL, Model
@@ -124,6 +124,8 @@ class RackReader:
         cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, self.corner_alone,
                                          settings.corner_veto, self._seconds(image, candidates, slot_box, detector_cards, probs),
                                          self.seconded, self.suit_alone)
+        if problem is None and settings.ink_check:
+            problem = self._ink_problem(image, candidates, boxes, cards)
         if problem is None:  # each card in the detector's box, or the crop's where it found none
             read = Detections(np.zeros((13, 4), np.float32), probs[np.arange(13), cards], cards)
             seen = np.flatnonzero(boxes >= 0)
@@ -135,6 +137,19 @@ class RackReader:
             return RackRead(read, np.arange(13), True, None), probs
         seen = read_rack(dets, self.bands, self.slot_pixels)  # the detector's own read, to show with the problem
         return RackRead(seen.dets, seen.slots, False, problem), probs
+
+    def _ink_problem(self, image: np.ndarray, candidates: Detections, boxes: np.ndarray, cards: np.ndarray) -> str | None:
+        """What is wrong with a read whose black card has a rank inked as red as the photo's hearts (None: nothing)."""
+        seen = boxes >= 0
+        to_photo = np.array([image.shape[1] / self.intrinsics.width, image.shape[0] / self.intrinsics.height] * 2, np.float32)
+        redness = np.full(13, np.nan)
+        redness[seen] = rank_redness(image, candidates.boxes[boxes[seen]] * to_photo)
+        flagged = red_black_reads(cards, redness)
+        if not flagged:
+            return None
+        slot = flagged[0]
+        return (f"slot {slot}: read {DETECTOR_CLASSES[cards[slot]]}, but its rank is inked red ({redness[slot]:.2f}, "
+                f"as the photo's hearts are)")
 
     def _seconds(self, image: np.ndarray, candidates: Detections, slot_box: np.ndarray, detector_cards: np.ndarray,
                  probs: np.ndarray) -> np.ndarray | None:
