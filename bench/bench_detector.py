@@ -44,6 +44,11 @@ SCENE_SEED = 880_000  # + the deck's position: seeds no training set used
 WRONG_READS_SHOWN = 5  # per deck and reader: the detector alone accepts dozens
 
 
+def wrong_read_lines(rates: dict) -> str:
+    """The first WRONG_READS_SHOWN wrong reads of a reader's rack-read ``rates``, a line each."""
+    return "".join(f"\n    accepted a wrong read: {w}" for w in rates["wrong_reads"][:WRONG_READS_SHOWN])
+
+
 def deck_spec(name: str, decks_dir: Path) -> str:
     return name if name in TRAINED_STYLES + HELD_OUT_STYLES + ("knoll", "sylly") else str(decks_dir / name)
 
@@ -252,7 +257,7 @@ def rack_reads(rack_model: Model, photos: int, seed: int, decks_dir: Path, corne
             print(f"  twin rack photos of {name} ({per_deck}, random light), {reader}: first photo "
                   f"{r['first_photo_rate']:.1%}, within 3 {r['within_3_rate']:.1%}, wrong accepted {r['wrong_accepted']}"
                   + (f"; e.g. {r['failures'][0]}" if r["failures"] else "")
-                  + "".join(f"\n    accepted a wrong read: {w}" for w in r["wrong_reads"][:WRONG_READS_SHOWN]))
+                  + wrong_read_lines(r))
             totals[reader] += [r["first_photo_rate"] * per_deck, r["within_3_rate"] * per_deck, r["wrong_accepted"]]
     n = per_deck * len(HELD_OUT_DECKS)
     for reader, (first, within, wrong) in totals.items():

@@ -102,7 +102,8 @@ def rank_redness(photo: np.ndarray, boxes: np.ndarray) -> np.ndarray:
             continue
         f = box.reshape(-1, 3).astype(np.float32)
         grey = f.sum(1)
-        brightest = np.partition(grey, int(0.9 * (len(grey) - 1)))[int(0.9 * (len(grey) - 1))]
+        tenth = int(0.9 * (len(grey) - 1))
+        brightest = np.partition(grey, tenth)[tenth]
         paper = f[grey >= brightest].mean(0)
         ink = grey < 0.7 * paper.sum()
         if ink.sum() >= 5:

@@ -138,12 +138,15 @@ class RackReader:
         seen = read_rack(dets, self.bands, self.slot_pixels)  # the detector's own read, to show with the problem
         return RackRead(seen.dets, seen.slots, False, problem), probs
 
+    def _to_photo(self, image: np.ndarray) -> np.ndarray:
+        """The scale (x1 y1 x2 y2) from the camera's pixels, the detector's boxes, to ``image``'s."""
+        return np.array([image.shape[1] / self.intrinsics.width, image.shape[0] / self.intrinsics.height] * 2, np.float32)
+
     def _ink_problem(self, image: np.ndarray, candidates: Detections, boxes: np.ndarray, cards: np.ndarray) -> str | None:
         """What is wrong with a read whose black card has a rank inked as red as the photo's hearts (None: nothing)."""
         seen = boxes >= 0
-        to_photo = np.array([image.shape[1] / self.intrinsics.width, image.shape[0] / self.intrinsics.height] * 2, np.float32)
         redness = np.full(13, np.nan)
-        redness[seen] = rank_redness(image, candidates.boxes[boxes[seen]] * to_photo)
+        redness[seen] = rank_redness(image, candidates.boxes[boxes[seen]] * self._to_photo(image))
         flagged = red_black_reads(cards, redness)
         if not flagged:
             return None
@@ -159,8 +162,7 @@ class RackReader:
             return None
         asked = np.flatnonzero(~agreed(probs, detector_cards, self.config.detector.corner_sure) & (slot_box >= 0))
         seconds = np.zeros_like(probs)
-        to_photo = np.array([image.shape[1] / self.intrinsics.width, image.shape[0] / self.intrinsics.height] * 2, np.float32)
-        seconds[asked] = self.boxes.probabilities(image, candidates.boxes[slot_box[asked]] * to_photo)
+        seconds[asked] = self.boxes.probabilities(image, candidates.boxes[slot_box[asked]] * self._to_photo(image))
         return seconds
 
     def read(self, image: np.ndarray) -> tuple[dict, np.ndarray]:
