@@ -18,6 +18,7 @@ import argparse
 import sys
 import tempfile
 import time
+from collections import Counter
 from dataclasses import replace
 from pathlib import Path
 
@@ -47,6 +48,14 @@ WRONG_READS_SHOWN = 5  # per deck and reader: the detector alone accepts dozens
 def wrong_read_lines(rates: dict) -> str:
     """The first WRONG_READS_SHOWN wrong reads of a reader's rack-read ``rates``, a line each."""
     return "".join(f"\n    accepted a wrong read: {w}" for w in rates["wrong_reads"][:WRONG_READS_SHOWN])
+
+
+def refusal_line(kinds: dict) -> str:
+    """A line of why first photos were refused (``first_refusals``, or their sum over decks), most first."""
+    if not kinds:
+        return ""
+    return "\n    first photos refused: " + "; ".join(f"{n} x {kind}" for kind, n in
+                                                  sorted(kinds.items(), key=lambda item: -item[1]))
 
 
 def deck_spec(name: str, decks_dir: Path) -> str:
@@ -251,18 +260,21 @@ def rack_reads(rack_model: Model, photos: int, seed: int, decks_dir: Path, corne
         readers[f"checked by {also}" + (" and seconded" if boxes else "")] = checked(also, boxes or "off")
     per_deck = max(1, photos // len(HELD_OUT_DECKS))
     totals = {name: np.zeros(3) for name in readers}
+    refusals = {name: Counter() for name in readers}
     for k, name in enumerate(HELD_OUT_DECKS):
         rates = rack_read_rates(readers, per_deck, seed + k, deck=deck_spec(name, decks_dir), progress=False)
         for reader, r in rates.items():
             print(f"  twin rack photos of {name} ({per_deck}, random light), {reader}: first photo "
                   f"{r['first_photo_rate']:.1%}, within 3 {r['within_3_rate']:.1%}, wrong accepted {r['wrong_accepted']}"
                   + (f"; e.g. {r['failures'][0]}" if r["failures"] else "")
-                  + wrong_read_lines(r))
+                  + refusal_line(r["first_refusals"]) + wrong_read_lines(r))
+            refusals[reader].update(r["first_refusals"])
             totals[reader] += [r["first_photo_rate"] * per_deck, r["within_3_rate"] * per_deck, r["wrong_accepted"]]
     n = per_deck * len(HELD_OUT_DECKS)
     for reader, (first, within, wrong) in totals.items():
         print(f"twin rack photos of the held-out decks ({n}), {reader}: 13 cards right from the first photo "
-              f"{first / n:.1%}, within 3 photos {within / n:.1%}, wrong reads accepted {int(wrong)}")
+              f"{first / n:.1%}, within 3 photos {within / n:.1%}, wrong reads accepted {int(wrong)}"
+              + refusal_line(refusals[reader]))
 
 
 if __name__ == "__main__":

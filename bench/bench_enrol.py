@@ -32,7 +32,7 @@ from services.detector.inference import SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_
 from services.detector.service import RackReader
 from sim.photos import write_card_photos
 
-from bench_detector import TRAINED_DECKS, TRAINED_STYLES, deck_spec, map_per_deck, wrong_read_lines
+from bench_detector import TRAINED_DECKS, TRAINED_STYLES, deck_spec, map_per_deck, refusal_line, wrong_read_lines
 
 ROOT = Path(__file__).resolve().parent.parent
 HELD_OUT_DECKS = ("bellot", "nicu", "penguins", "spider", "warwick")
@@ -113,7 +113,7 @@ def main() -> None:
             for reader, rack in rates.items():
                 print(f"  rack photos of {name} ({args.photos}), {reader}: first photo {rack['first_photo_rate']:.1%}, "
                       f"within 3 {rack['within_3_rate']:.1%}, wrong accepted {rack['wrong_accepted']}"
-                      + wrong_read_lines(rack), flush=True)
+                      + refusal_line(rack["first_refusals"]) + wrong_read_lines(rack), flush=True)
 
 
 if __name__ == "__main__":

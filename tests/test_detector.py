@@ -346,4 +346,15 @@ def test_the_rack_read_bench_deals_each_reader_the_same_photos_whichever_readers
     refusing = _Watching()
     rates = rack_read_rates({"refusing": refusing, "reader": beside}, 2, seed=7, progress=False)
     assert len(refusing.seen) == 6 and rates["refusing"]["first_photo_rate"] == 0
+    assert rates["refusing"]["first_refusals"] == {"refused": 2}
     assert beside.seen == alone.seen and len(set(alone.seen)) == len(alone.seen)
+
+
+def test_the_rack_read_bench_counts_alike_refusals_together_whatever_their_slot_cards_and_figures():
+    from services.detector.evaluation import problem_kind
+
+    kinds = {problem_kind(p) for p in ("slot 12: the detector read 10H, the corner check reads JH (0.91 < 0.97 to read it alone)",
+                                       "slot 0: the detector read AC, the corner check reads KC (0.5 < 0.97 to read it alone)")}
+    assert kinds == {"the detector read X, the corner check reads X (X < X to read it alone)"}
+    assert problem_kind("QS read in slots 3 and 7") == "X read in slots X and X"
+    assert problem_kind("slot 4: no corner index found") != problem_kind("slot 4: the corner check is unsure (9H 0.41 < 0.50)")

@@ -3,9 +3,11 @@ and the exact-13 read rate on seeded twin rack photos (filters and acceptance ru
 from __future__ import annotations
 
 import json
+import re
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import cv2
@@ -17,6 +19,13 @@ from .inference import Model
 from .metrics import Evaluator
 
 HOLDOUT_SEED = 777_000  # never used for training data
+_CARD_OR_NUMBER = re.compile(r"\b(?:(?:[2-9]|10|[AJQK])[SHDC]|\d+(?:\.\d+)?)\b")
+
+
+def problem_kind(problem: str) -> str:
+    """A refused read's problem with its slot, cards and figures left out, to count alike ones
+    together: "slot 3: the corner check is unsure (9H 0.91 < 0.97)" -> "the corner check is unsure (X X < X)"."""
+    return _CARD_OR_NUMBER.sub("X", re.sub(r"^slot \d+: ", "", problem))
 
 
 def evaluate_dataset(model: Model, items, confidence: float = 0.1, progress: bool = True) -> dict:
@@ -63,7 +72,8 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
     config's; cards sitting as real ones do; random light and optics with ``light``): how often
     each of ``readers`` (name -> RackReader) reads the 13 cards exactly right from the first
     photo, and within ``attempts`` photos (nudging the camera as the conductor does), and how often
-    it accepted a wrong read (each named: deal, photo, slot, card read, card there). Every reader sees the same photos,
+    it accepted a wrong read (each named: deal, photo, slot, card read, card there), and why it refused
+    first photos (``first_refusals``: :func:`problem_kind` -> count, most first). Every reader sees the same photos,
     and each deal's photos come from its own generator (``seed``, deal number), so a deal is the same
     whichever other readers ran and however many photos they took."""
     from services.core.cell import NUDGES
@@ -75,7 +85,8 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
     config = config or CellConfig()
     faces = resolve_deck(deck or config.sim.deck)
     twin = Twin(config)
-    tallies = {name: {"first": 0, "within": 0, "wrong": 0, "times": [], "failures": [], "wrong_reads": []} for name in readers}
+    tallies = {name: {"first": 0, "within": 0, "wrong": 0, "times": [], "failures": [], "wrong_reads": [],
+                     "first_refusals": Counter()} for name in readers}
     try:
         for k in range(photos):
             rng = np.random.default_rng([seed, k])
@@ -103,7 +114,7 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
     return {name: {"photos": photos, "deck": faces.name, "first_photo_rate": t["first"] / photos,
                    f"within_{attempts}_rate": t["within"] / photos, "wrong_accepted": t["wrong"],
                    "read_ms_median": round(float(np.median(t["times"])) * 1e3, 1), "failures": t["failures"][:10],
-                   "wrong_reads": t["wrong_reads"]}
+                   "wrong_reads": t["wrong_reads"], "first_refusals": dict(t["first_refusals"].most_common())}
             for name, t in tallies.items()}
 
 
@@ -113,6 +124,8 @@ def _score_deal(reader, shot, truth: dict, attempts: int, tally: dict, deal: int
         reply, _ = reader.read(shot(attempt))
         tally["times"].append(time.perf_counter() - t)
         if not reply["ok"]:
+            if attempt == 0:
+                tally["first_refusals"][problem_kind(reply["problem"])] += 1
             if attempt == attempts - 1:
                 tally["failures"].append(reply["problem"])
             continue
