@@ -206,8 +206,11 @@ class DetectorConfig:
     seconded_alone: Fraction = 0.94
     seconded_veto: Fraction = 0.05
     # where the corner classifier reads a card against the detector and the box classifier reads yet
-    # another at least this sure, the slot is not read (1: only a certain box read stops it)
-    box_objects: Fraction = 0.7
+    # another at least this sure, the slot is not read (1: only a certain box read stops it). Off by
+    # default: at 0.7 it refused 15 first photos of 2,000 held-out ones, each read right by the corner
+    # classifier (0.98-1.00; the box classifier 0.71-0.85), and no wrong one; its one catch (session 19)
+    # suit_alone now refuses as well (MODEL_CARD.md, session 22)
+    box_objects: Fraction = 1.0
     # a card read against the detector with the detector's rank in another suit needs the corner
     # classifier at least this sure: the small suit signs of an index are where the classifiers err
     # alike (a spider JS read as JC at 0.988, the box classifier 0.91; MODEL_CARD.md, session 20);
