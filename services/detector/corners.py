@@ -62,8 +62,8 @@ BOX_VIEW = VIEWS["box"]
 # one net a view (``detector.corners = "cards-corners"``)
 SHIPPED_CORNERS = Path(__file__).with_name("weights") / "cards-corners.onnx"
 # the default: three index nets and two face nets; with the zoomed second looks (``zoomed_looks``)
-# and the box classifier's seconding, 97.7 % of 1,000 held-out photos read from the first photo and
-# 99.8 % within three (MODEL_CARD.md, session 20; two nets a view, session 15's, 96.8 / 99.7)
+# and the box classifier's seconding, 98.0 % of 1,000 held-out photos read from the first photo and
+# 99.9 % within three (MODEL_CARD.md, session 22; two nets a view, session 15's, 96.8 / 99.7 on other deals)
 SHIPPED_ENSEMBLE = SHIPPED_CORNERS.with_name("cards-corners-ensemble.onnx")
 
 
