@@ -167,8 +167,6 @@ class RackReader:
 
     def read(self, image: np.ndarray) -> tuple[dict, np.ndarray]:
         started = time.perf_counter()
-        sx = self.intrinsics.width / image.shape[1]
-        sy = self.intrinsics.height / image.shape[0]
         dets = self.detect(image)
         corner_probs = None
         if self.corner_classifier is None:
@@ -190,8 +188,8 @@ class RackReader:
         cards.sort(key=lambda c: c["slot"])
         reply = {"ok": result.ok, "cards": cards, "problem": result.problem,
                  "ms": round((time.perf_counter() - started) * 1e3, 1)}
-        scale_back = np.array([1 / sx, 1 / sy, 1 / sx, 1 / sy])
-        return reply, annotate(image, [{**c, "box": (np.array(c["box"]) * scale_back).tolist()} for c in cards],
+        to_photo = self._to_photo(image)
+        return reply, annotate(image, [{**c, "box": (np.array(c["box"]) * to_photo).tolist()} for c in cards],
                                result.problem)
 
 
