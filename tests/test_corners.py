@@ -339,3 +339,25 @@ def test_second_looks_are_bounded_zooms_named_at_load(tmp_path):
     path.write_text("[detector]\ncorner_zooms = [1.15, 3.0]\n")
     with pytest.raises(ConfigError, match=r"detector\.corner_zooms\[1\]"):
         load_config(path)
+
+
+def test_training_glare_is_sized_as_on_the_rack_photo_crosses_the_crop_and_comes_to_its_share_of_crops(tmp_path):
+    from services.core import optics
+    from services.detector.cornertrain import CornerSettings, augment, photo_frame, train_corners
+
+    dark = np.full((72, 48, 3), 40, np.uint8)  # an index crop: the photo's own scale
+    assert photo_frame(INDEX_VIEW) == (1280, 960) and photo_frame(VIEWS["face"])[0] < 1280
+    on_photo = [optics.glare(np.random.default_rng(s), dark, photo_frame(INDEX_VIEW)) for s in range(40)]
+    on_crop = [optics.glare(np.random.default_rng(s), dark) for s in range(40)]
+    washed = [float((g > 120).mean()) for g in on_photo]
+    # a lamp's highlight is tens of photo pixels across: it always crosses the crop, often most of it;
+    # sized to the crop itself it is a speck
+    assert min(float(np.abs(g.astype(int) - dark).mean()) for g in on_photo) > 0
+    assert np.median(washed) > 0.3 and max(float((g > 120).mean()) for g in on_crop) < 0.1
+    crops = np.repeat(dark[None], 200, 0)
+    share = [float((augment(crops, np.random.default_rng(2), glare=g, frame=photo_frame(INDEX_VIEW)).numpy().mean((1, 2, 3))
+                    > 0.35).mean()) for g in (0.0, 0.3)]
+    assert share[0] == 0 and 0.1 < share[1] < 0.4
+    with pytest.raises(ConfigError, match="--glare 1.5"):
+        train_corners(CornerSettings(train=[], val=[], out=str(tmp_path / "run"), glare=1.5), log=lambda *_: None)
+    assert not (tmp_path / "run").exists()

@@ -51,11 +51,16 @@ def shadow(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
     return (img.astype(np.float32) * (1 - depth * mask)[..., None]).astype(np.uint8)
 
 
-def glare(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
+def glare(rng: np.random.Generator, img: np.ndarray, frame: tuple[float, float] | None = None) -> np.ndarray:
+    """``frame``: where ``img`` is a crop of a photo, the photo's (w, h) in the crop's pixels; the
+    highlight is then sized as on the photo and placed to cross the crop (often wider than it)."""
     h, w = img.shape[:2]
     mask = np.zeros((h, w), np.float32)
-    centre = (int(rng.uniform(0, w)), int(rng.uniform(0, h)))
-    axes = (int(rng.uniform(0.03, 0.15) * w), int(rng.uniform(0.02, 0.08) * h))
+    at = rng.uniform(0, 1, 2)
+    fw, fh = frame or (w, h)
+    axes = (int(rng.uniform(0.03, 0.15) * fw), int(rng.uniform(0.02, 0.08) * fh))
+    reach = min(axes) // 2 if frame else 0  # the centre this near the crop: its inner disc crosses it
+    centre = tuple(int(v) for v in -reach + at * (np.array([w, h]) + 2 * reach))
     cv2.ellipse(mask, centre, axes, rng.uniform(0, 180), 0, 360, 1.0, -1)
     soft = max(3, int(axes[1]) | 1)
     mask = cv2.GaussianBlur(mask, (soft, soft), 0) * rng.uniform(0.4, 1.0)

@@ -168,7 +168,7 @@ def _corners(args) -> int:
         settings = CornerSettings(train=args.data, val=args.val or [], out=args.out, epochs=args.epochs, lr=args.lr,
                                   seed=args.seed, width=args.width, init=args.init, member=args.member,
                                   minutes=args.minutes or 0.0,
-                                  zoom=args.zoom, extra={"command": " ".join(sys.argv)})
+                                  zoom=args.zoom, glare=args.glare, extra={"command": " ".join(sys.argv)})
     return _report(train_corners(settings))
 
 
@@ -272,6 +272,9 @@ def _command(argv: list) -> int:
     p.add_argument("--resume", metavar="LAST_PT", help="train: go on with a stopped run")
     p.add_argument("--minutes", type=float, help="train: wall-time budget of the steps")
     p.add_argument("--zoom", type=float, default=1.1, help="train: scale the crops by up to this much either way")
+    p.add_argument("--glare", type=float, default=0.0,
+                   help="train: the share of crops given a highlight as the rack photo's, on the fly (the shipped "
+                        "face nets: 0.2)")
     args = parser.parse_args(argv)
     try:
         return {"synth": _synth, "enrol": _enrol, "train": _train, "eval": _eval, "export": _export,

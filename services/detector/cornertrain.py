@@ -22,10 +22,12 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from services.core import optics
 from services.core.cards import DETECTOR_CLASSES, parse_card
+from services.core.config import Intrinsics
 from services.core.errors import ConfigError
 from .cornerdata import crops_view, load_corner_crops
-from .corners import INDEX_VIEW, VIEWS, probability
+from .corners import INDEX_VIEW, VIEWS, View, probability
 from .model import card_probabilities, conv
 from .train import _lr_at, update_ema, write_logs, write_metadata
 
@@ -51,6 +53,9 @@ class CornerSettings:
     resume: str | None = None
     minutes: float = 0.0  # wall-time budget of the steps
     zoom: float = 1.1  # crops are scaled by up to this much either way (a deck's index larger or smaller)
+    # the share of crops given a highlight as the rack photo's (optics.glare), on the fly: the shipped
+    # ensemble's face nets were fine-tuned at 0.2, its index nets not (MODEL_CARD.md, session 23)
+    glare: float = 0.0
     extra: dict = field(default_factory=dict)
 
 
@@ -169,9 +174,18 @@ def combine_corners(paths, out: str | Path, alone: float | None = None, suit: fl
 
 
 # --- data ------------------------------------------------------------------------------------
-def augment(crops: np.ndarray, rng: np.random.Generator, zoom: float = 1.1) -> torch.Tensor:
+def photo_frame(view: View) -> tuple[float, float]:
+    """The rack photo's (w, h) in pixels of ``view``'s crops: the index view is cut at about the
+    photo's own scale, the box view about boxes of the index's size."""
+    scale = view.px_per_mm / INDEX_VIEW.px_per_mm if view.size_mm[0] else 1.0
+    return Intrinsics().width * scale, Intrinsics().height * scale
+
+
+def augment(crops: np.ndarray, rng: np.random.Generator, zoom: float = 1.1, glare: float = 0.0,
+            frame: tuple[float, float] | None = None) -> torch.Tensor:
     """A batch of uint8 BGR crops as RGB tensors in [0, 1], each shifted, scaled (by up to
-    ``zoom`` either way), lit and noised."""
+    ``zoom`` either way), a ``glare`` share of them under a highlight sized to the photo ``frame``
+    (a glossy card under a lamp: the twin's photos show it, its crops seldom), lit and noised."""
     h, w = crops.shape[1:3]
     out = np.empty((len(crops), h, w, 3), np.float32)
     for k, crop in enumerate(crops):
@@ -181,6 +195,8 @@ def augment(crops: np.ndarray, rng: np.random.Generator, zoom: float = 1.1) -> t
         img = cv2.warpAffine(crop, matrix, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         if rng.random() < 0.3:
             img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 1.0))
+        if glare and rng.random() < glare:
+            img = optics.glare(rng, img, frame)
         x = img.astype(np.float32) / 255.0
         x = (x - x.mean()) * rng.uniform(0.7, 1.3) + x.mean() * rng.uniform(0.7, 1.3)  # contrast, brightness
         x *= rng.uniform(0.9, 1.1, 3)  # white balance
@@ -211,6 +227,8 @@ def score(net: nn.Module, crops: np.ndarray, classes: np.ndarray, sure: float = 
 
 # --- the loop --------------------------------------------------------------------------------
 def train_corners(s: CornerSettings, log=print) -> dict:
+    if not 0 <= s.glare <= 1:
+        raise ConfigError(f"--glare {s.glare}: the share of crops given a highlight is from 0 to 1")
     torch.manual_seed(s.seed)
     torch.set_num_threads(s.threads)
     out = Path(s.out)
@@ -252,7 +270,7 @@ def train_corners(s: CornerSettings, log=print) -> dict:
             progress = max(step / total, (time.time() - started) / budget_s if budget_s else 0.0)
             for g in opt.param_groups:
                 g["lr"] = _lr_at(step, progress, s.lr, warmup=FINETUNE_WARMUP if s.init else min(200, total // 10))
-            rank, suit = net(augment(crops[idx], rng, s.zoom))
+            rank, suit = net(augment(crops[idx], rng, s.zoom, s.glare, photo_frame(view)))
             y = labels[idx]
             loss = F.cross_entropy(rank, y[:, 0], label_smoothing=0.05) + F.cross_entropy(suit, y[:, 1], label_smoothing=0.05)
             opt.zero_grad()
