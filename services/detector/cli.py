@@ -273,8 +273,7 @@ def _command(argv: list) -> int:
     p.add_argument("--minutes", type=float, help="train: wall-time budget of the steps")
     p.add_argument("--zoom", type=float, default=1.1, help="train: scale the crops by up to this much either way")
     p.add_argument("--glare", type=float, default=0.0,
-                   help="train: the share of crops given a highlight as the rack photo's, on the fly (the shipped "
-                        "face nets: 0.2)")
+                   help="train: the share of crops given a highlight as the rack photo's, on the fly (default 0: none)")
     args = parser.parse_args(argv)
     try:
         return {"synth": _synth, "enrol": _enrol, "train": _train, "eval": _eval, "export": _export,

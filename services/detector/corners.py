@@ -10,9 +10,10 @@ placed by the geometry, registered on the photo by the detector's own boxes (the
 from where the slots' indices should appear), so a nudged photo pose or a deck whose index sits a
 little off the nominal place still gives the index view its index in the middle of its crop.
 
-Each view is read by an ensemble of nets trained apart (two in the shipped file). The first net of
-each view reads every slot; the others only the slots where those and the detector do not
-already agree surely (``detector.corner_settled``), which keeps the read within its time.
+Each view is read by an ensemble of nets trained apart (the shipped file: three index nets, two
+face nets). The first net of each view reads every slot; the others only the slots where those and
+the detector do not already agree surely (``detector.corner_settled``), which keeps the read within
+its time.
 """
 from __future__ import annotations
 

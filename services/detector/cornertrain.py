@@ -53,8 +53,8 @@ class CornerSettings:
     resume: str | None = None
     minutes: float = 0.0  # wall-time budget of the steps
     zoom: float = 1.1  # crops are scaled by up to this much either way (a deck's index larger or smaller)
-    # the share of crops given a highlight as the rack photo's (optics.glare), on the fly: the shipped
-    # ensemble's face nets were fine-tuned at 0.2, its index nets not (MODEL_CARD.md, session 23)
+    # the share of crops given a highlight as the rack photo's (optics.glare), on the fly (face nets
+    # fine-tuned at 0.2 read more first photos and accepted more wrong ones: MODEL_CARD.md, session 23)
     glare: float = 0.0
     extra: dict = field(default_factory=dict)
 
