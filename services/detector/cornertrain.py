@@ -258,6 +258,7 @@ def train_corners(s: CornerSettings, log=print) -> dict:
     started, budget_s, step = time.time() - elapsed, s.minutes * 60, first * steps
     total = steps * s.epochs
     labels = torch.from_numpy(np.stack([_RANK_OF[classes], _SUIT_OF[classes]], 1))
+    frame = photo_frame(view)
     for epoch in range(first, s.epochs):
         rng = np.random.default_rng([s.seed, epoch])
         order = rng.permutation(len(crops))
@@ -270,7 +271,7 @@ def train_corners(s: CornerSettings, log=print) -> dict:
             progress = max(step / total, (time.time() - started) / budget_s if budget_s else 0.0)
             for g in opt.param_groups:
                 g["lr"] = _lr_at(step, progress, s.lr, warmup=FINETUNE_WARMUP if s.init else min(200, total // 10))
-            rank, suit = net(augment(crops[idx], rng, s.zoom, s.glare, photo_frame(view)))
+            rank, suit = net(augment(crops[idx], rng, s.zoom, s.glare, frame))
             y = labels[idx]
             loss = F.cross_entropy(rank, y[:, 0], label_smoothing=0.05) + F.cross_entropy(suit, y[:, 1], label_smoothing=0.05)
             opt.zero_grad()
