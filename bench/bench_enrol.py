@@ -3,7 +3,8 @@ phone photos (one card a photo, random light and pose), fine-tune the shipped re
 the corner classifier and the box classifier on it within a wall-time budget, then print mAP@0.5
 (alone and with the second stage) and the corner classifier's accuracy before and after on fresh
 data of that deck and of the known decks, the enrolment's accuracy (face corners, index boxes),
-and the rack reads of that deck before and after the swap (the same photos). The mAP is also measured on more fresh scenes than the
+and the rack reads of that deck before and after the swap (the same photos; after, also with the
+enrolled faces as a third reader, as ``poker-robot enrol`` loads them). The mAP is also measured on more fresh scenes than the
 fine-tune's own figures (80 a set, which vary by 0.01-0.02 from one set to the next): of the deck's
 own faces, and of each base deck. The fine-tune replays the decks the shipped model was trained on
 (from --decks-dir; --shipped-replay: only those a user's machine has, the shipped decks and the drawn
@@ -108,7 +109,9 @@ def main() -> None:
             readers = {"before, with the corner check": RackReader(config, Model(SHIPPED_DECKS_RACK_MODEL)),
                        "after, detector alone": RackReader(replace(config, detector=replace(config.detector, corners="off")),
                                                            Model(r["rack_onnx"])),
-                       "after, with the corner check": RackReader(swapped, Model(r["rack_onnx"]))}
+                       "after, with the corner check": RackReader(swapped, Model(r["rack_onnx"])),
+                       "after, with the corner check and the enrolled faces (what poker-robot enrol loads)": RackReader(
+                           replace(swapped, detector=replace(swapped.detector, deck=str(deck_dir))), Model(r["rack_onnx"]))}
             rates = rack_read_rates(readers, args.photos, args.seed + 100 + k, deck=str(source), progress=False)
             for reader, rack in rates.items():
                 print(f"  rack photos of {name} ({args.photos}), {reader}: first photo {rack['first_photo_rate']:.1%}, "

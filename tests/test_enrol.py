@@ -295,6 +295,26 @@ def test_a_box_classifier_is_swapped_only_when_it_is_one(detector, tmp_path):
     assert detector[1].state("detector")["corners"] == str(SHIPPED_ENSEMBLE)  # the corner classifier stays
 
 
+def test_the_cells_deck_is_loaded_only_when_it_is_a_deck_folder_and_then_reads_the_slots(detector, tmp_path):
+    from services.core.errors import RemoteError
+    from services.core.zservice import Binary
+
+    client = detector[1]
+    jpeg, cards = _rack_jpeg()
+    assert client.call("detector", "detect", Binary(jpeg), timeout=30)["ok"] and client.state("detector")["deck"] == "unknown"
+    bad = tmp_path / "half-a-deck"
+    bad.mkdir()
+    (bad / "AS.png").write_bytes(b"not an image")
+    with pytest.raises(RemoteError) as err:
+        client.call("detector", "load", {"deck": str(bad)}, timeout=30)
+    assert err.value.code == "bad_config" and str(bad) in err.value.message
+    assert client.state("detector")["deck"] == "unknown"  # nothing changed
+    knoll = resolve_deck("knoll").source
+    reply = client.call("detector", "load", {"deck": knoll}, timeout=30)
+    assert reply["deck"] == knoll == client.state("detector")["deck"] and reply["cards"] == cards
+    assert [c["card"] for c in client.call("detector", "detect", Binary(jpeg), timeout=30)["cards"]] == cards
+
+
 def test_the_cell_enrols_its_own_deck_fine_tunes_on_it_and_loads_the_new_models(tmp_path):
     from contextlib import ExitStack
     from dataclasses import replace
@@ -320,7 +340,7 @@ def test_the_cell_enrols_its_own_deck_fine_tunes_on_it_and_loads_the_new_models(
     assert said[0].startswith("set 1 of 4:") and " ".join(map(str, SETS[0])) in said[0]
     assert all(state["where"] == "play" for state in world.values())  # the last set was played out of the rack
     assert detector["model"] == report["rack_onnx"] and detector["corners"] == report["corners_onnx"]
-    assert detector["boxes"] == report["boxes_onnx"]
+    assert detector["boxes"] == report["boxes_onnx"] and Path(detector["deck"]) == tmp_path / "cell-deck"
     assert Model(report["rack_onnx"]).meta["blend"] == str(BLEND) == "0.5"  # taken half-way back to the base
     assert report["loaded"]["checked"] == 4 and rack_photo_path(tmp_path / "cell-deck", 3).exists()
     deck, truth = load_deck_folder(tmp_path / "cell-deck"), resolve_deck("sylly")

@@ -146,8 +146,8 @@ def enrol(args) -> int:
 def enrol_deck(client: Client, config: CellConfig, out: Path, minutes: float, model: str | None = None,
                log=print, **finetune) -> dict:
     """Enrol the cell's deck into ``out``, fine-tune the detector, the corner classifier and the box
-    classifier on it (into ``out``-models), and load the three into the running detector; returns the
-    fine-tune's report."""
+    classifier on it (into ``out``-models), and load the three into the running detector with the
+    deck's faces (a third reader of the slots); returns the fine-tune's report."""
     from services.detector.finetune import finetune_on_deck, report_lines
     from services.detector.inference import SHIPPED_DECKS_MODEL
     from .enrol import SETS, enrol_cell, rack_photo_path
@@ -161,11 +161,12 @@ def enrol_deck(client: Client, config: CellConfig, out: Path, minutes: float, mo
     for line in report_lines(report):
         log(line)
     loaded = client.call("detector", "load", {"model": report["rack_onnx"], "corners": report["corners_onnx"],
-                                              "boxes": report["boxes_onnx"],
+                                              "boxes": report["boxes_onnx"], "deck": str(deck),
                                               "check_photos": [str(rack_photo_path(deck, k)) for k in range(len(SETS))]},
                          timeout=120)
-    log(f"the detector now reads with {loaded['model']}, {loaded['corners']} and {loaded['boxes']} (checked on the "
-        f"{loaded['checked']} rack photos)")
+    log(f"the detector now reads with {loaded['model']}, {loaded['corners']}, {loaded['boxes']} and the faces of "
+        f"{loaded['deck']} (checked on the {loaded['checked']} rack photos); to keep them after a restart, set "
+        f"detector.model, detector.corners, detector.boxes and detector.deck to these in the cell's config")
     return {**report, "loaded": loaded}
 
 

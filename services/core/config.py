@@ -219,6 +219,10 @@ class DetectorConfig:
     # a slot read as a black suit is refused where its rank is inked as red as the photo's hearts
     # (corners.INK_GAP; off: false)
     ink_check: bool = True
+    # the deck the cell plays with, where it knows it: a deck folder (an enrolment's, or any in the
+    # layout of services/core/decks.py); its faces read each slot as well (services/detector/faces.py).
+    # "" = an unknown deck
+    deck: str = ""
     # The rows of the rack's visible corner indices in the photo, as [y_min, y_max] pixel bands.
     y_bands: tuple[tuple[float, float], ...] = ()
     annotated_dir: str = "runs/detector"

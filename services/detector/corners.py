@@ -306,7 +306,8 @@ class Seconded:
 
 def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure: float,
               alone: float = 1.0, veto: float = 1.0, seconds: np.ndarray | None = None,
-              seconded: Seconded = Seconded(), suit: float = 0.0) -> tuple[np.ndarray, np.ndarray, str | None]:
+              seconded: Seconded = Seconded(), suit: float = 0.0,
+              faces: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, str | None]:
     """The corner classifier reads each slot: its best card, taken where the detector's own (most
     confident) card at that corner is the same and the classifier at least ``sure``; else alone,
     when at least ``alone`` probable (``alone`` 1: never) and, where the detector read another
@@ -317,10 +318,19 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
     slots (REGISTERED_SLOTS). Returns per slot (13, slot order) the card and the detector's most
     confident box there (-1 where it found none), and None, or what was wrong. A card read against the
     detector is refused where the box classifier surely reads another (``seconded.objects``), and one
-    of the detector's rank in another suit needs the classifier at least ``suit`` sure."""
+    of the detector's rank in another suit needs the classifier at least ``suit`` sure. Where the
+    deck's own faces read a slot surely (``faces``: per slot a card or -1; :mod:`.faces`), the
+    classifier's card must be theirs, and is then read as if the detector had read it too. They
+    never read a card alone: sure faces read a 10D as a 10H against a classifier that was right
+    (MODEL_CARD.md, session 24)."""
     cards, (boxes, detector_cards) = probs.argmax(1), slot_boxes(candidates, slots)
     registered = len(np.unique(slots)) >= REGISTERED_SLOTS
     confirmed = agreed(probs, detector_cards, sure)
+    if faces is not None:
+        for slot in np.flatnonzero((faces >= 0) & (faces != cards)):
+            return cards, boxes, (f"slot {slot}: the deck's own faces read {DETECTOR_CLASSES[faces[slot]]}, the corner "
+                                  f"check reads {DETECTOR_CLASSES[cards[slot]]} ({probs[slot, cards[slot]]:.2f})")
+        confirmed |= agreed(probs, faces, sure)
     for slot in np.flatnonzero(~confirmed):
         best, seen = int(cards[slot]), int(detector_cards[slot])
         p = float(probs[slot, best])

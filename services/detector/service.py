@@ -18,6 +18,7 @@ from services.core.cards import DETECTOR_CLASSES
 from services.core.cell import Geometry
 from services.core.cli import run_service
 from services.core.config import CellConfig
+from services.core.decks import resolve_deck
 from services.core.errors import BadRequest, DetectionFailed
 from services.core.zservice import Binary, Client, Service
 from .annotate import annotate
@@ -25,6 +26,7 @@ from .boxes import SHIPPED_BOXES, BoxClassifier
 from .corners import (SHIPPED_ENSEMBLE, CornerClassifier, RackCorners, Seconded, agreed, arbitrate, rank_redness,
                       red_black_reads, registration, slot_boxes, zoomed_looks)
 from .decode import Detections
+from .faces import FaceReader
 from .filters import RackRead, assign_slots, in_bands, one_per_corner, read_rack
 from .inference import SHIPPED_DECKS_RACK_MODEL, Model
 
@@ -46,12 +48,13 @@ def row_strips(bands, height: float, margin: float = STRIP_MARGIN) -> list[tuple
 
 class RackReader:
     """Model + the paper's filters + the cell geometry + the corner classifier (seconded by the
-    box classifier): a rack photo in, the 13 cards out.
+    box classifier, and by the deck's own faces where the cell knows its deck): a rack photo in,
+    the 13 cards out.
     Only the rows' strips of the photo go to the model, stacked into one image: the rest of
     the photo holds no index the filters would keep."""
 
     def __init__(self, config: CellConfig, model: Model | None = None, corners: CornerClassifier | None = None,
-                 boxes: BoxClassifier | None = None):
+                 boxes: BoxClassifier | None = None, faces: FaceReader | None = None):
         self.config = config
         settings = config.detector
         self.model = model or Model(settings.model or SHIPPED_DECKS_RACK_MODEL, runtime=settings.runtime)
@@ -74,6 +77,8 @@ class RackReader:
         rows = config.calibration.camera_to_base
         self.camera_to_base = np.array(rows) if rows else None
         self.intrinsics = intrinsics
+        self.faces = faces or (FaceReader(resolve_deck(settings.deck), geometry, intrinsics)
+                               if settings.deck and self.corner_classifier else None)
         self.strips = row_strips(self.bands, intrinsics.height)
 
     def detect(self, image: np.ndarray) -> Detections:
@@ -111,7 +116,8 @@ class RackReader:
         slots = assign_slots(candidates, self.slot_pixels)
         corners = one_per_corner(candidates)
         centres = (corners.boxes[:, :2] + corners.boxes[:, 2:]) / 2
-        offset = registration(centres, assign_slots(corners, self.slot_pixels), self.slot_pixels)
+        corner_slots = assign_slots(corners, self.slot_pixels)
+        offset = registration(centres, corner_slots, self.slot_pixels)
         settings = self.config.detector
         slot_box, detector_cards = slot_boxes(candidates, slots)
         probs = self.corner_classifier.probabilities(  # slots the first nets and the detector agree on, surely
@@ -121,9 +127,11 @@ class RackReader:
         if len(contested) and settings.corner_zooms:  # a second look at the slots the detector does not confirm
             probs[contested] = zoomed_looks(self.corner_classifier, self.views, image, offset, contested,
                                             probs[contested], settings.corner_zooms)
+        faces = None if self.faces is None else self.faces.sure_reads(
+            image, centres, corner_slots, probs.argmax(1), agreed(probs, detector_cards, settings.corner_sure))
         cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, self.corner_alone,
                                          settings.corner_veto, self._seconds(image, candidates, slot_box, detector_cards, probs),
-                                         self.seconded, self.suit_alone)
+                                         self.seconded, self.suit_alone, faces)
         if problem is None and settings.ink_check:
             problem = self._ink_problem(image, candidates, boxes, cards)
         if problem is None:  # each card in the detector's box, or the crop's where it found none
@@ -198,6 +206,7 @@ class LoadRequest:
     model: str = ""  # an ONNX detector the service can read ("": keep the one in use)
     corners: str = ""  # an ONNX corner classifier ("": keep the one in use)
     boxes: str = ""  # an ONNX box classifier, the detector's second stage ("": keep the one in use)
+    deck: str = ""  # the cell's deck folder, whose faces read the slots as well ("": keep the one in use, if any)
     check_photo: str | None = None  # an image to read with them first (default: the last rack photo)
     # or several (an enrolment's rack photos): the new models must read every one the models in use read
     check_photos: tuple[str, ...] = ()
@@ -221,7 +230,8 @@ class DetectorService:
         classifier = self.reader.corner_classifier
         return {"model": str(self.reader.model.path), "input": list(self.reader.model.input_hw),
                 "corners": str(classifier.path) if classifier else "off",
-                "boxes": str(self.reader.boxes.path) if self.reader.boxes else "off"}
+                "boxes": str(self.reader.boxes.path) if self.reader.boxes else "off",
+                "deck": self.reader.faces.deck.source if self.reader.faces else "unknown"}
 
     def _check_photos(self, request: LoadRequest) -> list[np.ndarray]:
         photos = []
@@ -233,26 +243,29 @@ class DetectorService:
         return photos or ([self.last_photo] if self.last_photo is not None else [])
 
     def load(self, request: LoadRequest) -> dict:
-        """Load the new detector, corner classifier and/or box classifier, read the check photos
-        with them, and only then use them: one check photo must be read; of several, every one the
-        models in use read (and at least one)."""
-        if not (request.model or request.corners or request.boxes):
-            raise BadRequest("load needs a model (a detector ONNX file), corners (a corner classifier ONNX file) "
-                             "or boxes (a box classifier ONNX file)")
+        """Load the new detector, corner classifier, box classifier and/or deck faces, read the
+        check photos with them, and only then use them: one check photo must be read; of several,
+        every one the models in use read (and at least one)."""
+        asked = request.model or request.corners or request.boxes or request.deck
+        if not asked:
+            raise BadRequest("load needs a model (a detector ONNX file), corners (a corner classifier ONNX file), "
+                             "boxes (a box classifier ONNX file) or deck (a deck folder)")
         photos = self._check_photos(request)
         settings = self.config.detector  # a bad file below: bad_config, nothing changed
         model = Model(request.model, runtime=settings.runtime) if request.model else self.reader.model
         corners = (CornerClassifier(request.corners, settings.corner_runtime) if request.corners
                    else self.reader.corner_classifier)
         boxes = BoxClassifier(request.boxes, settings.corner_runtime) if request.boxes else self.reader.boxes
-        reader = RackReader(self.config, model, corners, boxes)
+        faces = (FaceReader(resolve_deck(request.deck), Geometry(self.config.cell), self.config.camera.intrinsics)
+                 if request.deck else self.reader.faces)
+        reader = RackReader(self.config, model, corners, boxes, faces)
         blank = np.zeros((self.config.camera.intrinsics.height, self.config.camera.intrinsics.width, 3), np.uint8)
         checks = [reader.read(photo)[0] for photo in photos] or [reader.read(blank)[0]]
         needed = [True] * len(photos) if len(photos) == 1 else [self.reader.read(photo)[0]["ok"] for photo in photos]
         failed = [k for k, (check, need) in enumerate(zip(checks, needed)) if need and not check["ok"]]
         if photos and (failed or not any(c["ok"] for c in checks)):
             k = failed[0] if failed else 0
-            raise DetectionFailed(f"{request.model or request.corners or request.boxes} could not read check photo {k + 1} of "
+            raise DetectionFailed(f"{asked} could not read check photo {k + 1} of "
                                   f"{len(photos)} ({checks[k]['problem']}); the models in use stay")
         self.reader = reader
         self.service.update_state(**self._models())

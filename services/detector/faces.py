@@ -1,0 +1,148 @@
+"""A third reader for a deck the cell knows (``detector.deck``: an enrolment's deck folder): each
+rack slot's visible upper part matched against the deck's own 52 faces.
+
+The nets read a card from its index and the pips near it; a deck's own faces hold the whole upper
+part of each card, so a slot whose index a lamp's highlight washed out is still matched by its pips
+and picture, and a suit the nets and the detector agree on wrongly is matched against the same
+rank's other suits. Each face is matched both ways up: an enrolment turns a face upright by its
+index, which a deck printed with the same index in opposite corners shows either way up, and a
+player may put a card in the box either way up too (a court picture that is not double-headed
+then shows its other half). Each crop and face is taken off its smooth shading first (a high pass),
+so the light on the rack and the light of the enrolment's photos cancel.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from services.core.cards import DETECTOR_CLASSES, parse_card
+from services.core.cell import CARD_H, CARD_W, Geometry
+from services.core.config import Intrinsics
+from services.core.decks import Deck
+from .corners import RackCorners, View, registration
+
+PX_PER_MM = 1.14  # the face view's scale: the pips and the picture, not the glyphs' strokes
+# how far each way (crop pixels) a face is looked for about where the slot's own index box puts it,
+# and about where the photo's other boxes put it where the detector found none there: a card sits
+# up to 4 mm off its slot's place (nicu rack photos: boxes 9 camera pixels off the photo's median)
+SEARCH_PX, WIDE_SEARCH_PX = 3, 6
+HIGH_PASS_MM = 3.0
+# the card's part above any rack's board (mm in the card's frame), less a millimetre at its edges
+TOP, BOTTOM, INSET = CARD_H / 2 - 1.0, -5.0, 1.0
+# how far the best face's correlation must lead the next card's for the faces to read a slot (the
+# classifier's card must then be theirs): on 5,850 slots of 450 nicu rack photos under random light
+# (150 deals, each from all three photo poses), faces from its enrolment, 80 % of the slots led by
+# this much and 1 of them wrongly; by 0.02, 95 % and 22 wrongly (MODEL_CARD.md, session 24)
+SURE_LEAD = 0.05
+
+
+def _high_pass(image: np.ndarray) -> np.ndarray:
+    f = image.astype(np.float32)
+    return f - cv2.GaussianBlur(f, (0, 0), HIGH_PASS_MM * PX_PER_MM)
+
+
+def _normalised(images: np.ndarray) -> np.ndarray:
+    """[N, D]: each image less its channels' means, over its norm (rows of normalised correlation)."""
+    f = images.reshape(len(images), -1, images.shape[-1])
+    f = f - f.mean(1, keepdims=True)
+    f = f.reshape(len(images), -1)
+    return f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-6)
+
+
+def _window_norms(image: np.ndarray, h: int, w: int) -> np.ndarray:
+    """[places]: for each (h, w) window of ``image`` (row-major places), its norm about its channels' means."""
+    def sums(a):
+        s = cv2.integral(a)  # [H + 1, W + 1, C]
+        return s[h:, w:] - s[:-h, w:] - s[h:, :-w] + s[:-h, :-w]
+    total, squares = sums(image), sums(image * image)
+    return np.sqrt(np.maximum(squares - total * total / (h * w), 0).sum(-1)).ravel() + 1e-6
+
+
+def _upper_parts(deck: Deck) -> np.ndarray:
+    """[52, 2, h, w, 3] per card (DETECTOR_CLASSES order): the upper part of its face and of its
+    face turned over, each at PX_PER_MM, high-passed."""
+    size = (round((CARD_W - 2 * INSET) * PX_PER_MM), round((TOP - BOTTOM) * PX_PER_MM))
+    parts = []
+    for name in DETECTOR_CLASSES:
+        image = deck.face(parse_card(name)).image
+        sx, sy = image.shape[1] / CARD_W, image.shape[0] / CARD_H
+        rows = slice(round((CARD_H / 2 - TOP) * sy), round((CARD_H / 2 - BOTTOM) * sy))
+        cols = slice(round(INSET * sx), round((CARD_W - INSET) * sx))
+        parts.append([_high_pass(cv2.resize(face[rows, cols], size, interpolation=cv2.INTER_AREA))
+                      for face in (image, cv2.rotate(image, cv2.ROTATE_180))])
+    return np.array(parts)
+
+
+def _view(search: int) -> View:
+    """The crop a face is looked for in: the card's part above the board, ``search`` pixels more each way."""
+    margin = search / PX_PER_MM
+    width, height = CARD_W - 2 * INSET + 2 * margin, TOP - BOTTOM + 2 * margin
+    return View("faces", (0.0, (TOP + BOTTOM) / 2), (width, height), (round(width * PX_PER_MM), round(height * PX_PER_MM)))
+
+
+def index_centre_mm(deck: Deck) -> np.ndarray:
+    """The median centre of the deck's top-left index boxes (x, y, 0 mm in the card's frame)."""
+    x1, y1, x2, y2 = np.median([deck.index_box_fraction(card) for card in deck.faces], 0)
+    return np.array([((x1 + x2) / 2 - 0.5) * CARD_W, (0.5 - (y1 + y2) / 2) * CARD_H, 0.0])
+
+
+class FaceReader:
+    """The deck's faces against each slot of a rack photo taken at the photo pose."""
+
+    def __init__(self, deck: Deck, geometry: Geometry, intrinsics: Intrinsics):
+        self.deck = deck
+        self.views = {search: RackCorners(geometry, intrinsics, _view(search)) for search in (SEARCH_PX, WIDE_SEARCH_PX)}
+        parts = _upper_parts(deck)
+        self.part_hw = parts.shape[2:4]
+        self.parts = _normalised(parts.reshape(-1, *parts.shape[2:]))  # [104, D]: card k both ways up at 2k, 2k + 1
+        centre = index_centre_mm(deck)
+        self.index_pixels = geometry.project(
+            np.array([geometry.slot_card(s)[:3, :3] @ centre + geometry.slot_card(s)[:3, 3] for s in range(13)]),
+            intrinsics)
+
+    def offsets(self, centres: np.ndarray, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """[13, 2] per slot its card's offset from the geometry (camera pixels), by its own index
+        box (``centres`` of the detector's boxes, one a slot, at ``slots``) against where this
+        deck's index should appear, else the median of the others'; and [13] how far to search there."""
+        offsets = np.tile(registration(centres, slots, self.index_pixels), (13, 1))
+        search = np.full(13, WIDE_SEARCH_PX)
+        offsets[slots] = centres - self.index_pixels[slots]
+        search[slots] = SEARCH_PX
+        return offsets, search
+
+    def scores(self, photo: np.ndarray, offset_px, slot: int, cards, search: int = SEARCH_PX) -> np.ndarray:
+        """[len(cards)]: each card's (DETECTOR_CLASSES indices) best normalised correlation with
+        ``slot``'s crop, over every place within ``search`` pixels and both ways up."""
+        crop = _high_pass(self.views[search].crop(photo, slot, offset_px))
+        h, w = self.part_hw
+        windows = np.lib.stride_tricks.sliding_window_view(crop, (h, w, 3)).reshape(-1, h * w * 3)  # [places, D]
+        rows = np.array([2 * c + turned for c in cards for turned in (0, 1)])
+        # the faces are zero-mean in each channel, so each window need not be: only its norm about its means
+        correlation = (windows @ self.parts[rows].T) / _window_norms(crop, h, w)[:, None]
+        return correlation.max(0).reshape(len(rows) // 2, 2).max(1)
+
+    def read(self, photo: np.ndarray, offset_px, slot: int, cards=range(len(DETECTOR_CLASSES)),
+             search: int = SEARCH_PX) -> tuple[int, float]:
+        """The card of ``cards`` that ``slot`` shows, and how far its correlation leads the next's."""
+        cards = list(cards)
+        scores = self.scores(photo, offset_px, slot, cards, search)
+        order = np.argsort(scores)[::-1]
+        return cards[order[0]], float(scores[order[0]] - scores[order[1]])
+
+    def sure_reads(self, photo: np.ndarray, centres: np.ndarray, slots: np.ndarray, cards: np.ndarray,
+                   settled: np.ndarray) -> np.ndarray:
+        """[13]: per slot the card the faces read surely (SURE_LEAD), -1 where they are unsure; each
+        face looked for about where the detector's index boxes (``centres``, one a slot, at ``slots``) put its card
+        (:meth:`offsets`). A ``settled`` slot (the detector and the classifier agree on ``cards``
+        there) is matched only against its rank's four suits, which is where those two err alike;
+        any other slot against all 52."""
+        read = np.full(13, -1, np.int64)
+        offsets, search = self.offsets(centres, slots)
+        for slot in range(13):
+            rank = DETECTOR_CLASSES[cards[slot]][:-1]
+            among = ([DETECTOR_CLASSES.index(rank + s) for s in "CDHS"] if settled[slot]
+                     else range(len(DETECTOR_CLASSES)))
+            card, lead = self.read(photo, offsets[slot], slot, among, search[slot])
+            if lead >= SURE_LEAD:
+                read[slot] = card
+        return read

@@ -1,0 +1,106 @@
+"""A deck the cell knows reads its rack slots a third way: each slot's upper part against the deck's
+own faces, either way up; a card the nets and the detector agree on is refused where the faces
+read another, and a slot whose index no one found is read where the faces and the classifier agree."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from services.core import optics
+from services.core.cards import DETECTOR_CLASSES
+from services.core.cell import Geometry
+from services.core.config import CellConfig
+from services.core.decks import Deck, DeckError, Face, resolve_deck
+from services.detector.faces import WIDE_SEARCH_PX, FaceReader
+from services.detector.service import RackReader
+from tests.conftest import twin_rack_photo
+
+
+def _lit_photo(seed: int, deck: Deck):
+    photo, cards = twin_rack_photo(seed, nudge=(3, -2, 0, 0, 0, 0), deck=deck)
+    return optics.realistic(np.random.default_rng(seed), photo), np.array([DETECTOR_CLASSES.index(str(c)) for c in cards])
+
+
+def _turned_over(deck: Deck) -> Deck:
+    """The deck with every face upside down, as an enrolment may turn a face whose index is printed
+    in opposite corners (the index box stays top-left: the other corner's)."""
+    faces = {card: Face(face.image[::-1, ::-1].copy(), face.alpha[::-1, ::-1].copy(), face.boxes)
+             for card, face in deck.faces.items()}
+    return replace(deck, faces=faces)
+
+
+def test_a_decks_own_faces_read_each_slot_of_a_lit_rack_photo_either_way_up():
+    config = CellConfig()
+    deck = resolve_deck("knoll")
+    for faces in (deck, _turned_over(deck)):
+        reader = FaceReader(faces, Geometry(config.cell), config.camera.intrinsics)
+        for seed in (31, 32):
+            photo, truth = _lit_photo(seed, deck)
+            boxes = reader.index_pixels, np.arange(13)  # boxes where the deck's indices should be
+            offsets, search = reader.offsets(*boxes)
+            assert [reader.read(photo, offsets[s], s, search=search[s])[0] for s in range(13)] == truth.tolist()
+            read = reader.sure_reads(photo, *boxes, truth, np.zeros(13, bool))
+            assert (read >= 0).sum() >= 7 and read[read >= 0].tolist() == truth[read >= 0].tolist()
+            # a settled slot is matched against its rank's four suits: a wrong suit is corrected or left unsure
+            other_suit = np.array([DETECTOR_CLASSES.index(DETECTOR_CLASSES[c][:-1] + ("S" if DETECTOR_CLASSES[c][-1] != "S" else "H"))
+                                   for c in truth])
+            read = reader.sure_reads(photo, *boxes, other_suit, np.ones(13, bool))
+            assert (read >= 0).sum() >= 7 and read[read >= 0].tolist() == truth[read >= 0].tolist()
+            # no boxes at all: each face looked for more widely about the geometry's place
+            offsets, search = reader.offsets(np.zeros((0, 2)), np.zeros(0, int))
+            assert set(search) == {WIDE_SEARCH_PX}
+            assert [reader.read(photo, offsets[s], s, search=search[s])[0] for s in range(13)] == truth.tolist()
+
+
+def test_the_faces_refuse_a_sure_agreement_on_another_card_and_read_an_index_the_detector_did_not_find():
+    from services.detector.corners import RackCorners, arbitrate, registration
+    from services.detector.decode import Detections
+    from services.detector.filters import assign_slots, in_bands, one_per_corner
+
+    config = CellConfig()
+    reader = RackReader(config)
+    photo, truth = _lit_photo(33, resolve_deck("knoll"))
+    candidates = in_bands(reader.detect(photo), reader.bands)
+    slots = assign_slots(candidates, reader.slot_pixels)
+    corners = one_per_corner(candidates)
+    offset = registration((corners.boxes[:, :2] + corners.boxes[:, 2:]) / 2, assign_slots(corners, reader.slot_pixels),
+                          reader.slot_pixels)
+    probs = reader.corner_classifier.probabilities([RackCorners(Geometry(config.cell), config.camera.intrinsics, view).crops(photo, offset)
+                                                    for view in reader.corner_classifier.views])
+    unsure = np.full(13, -1)
+    assert arbitrate(candidates, slots, probs, 0.5)[2] is None
+    assert arbitrate(candidates, slots, probs, 0.5, faces=unsure)[0].tolist() == truth.tolist()
+    cards, _, problem = arbitrate(candidates, slots, probs, 0.5, faces=truth)
+    assert problem is None and cards.tolist() == truth.tolist()
+    other = truth.copy()
+    other[4] = next(c for c in range(52) if c not in truth)
+    refused = (f"slot 4: the deck's own faces read {DETECTOR_CLASSES[other[4]]}, the corner check reads "
+               f"{DETECTOR_CLASSES[truth[4]]} ({probs[4, truth[4]]:.2f})")
+    assert arbitrate(candidates, slots, probs, 0.5, faces=other)[2] == refused
+    seen = np.flatnonzero(slots != 3)  # the detector found no index at slot 3
+    unseen = candidates.take(seen), slots[seen], probs, 0.5
+    assert arbitrate(*unseen)[2] == "slot 3: no corner index found"
+    assert arbitrate(*unseen, faces=unsure)[2] == "slot 3: no corner index found"
+    cards, boxes, problem = arbitrate(*unseen, faces=truth)
+    assert problem is None and cards.tolist() == truth.tolist() and boxes[3] == -1
+    # the detector reads the faces' card at slot 4: the two never outvote the classifier
+    misread = candidates.classes.copy()
+    misread[slots == 4] = other[4]
+    contested = Detections(candidates.boxes, candidates.scores, misread), slots, probs, 0.5
+    assert arbitrate(*contested)[2].startswith(f"slot 4: the detector read {DETECTOR_CLASSES[other[4]]}")
+    assert arbitrate(*contested, faces=other)[2] == refused
+
+
+def test_a_cell_configured_with_its_deck_reads_with_its_faces_and_a_bad_deck_folder_is_refused_by_name(tmp_path):
+    knoll = resolve_deck("knoll")
+    config = CellConfig()
+    reader = RackReader(replace(config, detector=replace(config.detector, deck=knoll.source)))
+    assert reader.faces is not None and reader.faces.deck.source == knoll.source
+    photo, truth = _lit_photo(34, knoll)
+    reply, _ = reader.read(photo)
+    assert reply["ok"], reply["problem"]
+    assert [c["card"] for c in reply["cards"]] == [DETECTOR_CLASSES[c] for c in truth]
+    with pytest.raises(DeckError, match=str(tmp_path / "nowhere")):
+        RackReader(replace(config, detector=replace(config.detector, deck=str(tmp_path / "nowhere"))))
