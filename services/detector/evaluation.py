@@ -120,8 +120,9 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
 
 def _score_deal(reader, shot, truth: dict, attempts: int, tally: dict, deal: int) -> None:
     for attempt in range(attempts):
+        photo = shot(attempt)  # rendered outside the timing: the first reader to ask renders it
         t = time.perf_counter()
-        reply, _ = reader.read(shot(attempt))
+        reply, _ = reader.read(photo)
         tally["times"].append(time.perf_counter() - t)
         if not reply["ok"]:
             if attempt == 0:
