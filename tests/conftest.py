@@ -60,3 +60,19 @@ def twin_rack_photo(seed: int, nudge=(0, 0, 0, 0, 0, 0), deck=None, racked: int 
         return twin.render(nudged_camera(twin.geometry, list(nudge))), cards[:racked]
     finally:
         twin.close()
+
+
+def corner_read_parts(reader, photo):
+    """What ``reader``'s second look decides a photo's read from: the detector's candidates in the
+    rows' bands, their slots, and the corner classifier's [13, 52] probabilities of each slot's
+    crops (registered on the detector's boxes, every net)."""
+    from services.detector.corners import registration
+    from services.detector.filters import assign_slots, in_bands, one_per_corner
+
+    candidates = in_bands(reader.detect(photo), reader.bands)
+    slots = assign_slots(candidates, reader.slot_pixels)
+    corners = one_per_corner(candidates)
+    offset = registration((corners.boxes[:, :2] + corners.boxes[:, 2:]) / 2, assign_slots(corners, reader.slot_pixels),
+                          reader.slot_pixels)
+    return candidates, slots, reader.corner_classifier.probabilities([view.crops(photo, offset) for view in reader.views])
+

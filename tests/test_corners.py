@@ -9,14 +9,13 @@ import numpy as np
 import pytest
 
 from services.core.cards import DETECTOR_CLASSES, parse_card
-from services.core.cell import Geometry
 from services.core.config import CellConfig
 from services.core.decks import resolve_deck
 from services.core.errors import ConfigError
-from services.detector.corners import ALONE, INDEX_VIEW, SHIPPED_CORNERS, VIEWS, CornerClassifier, RackCorners
+from services.detector.corners import ALONE, INDEX_VIEW, SHIPPED_CORNERS, VIEWS, CornerClassifier
 from services.detector.filters import assign_slots
 from services.detector.service import RackReader
-from tests.conftest import twin_rack_photo
+from tests.conftest import corner_read_parts, twin_rack_photo
 
 
 def test_the_corner_crops_of_a_twin_rack_photo_read_its_13_cards():
@@ -29,21 +28,14 @@ def test_the_corner_crops_of_a_twin_rack_photo_read_its_13_cards():
 
 
 def test_the_corner_check_reads_each_slot_alone_or_with_the_detectors_own_card_and_names_what_is_wrong():
-    from services.detector.corners import arbitrate, registration
+    from services.detector.corners import arbitrate
     from services.detector.decode import Detections
-    from services.detector.filters import assign_slots, in_bands, one_per_corner
 
     config = CellConfig()
     reader = RackReader(config)
     photo, cards = twin_rack_photo(22)
     truth = np.array([DETECTOR_CLASSES.index(str(c)) for c in cards])
-    candidates = in_bands(reader.detect(photo), reader.bands)
-    slots = assign_slots(candidates, reader.slot_pixels)
-    corners = one_per_corner(candidates)
-    offset = registration((corners.boxes[:, :2] + corners.boxes[:, 2:]) / 2, assign_slots(corners, reader.slot_pixels),
-                          reader.slot_pixels)
-    probs = reader.corner_classifier.probabilities([RackCorners(Geometry(config.cell), config.camera.intrinsics, view).crops(photo, offset)
-                                                    for view in reader.corner_classifier.views])
+    candidates, slots, probs = corner_read_parts(reader, photo)
     cards_read, boxes, problem = arbitrate(candidates, slots, probs, 0.5)
     assert problem is None and cards_read.tolist() == candidates.classes[boxes].tolist() == truth.tolist()
 

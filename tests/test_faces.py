@@ -15,7 +15,7 @@ from services.core.config import CellConfig
 from services.core.decks import Deck, DeckError, Face, resolve_deck
 from services.detector.faces import WIDE_SEARCH_PX, FaceReader
 from services.detector.service import RackReader
-from tests.conftest import twin_rack_photo
+from tests.conftest import corner_read_parts, twin_rack_photo
 
 
 def _lit_photo(seed: int, deck: Deck):
@@ -55,20 +55,12 @@ def test_a_decks_own_faces_read_each_slot_of_a_lit_rack_photo_either_way_up():
 
 
 def test_the_faces_refuse_a_sure_agreement_on_another_card_and_read_an_index_the_detector_did_not_find():
-    from services.detector.corners import RackCorners, arbitrate, registration
+    from services.detector.corners import arbitrate
     from services.detector.decode import Detections
-    from services.detector.filters import assign_slots, in_bands, one_per_corner
 
-    config = CellConfig()
-    reader = RackReader(config)
+    reader = RackReader(CellConfig())
     photo, truth = _lit_photo(33, resolve_deck("knoll"))
-    candidates = in_bands(reader.detect(photo), reader.bands)
-    slots = assign_slots(candidates, reader.slot_pixels)
-    corners = one_per_corner(candidates)
-    offset = registration((corners.boxes[:, :2] + corners.boxes[:, 2:]) / 2, assign_slots(corners, reader.slot_pixels),
-                          reader.slot_pixels)
-    probs = reader.corner_classifier.probabilities([RackCorners(Geometry(config.cell), config.camera.intrinsics, view).crops(photo, offset)
-                                                    for view in reader.corner_classifier.views])
+    candidates, slots, probs = corner_read_parts(reader, photo)
     unsure = np.full(13, -1)
     assert arbitrate(candidates, slots, probs, 0.5)[2] is None
     assert arbitrate(candidates, slots, probs, 0.5, faces=unsure)[0].tolist() == truth.tolist()
