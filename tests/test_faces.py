@@ -40,18 +40,13 @@ def test_a_decks_own_faces_read_each_slot_of_a_lit_rack_photo_either_way_up():
             photo, truth = _lit_photo(seed, deck)
             boxes = reader.index_pixels, np.arange(13)  # boxes where the deck's indices should be
             offsets, search = reader.offsets(*boxes)
-            assert [reader.read(photo, offsets[s], s, search=search[s])[0] for s in range(13)] == truth.tolist()
-            read = reader.sure_reads(photo, *boxes, truth, np.zeros(13, bool))
-            assert (read >= 0).sum() >= 7 and read[read >= 0].tolist() == truth[read >= 0].tolist()
-            # a settled slot is matched against its rank's four suits: a wrong suit is corrected or left unsure
-            other_suit = np.array([DETECTOR_CLASSES.index(DETECTOR_CLASSES[c][:-1] + ("S" if DETECTOR_CLASSES[c][-1] != "S" else "H"))
-                                   for c in truth])
-            read = reader.sure_reads(photo, *boxes, other_suit, np.ones(13, bool))
+            assert [reader.read(photo, offsets[s], s, search[s])[0] for s in range(13)] == truth.tolist()
+            read = reader.sure_reads(photo, *boxes)
             assert (read >= 0).sum() >= 7 and read[read >= 0].tolist() == truth[read >= 0].tolist()
             # no boxes at all: each face looked for more widely about the geometry's place
             offsets, search = reader.offsets(np.zeros((0, 2)), np.zeros(0, int))
             assert set(search) == {WIDE_SEARCH_PX}
-            assert [reader.read(photo, offsets[s], s, search=search[s])[0] for s in range(13)] == truth.tolist()
+            assert [reader.read(photo, offsets[s], s, search[s])[0] for s in range(13)] == truth.tolist()
 
 
 def test_the_faces_refuse_a_sure_agreement_on_another_card_and_read_an_index_the_detector_did_not_find():

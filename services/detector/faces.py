@@ -3,8 +3,8 @@ rack slot's visible upper part matched against the deck's own 52 faces.
 
 The nets read a card from its index and the pips near it; a deck's own faces hold the whole upper
 part of each card, so a slot whose index a lamp's highlight washed out is still matched by its pips
-and picture, and a suit the nets and the detector agree on wrongly is matched against the same
-rank's other suits. Each face is matched both ways up: an enrolment turns a face upright by its
+and picture, and a card the nets and the detector agree on wrongly (most often in the suit) is
+matched against every other. Each face is matched both ways up: an enrolment turns a face upright by its
 index, which a deck printed with the same index in opposite corners shows either way up, and a
 player may put a card in the box either way up too (a court picture that is not double-headed
 then shows its other half). Each crop and face is taken off its smooth shading first (a high pass),
@@ -110,39 +110,30 @@ class FaceReader:
         search[slots] = SEARCH_PX
         return offsets, search
 
-    def scores(self, photo: np.ndarray, offset_px, slot: int, cards, search: int = SEARCH_PX) -> np.ndarray:
-        """[len(cards)]: each card's (DETECTOR_CLASSES indices) best normalised correlation with
-        ``slot``'s crop, over every place within ``search`` pixels and both ways up."""
+    def scores(self, photo: np.ndarray, offset_px, slot: int, search: int = SEARCH_PX) -> np.ndarray:
+        """[52]: each card's (DETECTOR_CLASSES order) best normalised correlation with ``slot``'s
+        crop, over every place within ``search`` pixels and both ways up."""
         crop = _high_pass(self.views[search].crop(photo, slot, offset_px))
         h, w = self.part_hw
         windows = np.lib.stride_tricks.sliding_window_view(crop, (h, w, 3)).reshape(-1, h * w * 3)  # [places, D]
-        rows = np.array([2 * c + turned for c in cards for turned in (0, 1)])
         # the faces are zero-mean in each channel, so each window need not be: only its norm about its means
-        correlation = (windows @ self.parts[rows].T) / _window_norms(crop, h, w)[:, None]
-        return correlation.max(0).reshape(len(rows) // 2, 2).max(1)
+        correlation = (windows @ self.parts.T) / _window_norms(crop, h, w)[:, None]
+        return correlation.max(0).reshape(-1, 2).max(1)
 
-    def read(self, photo: np.ndarray, offset_px, slot: int, cards=range(len(DETECTOR_CLASSES)),
-             search: int = SEARCH_PX) -> tuple[int, float]:
-        """The card of ``cards`` that ``slot`` shows, and how far its correlation leads the next's."""
-        cards = list(cards)
-        scores = self.scores(photo, offset_px, slot, cards, search)
+    def read(self, photo: np.ndarray, offset_px, slot: int, search: int = SEARCH_PX) -> tuple[int, float]:
+        """The card ``slot`` shows, and how far its correlation leads the next card's."""
+        scores = self.scores(photo, offset_px, slot, search)
         order = np.argsort(scores)[::-1]
-        return cards[order[0]], float(scores[order[0]] - scores[order[1]])
+        return int(order[0]), float(scores[order[0]] - scores[order[1]])
 
-    def sure_reads(self, photo: np.ndarray, centres: np.ndarray, slots: np.ndarray, cards: np.ndarray,
-                   settled: np.ndarray) -> np.ndarray:
+    def sure_reads(self, photo: np.ndarray, centres: np.ndarray, slots: np.ndarray) -> np.ndarray:
         """[13]: per slot the card the faces read surely (SURE_LEAD), -1 where they are unsure; each
-        face looked for about where the detector's index boxes (``centres``, one a slot, at ``slots``) put its card
-        (:meth:`offsets`). A ``settled`` slot (the detector and the classifier agree on ``cards``
-        there) is matched only against its rank's four suits, which is where those two err alike;
-        any other slot against all 52."""
+        face looked for about where the detector's index boxes (``centres``, one a slot, at
+        ``slots``) put its card (:meth:`offsets`)."""
         read = np.full(13, -1, np.int64)
         offsets, search = self.offsets(centres, slots)
         for slot in range(13):
-            rank = DETECTOR_CLASSES[cards[slot]][:-1]
-            among = ([DETECTOR_CLASSES.index(rank + s) for s in "CDHS"] if settled[slot]
-                     else range(len(DETECTOR_CLASSES)))
-            card, lead = self.read(photo, offsets[slot], slot, among, search[slot])
+            card, lead = self.read(photo, offsets[slot], slot, search[slot])
             if lead >= SURE_LEAD:
                 read[slot] = card
         return read
