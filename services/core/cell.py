@@ -137,9 +137,10 @@ class Geometry:
         return np.stack([intrinsics.width / 2 + f * local[:, 0] / local[:, 2],
                          intrinsics.height / 2 + f * local[:, 1] / local[:, 2]], -1)
 
-    def slot_index_pixels(self, intrinsics: Intrinsics) -> np.ndarray:
-        """[13, 2]: where each slot's visible (upper-left) corner index appears in the photo."""
-        points = [self.slot_card(s)[:3, :3] @ np.array([*INDEX_CENTRE, 0.0]) + self.slot_card(s)[:3, 3]
+    def slot_index_pixels(self, intrinsics: Intrinsics, centre_mm=INDEX_CENTRE) -> np.ndarray:
+        """[13, 2]: where each slot's visible (upper-left) corner index appears in the photo, its
+        centre at ``centre_mm`` (x, y in the card's frame; default the nominal index's)."""
+        points = [self.slot_card(s)[:3, :3] @ np.array([*centre_mm[:2], 0.0]) + self.slot_card(s)[:3, 3]
                   for s in range(13)]
         return self.project(np.array(points), intrinsics)
 

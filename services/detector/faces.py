@@ -80,10 +80,10 @@ def _view(search: int) -> View:
     return View("faces", (0.0, (TOP + BOTTOM) / 2), (width, height), (round(width * PX_PER_MM), round(height * PX_PER_MM)))
 
 
-def index_centre_mm(deck: Deck) -> np.ndarray:
-    """The median centre of the deck's top-left index boxes (x, y, 0 mm in the card's frame)."""
+def index_centre_mm(deck: Deck) -> tuple[float, float]:
+    """The median centre of the deck's top-left index boxes (x, y mm in the card's frame)."""
     x1, y1, x2, y2 = np.median([deck.index_box_fraction(card) for card in deck.faces], 0)
-    return np.array([((x1 + x2) / 2 - 0.5) * CARD_W, (0.5 - (y1 + y2) / 2) * CARD_H, 0.0])
+    return ((x1 + x2) / 2 - 0.5) * CARD_W, (0.5 - (y1 + y2) / 2) * CARD_H
 
 
 class FaceReader:
@@ -95,10 +95,7 @@ class FaceReader:
         parts = _upper_parts(deck)
         self.part_hw = parts.shape[2:4]
         self.parts = _normalised(parts.reshape(-1, *parts.shape[2:]))  # [104, D]: card k both ways up at 2k, 2k + 1
-        centre = index_centre_mm(deck)
-        self.index_pixels = geometry.project(
-            np.array([geometry.slot_card(s)[:3, :3] @ centre + geometry.slot_card(s)[:3, 3] for s in range(13)]),
-            intrinsics)
+        self.index_pixels = geometry.slot_index_pixels(intrinsics, index_centre_mm(deck))
 
     def offsets(self, centres: np.ndarray, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """[13, 2] per slot its card's offset from the geometry (camera pixels), by its own index
