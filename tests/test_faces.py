@@ -1,6 +1,7 @@
 """A deck the cell knows reads its rack slots a third way: each slot's upper part against the deck's
 own faces, either way up; a card the nets and the detector agree on is refused where the faces
-read another, and a slot whose index no one found is read where the faces and the classifier agree."""
+read another surely, a slot whose index no one found is read where the faces and the classifier
+agree, and the faces and the detector together outvote a classifier whose runner-up is their card."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -13,7 +14,7 @@ from services.core.cards import DETECTOR_CLASSES
 from services.core.cell import Geometry
 from services.core.config import CellConfig
 from services.core.decks import Deck, DeckError, Face, resolve_deck
-from services.detector.faces import WIDE_SEARCH_PX, FaceReader
+from services.detector.faces import WIDE_SEARCH_PX, FaceReader, FaceReads
 from services.detector.service import RackReader
 from tests.conftest import corner_read_parts, twin_rack_photo
 
@@ -41,7 +42,7 @@ def test_a_decks_own_faces_read_each_slot_of_a_lit_rack_photo_either_way_up():
             boxes = reader.index_pixels, np.arange(13)  # boxes where the deck's indices should be
             offsets, search = reader.offsets(*boxes)
             assert [reader.read(photo, offsets[s], s, search[s])[0] for s in range(13)] == truth.tolist()
-            read = reader.sure_reads(photo, *boxes)
+            read = reader.reads(photo, *boxes).sure
             assert (read >= 0).sum() >= 7 and read[read >= 0].tolist() == truth[read >= 0].tolist()
             # no boxes at all: each face looked for more widely about the geometry's place
             offsets, search = reader.offsets(np.zeros((0, 2)), np.zeros(0, int))
@@ -49,7 +50,7 @@ def test_a_decks_own_faces_read_each_slot_of_a_lit_rack_photo_either_way_up():
             assert [reader.read(photo, offsets[s], s, search[s])[0] for s in range(13)] == truth.tolist()
 
 
-def test_the_faces_refuse_a_sure_agreement_on_another_card_and_read_an_index_the_detector_did_not_find():
+def test_the_faces_refuse_a_sure_agreement_on_another_card_read_an_index_the_detector_did_not_find_and_side_with_one_reader():
     from services.detector.corners import arbitrate
     from services.detector.decode import Detections
 
@@ -57,27 +58,53 @@ def test_the_faces_refuse_a_sure_agreement_on_another_card_and_read_an_index_the
     photo, truth = _lit_photo(33, resolve_deck("knoll"))
     candidates, slots, probs = corner_read_parts(reader, photo)
     unsure = np.full(13, -1)
+    sure, seconding, none = FaceReads(truth, truth, truth), FaceReads(truth, unsure, truth), FaceReads(truth, unsure, unsure)
     assert arbitrate(candidates, slots, probs, 0.5)[2] is None
-    assert arbitrate(candidates, slots, probs, 0.5, faces=unsure)[0].tolist() == truth.tolist()
-    cards, _, problem = arbitrate(candidates, slots, probs, 0.5, faces=truth)
+    assert arbitrate(candidates, slots, probs, 0.5, faces=none)[0].tolist() == truth.tolist()
+    cards, _, problem = arbitrate(candidates, slots, probs, 0.5, faces=sure)
     assert problem is None and cards.tolist() == truth.tolist()
     other = truth.copy()
     other[4] = next(c for c in range(52) if c not in truth)
     refused = (f"slot 4: the deck's own faces read {DETECTOR_CLASSES[other[4]]}, the corner check reads "
                f"{DETECTOR_CLASSES[truth[4]]} ({probs[4, truth[4]]:.2f})")
-    assert arbitrate(candidates, slots, probs, 0.5, faces=other)[2] == refused
+    assert arbitrate(candidates, slots, probs, 0.5, faces=FaceReads(other, other, other))[2] == refused
+    assert arbitrate(candidates, slots, probs, 0.5, faces=FaceReads(other, unsure, other))[2] is None  # less sure: no veto
     seen = np.flatnonzero(slots != 3)  # the detector found no index at slot 3
     unseen = candidates.take(seen), slots[seen], probs, 0.5
     assert arbitrate(*unseen)[2] == "slot 3: no corner index found"
-    assert arbitrate(*unseen, faces=unsure)[2] == "slot 3: no corner index found"
-    cards, boxes, problem = arbitrate(*unseen, faces=truth)
-    assert problem is None and cards.tolist() == truth.tolist() and boxes[3] == -1
-    # the detector reads the faces' card at slot 4: the two never outvote the classifier
+    assert arbitrate(*unseen, faces=none)[2] == "slot 3: no corner index found"
+    for faces in (sure, seconding):
+        cards, boxes, problem = arbitrate(*unseen, faces=faces)
+        assert problem is None and cards.tolist() == truth.tolist() and boxes[3] == -1
+    # the detector reads another card at slot 4 and the faces second it: they outvote the classifier
+    # only where that card is the classifier's runner-up there
     misread = candidates.classes.copy()
     misread[slots == 4] = other[4]
-    contested = Detections(candidates.boxes, candidates.scores, misread), slots, probs, 0.5
-    assert arbitrate(*contested)[2].startswith(f"slot 4: the detector read {DETECTOR_CLASSES[other[4]]}")
-    assert arbitrate(*contested, faces=other)[2] == refused
+    contested = Detections(candidates.boxes, candidates.scores, misread), slots
+    assert arbitrate(*contested, probs, 0.5)[2].startswith(f"slot 4: the detector read {DETECTOR_CLASSES[other[4]]}")
+    assert arbitrate(*contested, probs, 0.5, faces=FaceReads(other, other, other))[2] == refused
+    doubting = probs.copy()  # the classifier at slot 4: its card 0.6, the detector's 0.39
+    doubting[4] = 0.01 / 50
+    doubting[4, truth[4]], doubting[4, other[4]] = 0.6, 0.39
+    assert arbitrate(*contested, probs, 0.5, faces=FaceReads(other, unsure, other))[2].startswith("slot 4: the detector read")
+    cards, _, problem = arbitrate(*contested, doubting, 0.5, faces=FaceReads(other, unsure, other))
+    assert problem is None and cards.tolist() == other.tolist()
+    # the classifier sure enough to read its card against the detector: only where the detector's card
+    # or the faces' best, however unsure, shares its rank or its suit
+    alone = dict(alone=0.85, veto=1.0)
+    name = DETECTOR_CLASSES[truth[4]]
+    unlike = [DETECTOR_CLASSES.index(c) for c in DETECTOR_CLASSES if c[:-1] != name[:-1] and c[-1] != name[-1]]
+    contested = Detections(candidates.boxes, candidates.scores, np.where(slots == 4, unlike[0], candidates.classes)), slots
+    same_suit = next(DETECTOR_CLASSES.index(c) for c in DETECTOR_CLASSES if c != name and c[-1] == name[-1])
+    for best in (truth[4], same_suit):
+        faces = FaceReads(np.where(np.arange(13) == 4, best, truth), unsure, unsure)
+        cards, _, problem = arbitrate(*contested, probs, 0.5, **alone, faces=faces)
+        assert problem is None and cards.tolist() == truth.tolist()
+    third = unlike[-1]  # another card of neither its rank nor its suit
+    faces = FaceReads(np.where(np.arange(13) == 4, third, truth), unsure, unsure)
+    assert arbitrate(*contested, probs, 0.5, **alone, faces=faces)[2] == (
+        f"slot 4: the detector read {DETECTOR_CLASSES[unlike[0]]}, the corner check reads {name} ({probs[4, truth[4]]:.2f}), "
+        f"the deck's own faces match {DETECTOR_CLASSES[third]} best: no two agree on its rank or suit")
 
 
 def test_a_cell_configured_with_its_deck_reads_with_its_faces_and_a_bad_deck_folder_is_refused_by_name(tmp_path):

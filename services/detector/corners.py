@@ -20,6 +20,7 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -29,6 +30,9 @@ from services.core.cell import CARD_H, INDEX_CENTRE, Geometry
 from services.core.config import Intrinsics
 from services.core.errors import ConfigError
 from .decode import Detections
+
+if TYPE_CHECKING:
+    from .faces import FaceReads
 
 
 @dataclass(frozen=True)
@@ -304,10 +308,15 @@ class Seconded:
     objects: float = 1.0
 
 
+def _shares_rank_or_suit(card: int, others) -> bool:
+    name = DETECTOR_CLASSES[card]
+    return any(DETECTOR_CLASSES[o][:-1] == name[:-1] or DETECTOR_CLASSES[o][-1] == name[-1] for o in others)
+
+
 def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure: float,
               alone: float = 1.0, veto: float = 1.0, seconds: np.ndarray | None = None,
               seconded: Seconded = Seconded(), suit: float = 0.0,
-              faces: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, str | None]:
+              faces: FaceReads | None = None) -> tuple[np.ndarray, np.ndarray, str | None]:
     """The corner classifier reads each slot: its best card, taken where the detector's own (most
     confident) card at that corner is the same and the classifier at least ``sure``; else alone,
     when at least ``alone`` probable (``alone`` 1: never) and, where the detector read another
@@ -319,18 +328,26 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
     confident box there (-1 where it found none), and None, or what was wrong. A card read against the
     detector is refused where the box classifier surely reads another (``seconded.objects``), and one
     of the detector's rank in another suit needs the classifier at least ``suit`` sure. Where the
-    deck's own faces read a slot surely (``faces``: per slot a card or -1; :mod:`.faces`), the
-    classifier's card must be theirs, and is then read as if the detector had read it too. They
-    never read a card alone: sure faces read a 10D as a 10H against a classifier that was right
-    (MODEL_CARD.md, session 24)."""
+    deck's own faces read a slot surely (``faces.sure``; :mod:`.faces`), the classifier's card must
+    be theirs, else nothing is read; they never read a card alone (sure faces read a 10D as a 10H
+    against a classifier that was right: MODEL_CARD.md, session 24). Where they read it less surely
+    but still at their bar to second another reader (``faces.seconding``), their card stands as if
+    the detector had read it too where it is the classifier's, and is read against the classifier
+    where it is the detector's card and the classifier's runner-up: two readers of different parts
+    of the card against one, which between them saw both cards. A card read against the detector
+    must share its rank or its suit with the detector's card or the faces' best, however unsure:
+    where the three agree on nothing, glare has hidden the index (MODEL_CARD.md, session 25)."""
     cards, (boxes, detector_cards) = probs.argmax(1), slot_boxes(candidates, slots)
     registered = len(np.unique(slots)) >= REGISTERED_SLOTS
     confirmed = agreed(probs, detector_cards, sure)
     if faces is not None:
-        for slot in np.flatnonzero((faces >= 0) & (faces != cards)):
-            return cards, boxes, (f"slot {slot}: the deck's own faces read {DETECTOR_CLASSES[faces[slot]]}, the corner "
+        outvoted = ((faces.seconding >= 0) & (faces.seconding == detector_cards) & (faces.seconding != cards)
+                    & (np.argsort(probs, 1)[:, -2] == faces.seconding))
+        cards = np.where(outvoted, faces.seconding, cards)
+        for slot in np.flatnonzero((faces.sure >= 0) & (faces.sure != cards)):
+            return cards, boxes, (f"slot {slot}: the deck's own faces read {DETECTOR_CLASSES[faces.sure[slot]]}, the corner "
                                   f"check reads {DETECTOR_CLASSES[cards[slot]]} ({probs[slot, cards[slot]]:.2f})")
-        confirmed |= agreed(probs, faces, sure)
+        confirmed |= outvoted | agreed(probs, faces.seconding, sure)
     for slot in np.flatnonzero(~confirmed):
         best, seen = int(cards[slot]), int(detector_cards[slot])
         p = float(probs[slot, best])
@@ -358,6 +375,10 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
             return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
                                   f"{DETECTOR_CLASSES[best]} ({p:.2f}), the box classifier {DETECTOR_CLASSES[other]} "
                                   f"({seconds[slot, other]:.2f} >= {seconded.objects:.2f})")
+        if faces is not None and not _shares_rank_or_suit(best, (seen, int(faces.best[slot]))):
+            return cards, boxes, (f"slot {slot}: the detector read {DETECTOR_CLASSES[seen]}, the corner check reads "
+                                  f"{DETECTOR_CLASSES[best]} ({p:.2f}), the deck's own faces match "
+                                  f"{DETECTOR_CLASSES[faces.best[slot]]} best: no two agree on its rank or suit")
     for card in np.unique(cards):
         twice = np.flatnonzero(cards == card)
         if len(twice) > 1:

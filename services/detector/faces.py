@@ -12,6 +12,8 @@ so the light on the rack and the light of the enrolment's photos cancel.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
@@ -29,11 +31,18 @@ SEARCH_PX, WIDE_SEARCH_PX = 3, 6
 HIGH_PASS_MM = 3.0
 # the card's part above any rack's board (mm in the card's frame), less a millimetre at its edges
 TOP, BOTTOM, INSET = CARD_H / 2 - 1.0, -5.0, 1.0
-# how far the best face's correlation must lead the next card's for the faces to read a slot (the
-# classifier's card must then be theirs): on 5,850 slots of 450 nicu rack photos under random light
-# (150 deals, each from all three photo poses), faces from its enrolment, 80 % of the slots led by
-# this much and 1 of them wrongly; by 0.02, 95 % and 22 wrongly (MODEL_CARD.md, session 24)
+# how far the best face's correlation must lead the next card's for the faces to read a slot against
+# the other readers (the classifier's card must then be theirs): on 5,850 slots of 450 nicu rack photos
+# under random light (150 deals, each from all three photo poses), faces from its enrolment, 80 % of
+# the slots led by this much and 1 of them wrongly; by 0.02, 95 % and 22 wrongly (MODEL_CARD.md, session 24)
 SURE_LEAD = 0.05
+# ... and to second one of them (the detector's card or the classifier's), the lead and the pairwise
+# contrast (:func:`_contrast`) the faces need: on 3,120 slots of 240 other nicu photos, 92 % of the slots
+# passed both, 1 of them wrongly, where neither other reader read that card; of the 26 slots the
+# classifier read wrongly, the faces and the detector read 20 right together (MODEL_CARD.md, session 25)
+SECONDING_LEAD, SECONDING_CONTRAST = 0.02, 0.1
+# the pairwise contrast looks at this share of the face: where the two cards' faces differ most
+CONTRAST_SHARE = 0.1
 
 
 def _high_pass(image: np.ndarray) -> np.ndarray:
@@ -107,30 +116,72 @@ class FaceReader:
         search[slots] = SEARCH_PX
         return offsets, search
 
+    def _correlations(self, photo: np.ndarray, offset_px, slot: int, search: int) -> tuple[np.ndarray, np.ndarray]:
+        """``slot``'s crop as [places, D] windows (every place within ``search`` pixels) and [places,
+        104] their normalised correlations with each face both ways up."""
+        crop = _high_pass(self.views[search].crop(photo, slot, offset_px))
+        h, w = self.part_hw
+        windows = np.lib.stride_tricks.sliding_window_view(crop, (h, w, 3)).reshape(-1, h * w * 3)
+        # the faces are zero-mean in each channel, so each window need not be: only its norm about its means
+        return windows, (windows @ self.parts.T) / _window_norms(crop, h, w)[:, None]
+
     def scores(self, photo: np.ndarray, offset_px, slot: int, search: int = SEARCH_PX) -> np.ndarray:
         """[52]: each card's (DETECTOR_CLASSES order) best normalised correlation with ``slot``'s
         crop, over every place within ``search`` pixels and both ways up."""
-        crop = _high_pass(self.views[search].crop(photo, slot, offset_px))
-        h, w = self.part_hw
-        windows = np.lib.stride_tricks.sliding_window_view(crop, (h, w, 3)).reshape(-1, h * w * 3)  # [places, D]
-        # the faces are zero-mean in each channel, so each window need not be: only its norm about its means
-        correlation = (windows @ self.parts.T) / _window_norms(crop, h, w)[:, None]
-        return correlation.max(0).reshape(-1, 2).max(1)
+        return self._correlations(photo, offset_px, slot, search)[1].max(0).reshape(-1, 2).max(1)
 
-    def read(self, photo: np.ndarray, offset_px, slot: int, search: int = SEARCH_PX) -> tuple[int, float]:
-        """The card ``slot`` shows, and how far its correlation leads the next card's."""
-        scores = self.scores(photo, offset_px, slot, search)
-        order = np.argsort(scores)[::-1]
-        return int(order[0]), float(scores[order[0]] - scores[order[1]])
+    def read(self, photo: np.ndarray, offset_px, slot: int, search: int = SEARCH_PX) -> tuple[int, float, float]:
+        """The card ``slot`` shows, how far its correlation leads the next card's, and the two
+        cards' pairwise contrast (:func:`_contrast`)."""
+        windows, correlation = self._correlations(photo, offset_px, slot, search)
+        scores = correlation.max(0).reshape(-1, 2).max(1)
+        first, second = np.argsort(scores)[::-1][:2]
+        (x1, t1), (x2, t2) = (self._best_match(windows, correlation, card) for card in (first, second))
+        return int(first), float(scores[first] - scores[second]), _contrast(x1, t1, x2, t2)
 
-    def sure_reads(self, photo: np.ndarray, centres: np.ndarray, slots: np.ndarray) -> np.ndarray:
-        """[13]: per slot the card the faces read surely (SURE_LEAD), -1 where they are unsure; each
-        face looked for about where the detector's index boxes (``centres``, one a slot, at
-        ``slots``) put its card (:meth:`offsets`)."""
-        read = np.full(13, -1, np.int64)
+    def _best_match(self, windows: np.ndarray, correlation: np.ndarray, card: int) -> tuple[np.ndarray, np.ndarray]:
+        """The window that matches ``card``'s face best and that face, the right way up ([h, w, 3] each)."""
+        place, turned = divmod(int(np.argmax(correlation[:, 2 * card:2 * card + 2])), 2)
+        shape = (*self.part_hw, 3)
+        return windows[place].reshape(shape), self.parts[2 * card + turned].reshape(shape)
+
+    def reads(self, photo: np.ndarray, centres: np.ndarray, slots: np.ndarray) -> FaceReads:
+        """Per slot the card the faces read, at each bar; each face looked for about where the
+        detector's index boxes (``centres``, one a slot, at ``slots``) put its card (:meth:`offsets`)."""
+        best, sure, seconding = (np.full(13, -1, np.int64) for _ in range(3))
         offsets, search = self.offsets(centres, slots)
         for slot in range(13):
-            card, lead = self.read(photo, offsets[slot], slot, search[slot])
+            card, lead, contrast = self.read(photo, offsets[slot], slot, search[slot])
+            best[slot] = card
             if lead >= SURE_LEAD:
-                read[slot] = card
-        return read
+                sure[slot] = card
+            if lead >= SURE_LEAD or (lead >= SECONDING_LEAD and contrast >= SECONDING_CONTRAST):
+                seconding[slot] = card
+        return FaceReads(best, sure, seconding)
+
+
+@dataclass(frozen=True)
+class FaceReads:
+    """Per slot (13) the card the deck's faces match best (``best``), and that card where they are
+    sure enough, else -1: ``sure``, at the bar to stand against the other readers (SURE_LEAD), and
+    ``seconding``, at the bar to agree with one of them (SECONDING_LEAD and SECONDING_CONTRAST, or
+    SURE_LEAD)."""
+    best: np.ndarray
+    sure: np.ndarray
+    seconding: np.ndarray
+
+
+def _masked_correlation(x: np.ndarray, t: np.ndarray, mask: np.ndarray) -> float:
+    x = x - (mask * x).sum((0, 1)) / mask.sum()
+    t = t - (mask * t).sum((0, 1)) / mask.sum()
+    return float((mask * x * t).sum() / np.sqrt((mask * x * x).sum() * (mask * t * t).sum() + 1e-12))
+
+
+def _contrast(x1: np.ndarray, t1: np.ndarray, x2: np.ndarray, t2: np.ndarray) -> float:
+    """How much better window ``x1`` matches face ``t1`` than ``x2`` matches ``t2``, over only the
+    pixels where the two faces differ most (CONTRAST_SHARE): a club and a spade of one rank differ in
+    a few small pips, which the whole faces' correlations barely tell apart, and a lead that the
+    difference itself contradicts (below 0) is noise."""
+    difference = cv2.GaussianBlur(np.abs(t1 - t2).sum(-1), (0, 0), 1.0)
+    mask = (difference >= np.quantile(difference, 1 - CONTRAST_SHARE)).astype(np.float32)[..., None]
+    return _masked_correlation(x1, t1, mask) - _masked_correlation(x2, t2, mask)
