@@ -302,7 +302,6 @@ def test_onnx_runtime_and_opencv_dnn_read_the_same_model_alike(tmp_path):
     from dataclasses import replace
 
     from services.core.config import CellConfig
-    from services.detector.inference import SHIPPED_RACK_MODEL
     from services.detector.service import RackReader
     from tests.conftest import twin_rack_photo
 

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from services.core.cards import full_deck, parse_card, parse_cards
+from services.core.cards import full_deck, parse_cards
 from services.core.config import CellConfig
 from services.core.decks import DeckError, load_deck_folder, resolve_deck
 from services.core.decks import FACE_PX

@@ -77,7 +77,7 @@ def test_the_faces_refuse_a_sure_agreement_on_another_card_read_an_index_the_det
         cards, boxes, problem = arbitrate(*unseen, faces=faces)
         assert problem is None and cards.tolist() == truth.tolist() and boxes[3] == -1
     # the detector reads another card at slot 4 and the faces second it: they outvote the classifier
-    # only where that card is the classifier's runner-up there
+    # only where it gives that card more than it may give the detector's card to read its own alone
     misread = candidates.classes.copy()
     misread[slots == 4] = other[4]
     contested = Detections(candidates.boxes, candidates.scores, misread), slots
@@ -86,9 +86,11 @@ def test_the_faces_refuse_a_sure_agreement_on_another_card_read_an_index_the_det
     doubting = probs.copy()  # the classifier at slot 4: its card 0.6, the detector's 0.39
     doubting[4] = 0.01 / 50
     doubting[4, truth[4]], doubting[4, other[4]] = 0.6, 0.39
-    assert arbitrate(*contested, probs, 0.5, faces=FaceReads(other, unsure, other))[2].startswith("slot 4: the detector read")
-    cards, _, problem = arbitrate(*contested, doubting, 0.5, faces=FaceReads(other, unsure, other))
+    veto = dict(veto=0.02)
+    assert arbitrate(*contested, probs, 0.5, **veto, faces=FaceReads(other, unsure, other))[2].startswith("slot 4: the detector read")
+    cards, _, problem = arbitrate(*contested, doubting, 0.5, **veto, faces=FaceReads(other, unsure, other))
     assert problem is None and cards.tolist() == other.tolist()
+    assert arbitrate(*contested, doubting, 0.5, veto=0.5, faces=FaceReads(other, unsure, other))[2].startswith("slot 4: the detector read")
     # the classifier sure enough to read its card against the detector: only where the detector's card
     # or the faces' best, however unsure, shares its rank or its suit
     alone = dict(alone=0.85, veto=1.0)

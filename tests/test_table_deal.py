@@ -163,16 +163,6 @@ def table_cell(tmp_path):
     return replace(config, cell=replace(config.cell, deal=DealKind.TABLE))
 
 
-
-def table_cell(tmp_path):
-    from dataclasses import replace
-    from services.core.config import DealKind
-    from test_conductor import cell_config
-
-    config = cell_config(tmp_path)
-    return replace(config, cell=replace(config.cell, deal=DealKind.TABLE))
-
-
 @pytest.fixture
 def table_round(tmp_path):
     """A cell dealing on the table, every service in this process; yields (client, picks), picks

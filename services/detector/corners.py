@@ -333,16 +333,19 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
     against a classifier that was right: MODEL_CARD.md, session 24). Where they read it less surely
     but still at their bar to second another reader (``faces.seconding``), their card stands as if
     the detector had read it too where it is the classifier's, and is read against the classifier
-    where it is the detector's card and the classifier's runner-up: two readers of different parts
-    of the card against one, which between them saw both cards. A card read against the detector
+    where it is the detector's card and the classifier gives it more than ``veto``, too much to read
+    its own card alone: two readers of different parts of the card against one that doubts. Where
+    the classifier is that sure of its card, the faces and the detector were both wrong together
+    (bellot's 10H read as 9H, the classifier's 10H at 1.00). A card read against the detector
     must share its rank or its suit with the detector's card or the faces' best, however unsure:
     where the three agree on nothing, glare has hidden the index (MODEL_CARD.md, session 25)."""
     cards, (boxes, detector_cards) = probs.argmax(1), slot_boxes(candidates, slots)
     registered = len(np.unique(slots)) >= REGISTERED_SLOTS
     confirmed = agreed(probs, detector_cards, sure)
     if faces is not None:
+        seconding = np.maximum(faces.seconding, 0)
         outvoted = ((faces.seconding >= 0) & (faces.seconding == detector_cards) & (faces.seconding != cards)
-                    & (np.argsort(probs, 1)[:, -2] == faces.seconding))
+                    & (probs[np.arange(len(probs)), seconding] > veto))
         cards = np.where(outvoted, faces.seconding, cards)
         for slot in np.flatnonzero((faces.sure >= 0) & (faces.sure != cards)):
             return cards, boxes, (f"slot {slot}: the deck's own faces read {DETECTOR_CLASSES[faces.sure[slot]]}, the corner "
