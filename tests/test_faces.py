@@ -42,8 +42,11 @@ def test_a_decks_own_faces_read_each_slot_of_a_lit_rack_photo_either_way_up():
             boxes = reader.index_pixels, np.arange(13)  # boxes where the deck's indices should be
             offsets, search = reader.offsets(*boxes)
             assert [reader.read(photo, offsets[s], s, search[s])[0] for s in range(13)] == truth.tolist()
-            read = reader.reads(photo, *boxes).sure
-            assert (read >= 0).sum() >= 7 and read[read >= 0].tolist() == truth[read >= 0].tolist()
+            reads = reader.reads(photo, *boxes)
+            assert reads.best.tolist() == truth.tolist()
+            for read in (reads.sure, reads.seconding):  # where they are sure enough, they are right
+                assert (read >= 0).sum() >= 7 and read[read >= 0].tolist() == truth[read >= 0].tolist()
+            assert set(np.flatnonzero(reads.sure >= 0)) <= set(np.flatnonzero(reads.seconding >= 0))
             # no boxes at all: each face looked for more widely about the geometry's place
             offsets, search = reader.offsets(np.zeros((0, 2)), np.zeros(0, int))
             assert set(search) == {WIDE_SEARCH_PX}
