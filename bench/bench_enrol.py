@@ -11,6 +11,7 @@ own faces, and of each base deck. The fine-tune replays the decks the shipped mo
 styles).
 
     python bench/bench_enrol.py [--decks bellot nicu ...] [--minutes 20] [--photos 1000] [--shipped-replay]
+    python bench/bench_enrol.py --decks nicu --reread runs/s21   # the rack reads again, a kept run's models
 """
 from __future__ import annotations
 
@@ -71,6 +72,33 @@ def print_maps(name: str, report: dict, decks_dir: Path, scenes: int, base_scene
               f"({-loss[worst]:+.4f})", flush=True)
 
 
+def print_rack_reads(name: str, source: Path, report: dict, deck_dir: Path, photos: int, seed: int) -> None:
+    """The deck's rack reads before and after the swap to a fine-tune's models (``report``), the same photos."""
+    config = CellConfig()
+    swapped = replace(config, detector=replace(config.detector, corners=report["corners_onnx"], boxes=report["boxes_onnx"]))
+    readers = {"before, with the corner check": RackReader(config, Model(SHIPPED_DECKS_RACK_MODEL)),
+               "after, detector alone": RackReader(replace(config, detector=replace(config.detector, corners="off")),
+                                                   Model(report["rack_onnx"])),
+               "after, with the corner check": RackReader(swapped, Model(report["rack_onnx"])),
+               "after, with the corner check and the enrolled faces (what poker-robot enrol loads)": RackReader(
+                   replace(swapped, detector=replace(swapped.detector, deck=str(deck_dir))), Model(report["rack_onnx"]))}
+    rates = rack_read_rates(readers, photos, seed, deck=str(source), progress=False)
+    for reader, rack in rates.items():
+        print(f"  rack photos of {name} ({photos}), {reader}: first photo {rack['first_photo_rate']:.1%}, "
+              f"within 3 {rack['within_3_rate']:.1%}, wrong accepted {rack['wrong_accepted']}"
+              + refusal_line(rack["first_refusals"]) + wrong_read_lines(rack), flush=True)
+
+
+def reread(kept: Path, name: str, source: Path, photos: int, seed: int) -> None:
+    """The rack reads again with the enrolled deck and fine-tuned models a run kept (``--keep``) in ``kept``/``name``."""
+    report_file = kept / name / "ft" / "finetune.json"
+    if not report_file.is_file():
+        raise SystemExit(f"{report_file}: no kept fine-tune of {name} there (run with --keep {kept} first)")
+    report = json.loads(report_file.read_text())
+    print(f"{name}: the kept enrolment and fine-tune in {kept / name}", flush=True)
+    print_rack_reads(name, source, report, kept / name / "deck", photos, seed)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--decks", nargs="+", default=list(HELD_OUT_DECKS))
@@ -85,10 +113,15 @@ def main() -> None:
     parser.add_argument("--keep", metavar="DIR", help="keep each deck's photos, enrolled deck and models in DIR/DECK")
     parser.add_argument("--shipped-replay", action="store_true",
                         help="replay only the shipped decks and drawn styles (a machine without the trained decks)")
+    parser.add_argument("--reread", metavar="DIR", help="no enrolment or fine-tune: the rack reads again with the "
+                        "deck and models a run kept in DIR/DECK (--keep), the same photos")
     args = parser.parse_args()
     replay = () if args.shipped_replay else tuple(deck_spec(d, Path(args.decks_dir)) for d in TRAINED_DECKS)
     for k, name in enumerate(args.decks):
         source = Path(args.decks_dir) / name
+        if args.reread:
+            reread(Path(args.reread), name, source, args.photos, args.seed + 100 + k)
+            continue
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(args.keep) / name if args.keep else Path(tmp)
             t = time.time()
@@ -104,20 +137,7 @@ def main() -> None:
                   f"decks replayed; its own figures:")
             print("\n".join(report_lines(r)))
             print_maps(name, r, Path(args.decks_dir), args.scenes, args.base_scenes)
-            config = CellConfig()
-            swapped = replace(config, detector=replace(config.detector, corners=r["corners_onnx"], boxes=r["boxes_onnx"]))
-            readers = {"before, with the corner check": RackReader(config, Model(SHIPPED_DECKS_RACK_MODEL)),
-                       "after, detector alone": RackReader(replace(config, detector=replace(config.detector, corners="off")),
-                                                           Model(r["rack_onnx"])),
-                       "after, with the corner check": RackReader(swapped, Model(r["rack_onnx"])),
-                       "after, with the corner check and the enrolled faces (what poker-robot enrol loads)": RackReader(
-                           replace(swapped, detector=replace(swapped.detector, deck=str(deck_dir))), Model(r["rack_onnx"]))}
-            rates = rack_read_rates(readers, args.photos, args.seed + 100 + k, deck=str(source), progress=False)
-            for reader, rack in rates.items():
-                print(f"  rack photos of {name} ({args.photos}), {reader}: first photo {rack['first_photo_rate']:.1%}, "
-                      f"within 3 {rack['within_3_rate']:.1%}, wrong accepted {rack['wrong_accepted']}"
-                      + refusal_line(rack["first_refusals"]) + wrong_read_lines(rack), flush=True)
-
+            print_rack_reads(name, source, r, deck_dir, args.photos, args.seed + 100 + k)
 
 if __name__ == "__main__":
     main()
