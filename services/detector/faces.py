@@ -9,6 +9,10 @@ index, which a deck printed with the same index in opposite corners shows either
 player may put a card in the box either way up too (a court picture that is not double-headed
 then shows its other half). Each crop and face is taken off its smooth shading first (a high pass),
 so the light on the rack and the light of the enrolment's photos cancel.
+
+The faces read a slot at two bars (:class:`FaceReads`): sure, to stand against the other readers,
+and less sure but still telling their two best cards apart where those cards' faces differ most
+(:func:`_contrast`), to second one of them; :func:`.corners.arbitrate` decides with them.
 """
 from __future__ import annotations
 
