@@ -14,7 +14,7 @@ from services.core.cards import DETECTOR_CLASSES
 from services.core.cell import Geometry
 from services.core.config import CellConfig
 from services.core.decks import Deck, DeckError, Face, resolve_deck
-from services.detector.faces import WIDE_SEARCH_PX, FaceReader, FaceReads
+from services.detector.faces import WIDE_SEARCH_PX, FaceReader, FaceReads, _contrast
 from services.detector.service import RackReader
 from tests.conftest import corner_read_parts, twin_rack_photo
 
@@ -51,6 +51,19 @@ def test_a_decks_own_faces_read_each_slot_of_a_lit_rack_photo_either_way_up():
             offsets, search = reader.offsets(np.zeros((0, 2)), np.zeros(0, int))
             assert set(search) == {WIDE_SEARCH_PX}
             assert [reader.read(photo, offsets[s], s, search[s])[0] for s in range(13)] == truth.tolist()
+
+
+def test_the_pairwise_contrast_tells_a_club_from_a_spade_more_surely_than_the_whole_faces_do():
+    config = CellConfig()
+    reader = FaceReader(resolve_deck("knoll"), Geometry(config.cell), config.camera.intrinsics)
+    shape = (*reader.part_hw, 3)
+    club, spade = (reader.parts[2 * DETECTOR_CLASSES.index(card)].reshape(shape) for card in ("2C", "2S"))
+    rng = np.random.default_rng(0)
+    for noise in (1.0, 3.0):  # the club's face under noise as strong as it, and three times as strong
+        seen = club + rng.normal(0, noise * club.std(), club.shape).astype(np.float32)
+        lead = float(((seen * club).sum() - (seen * spade).sum()) / np.linalg.norm(seen - seen.mean((0, 1))))
+        contrast = _contrast(seen, club, seen, spade)
+        assert contrast > 1.5 * lead > 0 and _contrast(seen, spade, seen, club) == pytest.approx(-contrast)
 
 
 def test_the_faces_refuse_a_sure_agreement_on_another_card_read_an_index_the_detector_did_not_find_and_side_with_one_reader():
