@@ -139,5 +139,6 @@ def main() -> None:
             print_maps(name, r, Path(args.decks_dir), args.scenes, args.base_scenes)
             print_rack_reads(name, source, r, deck_dir, args.photos, args.seed + 100 + k)
 
+
 if __name__ == "__main__":
     main()

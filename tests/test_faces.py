@@ -1,7 +1,8 @@
 """A deck the cell knows reads its rack slots a third way: each slot's upper part against the deck's
 own faces, either way up; a card the nets and the detector agree on is refused where the faces
 read another surely, a slot whose index no one found is read where the faces and the classifier
-agree, and the faces and the detector together outvote a classifier whose runner-up is their card."""
+agree, and the faces and the detector together outvote a classifier that gives their card more than
+it may give the detector's card to read its own alone."""
 from __future__ import annotations
 
 from dataclasses import replace

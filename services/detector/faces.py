@@ -129,16 +129,11 @@ class FaceReader:
         # the faces are zero-mean in each channel, so each window need not be: only its norm about its means
         return windows, (windows @ self.parts.T) / _window_norms(crop, h, w)[:, None]
 
-    def scores(self, photo: np.ndarray, offset_px, slot: int, search: int = SEARCH_PX) -> np.ndarray:
-        """[52]: each card's (DETECTOR_CLASSES order) best normalised correlation with ``slot``'s
-        crop, over every place within ``search`` pixels and both ways up."""
-        return self._correlations(photo, offset_px, slot, search)[1].max(0).reshape(-1, 2).max(1)
-
     def read(self, photo: np.ndarray, offset_px, slot: int, search: int = SEARCH_PX) -> tuple[int, float, float]:
         """The card ``slot`` shows, how far its correlation leads the next card's, and the two
         cards' pairwise contrast (:func:`_contrast`)."""
         windows, correlation = self._correlations(photo, offset_px, slot, search)
-        scores = correlation.max(0).reshape(-1, 2).max(1)
+        scores = correlation.max(0).reshape(-1, 2).max(1)  # [52]: each card's best place, either way up
         first, second = np.argsort(scores)[::-1][:2]
         (x1, t1), (x2, t2) = (self._best_match(windows, correlation, card) for card in (first, second))
         return int(first), float(scores[first] - scores[second]), _contrast(x1, t1, x2, t2)
