@@ -324,6 +324,26 @@ def test_a_slot_the_detector_does_not_confirm_is_looked_at_again_in_wider_crops(
     assert read["one look"] < read["zoomed"] == 20, read  # session 20's ensemble: 18 with one look (19: 17)
 
 
+def test_a_zoomed_look_reruns_the_index_nets_alone_and_reads_as_every_net_on_its_crops_would():
+    """The face view's crops do not change with the index crop's zoom: its nets' products from the
+    first look stand, and the result is the geometric mean of whole reads of each look."""
+    from services.detector.corners import combined, zoomed_looks
+
+    reader = RackReader(CellConfig())
+    classifier, views = reader.corner_classifier, reader.views
+    photo, _ = twin_rack_photo(24)
+    slots, offset, zooms = np.array([0, 6, 12]), np.array([1.5, -2.0]), (1.15, 1.3)
+    first = classifier.products({v.view.name: v.crops(photo, offset, slots) for v in views})
+    assert set(first) == {"index", "face"} and np.allclose(
+        combined(first), classifier.probabilities([v.crops(photo, offset, slots) for v in views]), atol=1e-6)
+    looks = [classifier.probabilities([v.crops(photo, offset, slots, z if v.view is INDEX_VIEW else 1.0) for v in views])
+             for z in (1.0, *zooms)]
+    mean = np.exp(np.mean(np.log(np.maximum(looks, 1e-12)), 0))
+    assert np.allclose(zoomed_looks(classifier, views, photo, offset, slots, first, zooms),
+                       mean / mean.sum(1, keepdims=True), atol=1e-5)
+    assert set(classifier.products({"index": views[0].crops(photo, offset, slots)})) == {"index"}
+
+
 def test_second_looks_are_bounded_zooms_named_at_load(tmp_path):
     from services.core.config import load_config
 

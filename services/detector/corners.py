@@ -211,7 +211,8 @@ class CornerClassifier:
         self.alone = probability(meta.get("corner_alone", ALONE), f"{self.path}: metadata corner_alone")
         self.suit = probability(meta["suit_alone"], f"{self.path}: metadata suit_alone") if "suit_alone" in meta else 0.0
         self.runtime = runtime
-        self.stages = [open_net(self.path, runtime, part) for part in _stages(self.path, [v.name for v in self.views])]
+        self.stages = [{view: open_net(self.path, runtime, part) for view, part in stage.items()}
+                       for stage in _view_stages(self.path, [v.name for v in self.views])]
         self._lock = threading.Lock()
 
     def probabilities(self, crops, settled=None) -> np.ndarray:
@@ -219,19 +220,35 @@ class CornerClassifier:
         one view): every net's product, except where ``settled`` (of the first nets' [N, 52]
         probabilities: a mask of the crops they decide alone) spares the ensemble's other nets."""
         crops = [crops] if isinstance(crops, np.ndarray) else list(crops)
-        blobs = {v.name: cv2.dnn.blobFromImages(list(c), 1 / 255.0, swapRB=True) for v, c in zip(self.views, crops)}
+        return combined(self.products({v.name: c for v, c in zip(self.views, crops)}, settled))
+
+    def products(self, crops: dict[str, np.ndarray], settled=None) -> dict[str, np.ndarray]:
+        """By view name, of the views in ``crops`` ([N, h, w, 3] each): [N, 52], the product of
+        that view's nets' card probabilities, as :meth:`probabilities` spares them (``settled``
+        sees the first nets of every view given)."""
+        blobs = {name: cv2.dnn.blobFromImages(list(c), 1 / 255.0, swapRB=True) for name, c in crops.items()}
+        rows = np.arange(len(next(iter(crops.values()))))
         with self._lock:
-            probs = self._run(self.stages[0], blobs, len(crops[0]))
-            more = np.ones(len(probs), bool) if settled is None else ~settled(probs)
-            if len(self.stages) > 1 and more.any():
-                product = probs[more] * self._run(self.stages[1], {k: b[more] for k, b in blobs.items()}, int(more.sum()))
-                probs[more] = product / product.sum(1, keepdims=True)
-        return probs
+            products = {name: self._product(self.stages[0], name, blob) for name, blob in blobs.items()}
+            if settled is not None:
+                rows = rows[~settled(combined(products))]
+            for stage in self.stages[1:]:
+                for name, blob in blobs.items():
+                    if len(rows):
+                        products[name][rows] *= self._product(stage, name, blob[rows])
+        return products
 
     @staticmethod
-    def _run(net, blobs: dict, n: int) -> np.ndarray:
-        out = net.run(blobs if len(blobs) > 1 else next(iter(blobs.values())))
-        return np.array(out, np.float32).reshape(n, len(DETECTOR_CLASSES))
+    def _product(stage: dict, view: str, blob: np.ndarray) -> np.ndarray:
+        if view not in stage:  # no net of this view in this stage
+            return np.ones((len(blob), len(DETECTOR_CLASSES)))
+        return np.array(stage[view].run(blob), np.float64).reshape(len(blob), len(DETECTOR_CLASSES))
+
+
+def combined(products: dict[str, np.ndarray]) -> np.ndarray:
+    """[N, 52]: the normalised product of the views' ``products`` (:meth:`CornerClassifier.products`)."""
+    p = np.prod(list(products.values()), 0)
+    return (p / np.maximum(p.sum(1, keepdims=True), np.finfo(np.float64).tiny)).astype(np.float32)
 
 
 def probability(value, what: str) -> float:
@@ -245,35 +262,88 @@ def probability(value, what: str) -> float:
     return number
 
 
-def _stages(path: Path, inputs: list[str]) -> list[bytes | None]:
-    """The parts of a classifier's graph run one after the other: the whole file (None) when it
-    has one output; else the part answering ``cards`` (each view's first net) and the part
-    answering ``cards.more`` (the ensemble's other nets), each a serialised model."""
+def _view_stages(path: Path, views: list[str]) -> list[dict[str, bytes]]:
+    """The classifier's graph cut into parts run one after the other, each view apart: per output
+    (``cards``, each view's first net; ``cards.more``, the ensemble's other nets), by view name, a
+    serialised graph from that view's crops to the product of its nets' card probabilities. The
+    outputs' own product over views is taken outside, so that a look changing one view's crops
+    (:func:`zoomed_looks`) runs that view's nets alone."""
+    import onnx
+
+    model = onnx.shape_inference.infer_shapes(onnx.load(str(path)))  # the cut needs its tensors' shapes
+    outputs = [o.name for o in model.graph.output]
+    if outputs not in (["cards"], ["cards", "cards.more"]):
+        raise ConfigError(f"{path}: a corner classifier's outputs are cards (and cards.more), not {', '.join(outputs)}")
+    producers = {out: node for node in model.graph.node for out in node.output}
+    stages = []
+    for output in outputs:
+        by_view: dict[str, list[str]] = {}
+        for tensor in _multiplied(producers, output, path):
+            by_view.setdefault(_view_of(producers, tensor, views, path), []).append(tensor)
+        stages.append({view: _product_graph(model, view, tensors) for view, tensors in by_view.items()})
+    return stages
+
+
+def _multiplied(producers: dict, output: str, path: Path) -> list[str]:
+    """The nets' card probabilities whose normalised product is ``output`` (the export's
+    stack, ReduceProd and Div: cornertrain._Exported)."""
+    divide = producers.get(output)
+    product = divide is not None and divide.op_type == "Div" and producers.get(divide.input[0])
+    if not product or product.op_type != "ReduceProd":
+        raise ConfigError(f"{path}: {output} is not the normalised product of its nets' card probabilities")
+    stack = producers[product.input[0]]
+    pieces = [producers[name] for name in stack.input] if stack.op_type == "Concat" else [stack]
+    if any(piece.op_type != "Unsqueeze" for piece in pieces):
+        raise ConfigError(f"{path}: {output} is not the normalised product of its nets' card probabilities")
+    return [piece.input[0] for piece in pieces]
+
+
+def _view_of(producers: dict, tensor: str, views: list[str], path: Path) -> str:
+    """The one view whose crops ``tensor`` is computed from."""
+    seen, todo, found = set(), [tensor], set()
+    while todo:
+        name = todo.pop()
+        if name in views:
+            found.add(name)
+        elif name not in seen and name in producers:
+            seen.add(name)
+            todo.extend(producers[name].input)
+    if len(found) != 1:
+        raise ConfigError(f"{path}: a net reads the crops of {', '.join(sorted(found)) or 'no view'}, not of one view")
+    return found.pop()
+
+
+def _product_graph(model, view: str, tensors: list[str]) -> bytes:
+    """The part of ``model`` from ``view``'s crops to the product of ``tensors`` (output ``product``)."""
     import onnx
     from onnx.utils import Extractor
 
-    model = onnx.load(str(path))
-    outputs = [o.name for o in model.graph.output]
-    if len(outputs) == 1:
-        return [None]
-    if outputs != ["cards", "cards.more"]:
-        raise ConfigError(f"{path}: a corner classifier's outputs are cards and cards.more, not {', '.join(outputs)}")
-    extractor = Extractor(model)
-    return [extractor.extract_model(inputs, [name]).SerializeToString() for name in outputs]
+    part = Extractor(model).extract_model([view], tensors)
+    last = tensors[0]
+    for k, tensor in enumerate(tensors[1:]):
+        part.graph.node.append(onnx.helper.make_node("Mul", [last, tensor], [f"product.{k}"]))
+        last = f"product.{k}"
+    part.graph.node.append(onnx.helper.make_node("Identity", [last], ["product"]))
+    del part.graph.output[:]
+    part.graph.output.append(onnx.helper.make_tensor_value_info("product", onnx.TensorProto.FLOAT, ["n", len(DETECTOR_CLASSES)]))
+    return part.SerializeToString()
 
 
 def zoomed_looks(classifier: CornerClassifier, views: list[RackCorners], photo: np.ndarray, offset_px,
-                 slots: np.ndarray, first: np.ndarray, zooms) -> np.ndarray:
+                 slots: np.ndarray, first: dict[str, np.ndarray], zooms) -> np.ndarray:
     """[len(slots), 52]: the card probabilities of ``slots`` from the first look (``first``, every
-    net's) and from looks with the index view's crop scaled by each of ``zooms`` (the other views
-    as they were), their geometric mean. A deck's index larger or placed lower than the crop
-    expects (nicu's ace, its suit cut off) is whole in a wider crop; a card the nets are sure of
-    in one look only is less sure (held-out calibration deals: of 58,500 slots, 4 read alone and
-    wrong at the ensemble's bar with one look, 1 with these; MODEL_CARD.md)."""
-    logs = [np.log(np.maximum(first, 1e-12))]
-    for zoom in zooms:
-        crops = [view.crops(photo, offset_px, slots, zoom if view.view is INDEX_VIEW else 1.0) for view in views]
-        logs.append(np.log(np.maximum(classifier.probabilities(crops), 1e-12)))
+    net's products by view: :meth:`CornerClassifier.products`) and from looks with the index view's
+    crop scaled by each of ``zooms`` (the other views' products as they were), their geometric mean.
+    A deck's index larger or placed lower than the crop expects (nicu's ace, its suit cut off) is
+    whole in a wider crop; a card the nets are sure of in one look only is less sure (held-out
+    calibration deals: of 58,500 slots, 4 read alone and wrong at the ensemble's bar with one look,
+    1 with these; MODEL_CARD.md)."""
+    logs = [np.log(np.maximum(combined(first), 1e-12))]
+    index = next((view for view in views if view.view is INDEX_VIEW), None)
+    if index is not None and len(zooms):
+        crops = np.concatenate([index.crops(photo, offset_px, slots, zoom) for zoom in zooms])
+        looks = np.split(classifier.products({INDEX_VIEW.name: crops})[INDEX_VIEW.name], len(zooms))
+        logs += [np.log(np.maximum(combined({**first, INDEX_VIEW.name: look}), 1e-12)) for look in looks]
     p = np.exp(np.mean(logs, 0))
     return p / p.sum(1, keepdims=True)
 

@@ -23,7 +23,7 @@ from services.core.errors import BadRequest, DetectionFailed
 from services.core.zservice import Binary, Client, Service
 from .annotate import annotate
 from .boxes import SHIPPED_BOXES, BoxClassifier
-from .corners import (SHIPPED_ENSEMBLE, CornerClassifier, RackCorners, Seconded, agreed, arbitrate, rank_redness,
+from .corners import (SHIPPED_ENSEMBLE, CornerClassifier, RackCorners, Seconded, agreed, arbitrate, combined, rank_redness,
                       red_black_reads, registration, slot_boxes, zoomed_looks)
 from .decode import Detections
 from .faces import FaceReader
@@ -120,13 +120,14 @@ class RackReader:
         offset = registration(centres, corner_slots, self.slot_pixels)
         settings = self.config.detector
         slot_box, detector_cards = slot_boxes(candidates, slots)
-        probs = self.corner_classifier.probabilities(  # slots the first nets and the detector agree on, surely
-            [view.crops(image, offset) for view in self.views],
+        products = self.corner_classifier.products(  # slots the first nets and the detector agree on, surely
+            {view.view.name: view.crops(image, offset) for view in self.views},
             settled=lambda p: agreed(p, detector_cards, settings.corner_settled))
+        probs = combined(products)
         contested = np.flatnonzero(~agreed(probs, detector_cards, settings.corner_sure))
         if len(contested) and settings.corner_zooms:  # a second look at the slots the detector does not confirm
             probs[contested] = zoomed_looks(self.corner_classifier, self.views, image, offset, contested,
-                                            probs[contested], settings.corner_zooms)
+                                            {name: p[contested] for name, p in products.items()}, settings.corner_zooms)
         faces = None if self.faces is None else self.faces.reads(image, centres, corner_slots)
         cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, self.corner_alone,
                                          settings.corner_veto, self._seconds(image, candidates, slot_box, detector_cards, probs),
