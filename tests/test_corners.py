@@ -12,7 +12,7 @@ from services.core.cards import DETECTOR_CLASSES, parse_card
 from services.core.config import CellConfig
 from services.core.decks import resolve_deck
 from services.core.errors import ConfigError
-from services.detector.corners import ALONE, INDEX_VIEW, SHIPPED_CORNERS, VIEWS, CornerClassifier
+from services.detector.corners import ALONE, INDEX_VIEW, SHIPPED_CORNERS, SHIPPED_ENSEMBLE, VIEWS, CornerClassifier
 from services.detector.filters import assign_slots
 from services.detector.service import RackReader
 from tests.conftest import corner_read_parts, twin_rack_photo
@@ -116,11 +116,33 @@ def test_the_check_can_be_turned_off_and_a_wrong_file_is_refused_by_name(tmp_pat
             load("m" * 5000 + ".onnx")
 
 
-def test_the_shipped_classifier_reads_any_number_of_crops_in_both_runtimes():
+def test_a_classifier_whose_cards_are_not_a_product_of_its_nets_is_refused_by_name(tmp_path):
+    """The classifier is cut per view at the product of its nets' probabilities; a graph
+    answering ``cards`` some other way cannot be cut, and says so when it is loaded."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    from services.detector.train import write_metadata
+
+    weights = numpy_helper.from_array(np.full((3, 52), 0.1, np.float32), "w")
+    graph = helper.make_graph(
+        [helper.make_node("GlobalAveragePool", ["index"], ["pooled"]), helper.make_node("Flatten", ["pooled"], ["flat"]),
+         helper.make_node("MatMul", ["flat", "w"], ["logits"]), helper.make_node("Softmax", ["logits"], ["cards"])],
+        "softmax", [helper.make_tensor_value_info("index", TensorProto.FLOAT, ["n", 3, 72, 48])],
+        [helper.make_tensor_value_info("cards", TensorProto.FLOAT, ["n", 52])], [weights])
+    path = tmp_path / "softmax.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
+    write_metadata(path, {"task": "card-corners", "view": "index"})
+    with pytest.raises(ConfigError, match="softmax.onnx: cards is not the normalised product of its nets' card probabilities"):
+        CornerClassifier(path)
+
+
+@pytest.mark.parametrize("path", [SHIPPED_CORNERS, SHIPPED_ENSEMBLE], ids=lambda p: p.stem)
+def test_the_shipped_classifiers_read_any_number_of_crops_in_both_runtimes(path):
     rng = np.random.default_rng(0)
-    crops = [rng.integers(0, 255, (5, *v.size_px[::-1], 3), dtype=np.uint8) for v in CornerClassifier(SHIPPED_CORNERS).views]
-    a = CornerClassifier(SHIPPED_CORNERS, "opencv").probabilities(crops)
-    b = CornerClassifier(SHIPPED_CORNERS, "onnxruntime").probabilities(crops)
+    crops = [rng.integers(0, 255, (5, *v.size_px[::-1], 3), dtype=np.uint8) for v in CornerClassifier(path).views]
+    a = CornerClassifier(path, "opencv").probabilities(crops)
+    b = CornerClassifier(path, "onnxruntime").probabilities(crops)
     assert a.shape == (5, 52) and np.allclose(a.sum(1), 1, atol=1e-4) and np.allclose(a, b, atol=1e-4)
 
 
