@@ -2,7 +2,9 @@
 own faces, either way up; a card the nets and the detector agree on is refused where the faces
 read another surely, a slot whose index no one found is read where the faces and the classifier
 agree, and the faces and the detector together outvote a classifier that gives their card more than
-it may give the detector's card to read its own alone."""
+it may give the detector's card to read its own alone. Where no index was found, sure faces outvote a
+classifier in doubt; where the faces match another card best, an agreement needs the classifier sure
+enough to read alone."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -86,6 +88,16 @@ def test_the_faces_refuse_a_sure_agreement_on_another_card_read_an_index_the_det
                f"{DETECTOR_CLASSES[truth[4]]} ({probs[4, truth[4]]:.2f})")
     assert arbitrate(candidates, slots, probs, 0.5, faces=FaceReads(other, other, other))[2] == refused
     assert arbitrate(candidates, slots, probs, 0.5, faces=FaceReads(other, unsure, other))[2] is None  # less sure: no veto
+    # ... but a classifier that agrees with the detector less surely than it may read alone is refused
+    # where the faces match another card best
+    unsure_agreement = probs.copy()
+    unsure_agreement[4] = 0.1 / 51
+    unsure_agreement[4, truth[4]] = 0.9
+    assert arbitrate(candidates, slots, unsure_agreement, 0.5, alone=0.85, faces=FaceReads(other, unsure, unsure))[2] is None
+    assert arbitrate(candidates, slots, unsure_agreement, 0.5, alone=0.97, faces=FaceReads(other, unsure, unsure))[2] == (
+        f"slot 4: the detector and the corner check read {DETECTOR_CLASSES[truth[4]]} (0.90 < 0.97 to read it alone), "
+        f"the deck's own faces match {DETECTOR_CLASSES[other[4]]} best")
+    assert arbitrate(candidates, slots, unsure_agreement, 0.5, alone=0.97, faces=FaceReads(truth, unsure, unsure))[2] is None
     seen = np.flatnonzero(slots != 3)  # the detector found no index at slot 3
     unseen = candidates.take(seen), slots[seen], probs, 0.5
     assert arbitrate(*unseen)[2] == "slot 3: no corner index found"
@@ -93,6 +105,20 @@ def test_the_faces_refuse_a_sure_agreement_on_another_card_read_an_index_the_det
     for faces in (sure, seconding):
         cards, boxes, problem = arbitrate(*unseen, faces=faces)
         assert problem is None and cards.tolist() == truth.tolist() and boxes[3] == -1
+    # where the detector found no index, sure faces read their card against a classifier in doubt
+    # (giving it more than veto), and never against one that is not
+    elsewhere = truth.copy()
+    elsewhere[3] = other[4]
+    doubt = probs.copy()
+    doubt[3] = 0.01 / 50
+    doubt[3, truth[3]], doubt[3, elsewhere[3]] = 0.6, 0.39
+    cards, boxes, problem = arbitrate(*unseen[:2], doubt, 0.5, veto=0.02, faces=FaceReads(elsewhere, elsewhere, elsewhere))
+    assert problem is None and cards.tolist() == elsewhere.tolist() and boxes[3] == -1
+    assert arbitrate(*unseen[:2], doubt, 0.5, veto=0.5, faces=FaceReads(elsewhere, elsewhere, elsewhere))[2] == (
+        f"slot 3: the deck's own faces read {DETECTOR_CLASSES[elsewhere[3]]}, the corner check reads "
+        f"{DETECTOR_CLASSES[truth[3]]} (0.60)")
+    assert arbitrate(*unseen[:2], doubt, 0.5, veto=0.02, faces=FaceReads(elsewhere, unsure, elsewhere))[2] == (
+        "slot 3: no corner index found")  # seconding faces do not read alone
     # the detector reads another card at slot 4 and the faces second it: they outvote the classifier
     # only where it gives that card more than it may give the detector's card to read its own alone
     misread = candidates.classes.copy()

@@ -399,8 +399,9 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
     detector is refused where the box classifier surely reads another (``seconded.objects``), and one
     of the detector's rank in another suit needs the classifier at least ``suit`` sure. Where the
     deck's own faces read a slot surely (``faces.sure``; :mod:`.faces`), the classifier's card must
-    be theirs, else nothing is read; they never read a card alone (sure faces read a 10D as a 10H
-    against a classifier that was right: MODEL_CARD.md, session 24). Where they read it less surely
+    be theirs, else nothing is read, except where the classifier doubts (below); they never read a
+    card against a classifier that is sure (sure faces read a 10D as a 10H against a classifier that
+    was right: MODEL_CARD.md, session 24). Where they read it less surely
     but still at their bar to second another reader (``faces.seconding``), their card stands as if
     the detector had read it too where it is the classifier's, and is read against the classifier
     where it is the detector's card and the classifier gives it more than ``veto``, too much to read
@@ -408,19 +409,30 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
     the classifier is that sure of its card, the faces and the detector were both wrong together
     (bellot's 10H read as 9H, the classifier's 10H at 1.00). A card read against the detector
     must share its rank or its suit with the detector's card or the faces' best, however unsure:
-    where the three agree on nothing, glare has hidden the index (MODEL_CARD.md, session 25)."""
+    where the three agree on nothing, glare has hidden the index (MODEL_CARD.md, session 25). Where
+    the detector found no index, sure faces read their card against a classifier that gives it more
+    than ``veto``; and a card the detector and the classifier agree on, where the faces match another
+    best, needs the classifier at ``alone`` (MODEL_CARD.md, session 26)."""
     cards, (boxes, detector_cards) = probs.argmax(1), slot_boxes(candidates, slots)
     registered = len(np.unique(slots)) >= REGISTERED_SLOTS
     confirmed = agreed(probs, detector_cards, sure)
     if faces is not None:
-        seconding = np.maximum(faces.seconding, 0)
-        outvoted = ((faces.seconding >= 0) & (faces.seconding == detector_cards) & (faces.seconding != cards)
-                    & (probs[np.arange(len(probs)), seconding] > veto))
-        cards = np.where(outvoted, faces.seconding, cards)
+        rows = np.arange(len(probs))
+
+        def doubted(read: np.ndarray) -> np.ndarray:  # another card than the classifier's, given more than veto
+            return (read >= 0) & (read != cards) & (probs[rows, np.maximum(read, 0)] > veto)
+
+        outvoted = doubted(faces.seconding) & (faces.seconding == detector_cards)
+        unseen = doubted(faces.sure) & (detector_cards < 0) & registered
+        cards = np.where(outvoted, faces.seconding, np.where(unseen, faces.sure, cards))
         for slot in np.flatnonzero((faces.sure >= 0) & (faces.sure != cards)):
             return cards, boxes, (f"slot {slot}: the deck's own faces read {DETECTOR_CLASSES[faces.sure[slot]]}, the corner "
                                   f"check reads {DETECTOR_CLASSES[cards[slot]]} ({probs[slot, cards[slot]]:.2f})")
-        confirmed |= outvoted | agreed(probs, faces.seconding, sure)
+        for slot in np.flatnonzero(confirmed & (faces.best != cards) & (probs[rows, cards] < alone)):
+            return cards, boxes, (f"slot {slot}: the detector and the corner check read {DETECTOR_CLASSES[cards[slot]]} "
+                                  f"({probs[slot, cards[slot]]:.2f} < {alone:.2f} to read it alone), the deck's own faces "
+                                  f"match {DETECTOR_CLASSES[faces.best[slot]]} best")
+        confirmed |= outvoted | unseen | agreed(probs, faces.seconding, sure)
     for slot in np.flatnonzero(~confirmed):
         best, seen = int(cards[slot]), int(detector_cards[slot])
         p = float(probs[slot, best])
