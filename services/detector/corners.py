@@ -287,13 +287,16 @@ def _view_stages(path: Path, views: list[str]) -> list[dict[str, bytes]]:
 def _multiplied(producers: dict, output: str, path: Path) -> list[str]:
     """The nets' card probabilities whose normalised product is ``output`` (the export's
     stack, ReduceProd and Div: cornertrain._Exported)."""
-    divide = producers.get(output)
-    product = divide is not None and divide.op_type == "Div" and producers.get(divide.input[0])
-    if not product or product.op_type != "ReduceProd":
-        raise ConfigError(f"{path}: {output} is not the normalised product of its nets' card probabilities")
-    stack = producers[product.input[0]]
-    pieces = [producers[name] for name in stack.input] if stack.op_type == "Concat" else [stack]
-    if any(piece.op_type != "Unsqueeze" for piece in pieces):
+
+    def made_by(name: str, op: str):  # the node computing ``name`` where it is an ``op``, else None
+        node = producers.get(name)
+        return node if node is not None and node.op_type == op else None
+
+    divide = made_by(output, "Div")
+    product = divide and made_by(divide.input[0], "ReduceProd")
+    concat = product and made_by(product.input[0], "Concat")  # the nets' probabilities stacked, or one alone
+    pieces = [made_by(name, "Unsqueeze") for name in (concat.input if concat else product.input[:1] if product else [])]
+    if not pieces or not all(pieces):
         raise ConfigError(f"{path}: {output} is not the normalised product of its nets' card probabilities")
     return [piece.input[0] for piece in pieces]
 
