@@ -171,9 +171,9 @@ def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path, capsys):
     import re
     import time
 
-    from services.detector.boxes import BoxClassifier
+    from services.detector.boxes import SHIPPED_BOXES, BoxClassifier
     from services.detector.corners import CornerClassifier
-    from services.detector.finetune import DeckData, finetune_on_deck
+    from services.detector.finetune import BASE_BOXES_READ_BETTER, DeckData, finetune_on_deck
     from services.detector.inference import SHIPPED_MODEL, Model
 
     started = time.time()
@@ -189,7 +189,13 @@ def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path, capsys):
     assert set(report["corners_before"]) == set(report["corners_after"]) == {"sylly", "known decks"}
     CornerClassifier(report["corners_onnx"])  # loads as a corner classifier
     BoxClassifier(report["boxes_onnx"])  # ... and the second stage as a box classifier
-    assert report["kept"] == [] and all(Path(report[k]).is_relative_to(tmp_path) for k in ("corners_onnx", "boxes_onnx"))
+    assert Path(report["corners_onnx"]).is_relative_to(tmp_path)
+    # the fine-tuned box classifier is kept only where the second stage reads the held-out scenes better with it
+    choice = report["boxes_choice"]
+    base_better = sum(choice["base"].values()) >= sum(choice["fine-tuned"].values())
+    assert report["two_stage_after"] == choice["base" if base_better else "fine-tuned"]
+    assert report["kept"] == ([BASE_BOXES_READ_BETTER] if base_better else [])
+    assert Path(report["boxes_onnx"]) == (SHIPPED_BOXES if base_better else tmp_path / "ft/boxes/box-0/cards-corners.onnx")
     assert "sylly" not in report["replayed"] and {"knoll", "classic"} <= set(report["replayed"])  # not its own deck
     assert set(report["two_stage_before"]) == set(report["two_stage_after"]) == {"sylly", "known decks"}
     etas = [int(m) * 60 + int(s) for m, s in re.findall(r"eta (\d+)m(\d+)s", capsys.readouterr().err)]

@@ -60,6 +60,7 @@ KNOWN_ACCURACY = 0.98
 # ... the box classifier at this share: fine-tuned on nicu it lost up to 0.016 mAP on a base deck (knoll,
 # with the second stage), kept at 0.989 it read nicu's scenes with the tuned detector 0.987 (MODEL_CARD.md)
 BOX_KNOWN_ACCURACY = 0.98
+BASE_BOXES_READ_BETTER = "box classifier (fine-tuned, but the base one read the held-out scenes better)"
 # the share of its own change the fine-tuned detector keeps, its weights averaged with the base's
 # (WiSE-FT): nicu at 1.0 / 0.7 / 0.5, 400 of its scenes 0.987 / 0.984 / 0.981 and the base decks' most
 # lost -0.017 / -0.022 / -0.008 (with the second stage and the base box classifier; 40 scenes each; MODEL_CARD.md)
@@ -242,16 +243,32 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
         boxes, {BOX_VIEW.name: box_crops}, Path(out) / "boxes", box_min, seed, deck.name, zoom=BOX_ZOOM)
     tuned = Model(onnx)
     after = _scores(tuned, held_out)
+    two_stage_after = _scores(TwoStage(tuned, BoxClassifier(boxes_onnx)), held_out)
+    boxes_choice = {}
+    if not keep_boxes:  # the fine-tuned box classifier only where it reads the held-out scenes better
+        boxes_choice = {"base": _scores(TwoStage(tuned, base_boxes), held_out), "fine-tuned": two_stage_after}
+        if _base_reads_better(boxes_choice["base"], two_stage_after):
+            boxes_onnx, two_stage_after = base_boxes.path, boxes_choice["base"]
+            kept.append(BASE_BOXES_READ_BETTER)
     report = {"onnx": str(onnx), "rack_onnx": str(rack), "blend": blend, "corners_onnx": str(corners_onnx),
               "boxes_onnx": str(boxes_onnx), "deck": deck.name,
               "before": before, "after": after, "two_stage_before": two_stage_before,
-              "two_stage_after": _scores(TwoStage(tuned, BoxClassifier(boxes_onnx)), held_out),
+              "two_stage_after": two_stage_after, "boxes_choice": boxes_choice,
               "corners_before": corners_before, "corners_after": _corner_scores(corners_onnx, crops),
               "boxes_before": boxes_before, "kept": kept, "replayed": [d.name for d in known],
               "steps": result["history"][-1]["steps"], "train_wall_s": result["train_wall_s"] + corners_s + boxes_s,
               "wall_s": round(time.time() - started, 1)}
     (Path(out) / "finetune.json").write_text(json.dumps(report, indent=1))
     return report
+
+
+def _base_reads_better(base: dict[str, float], tuned: dict[str, float]) -> bool:
+    """Whether the second stage with the base box classifier reads the held-out scenes of the deck
+    and of the known decks (``base``, their mAP) at least as well, summed, as with the fine-tuned
+    one (``tuned``). Fine-tuned on a deck it read 0.93, a box classifier gained 0.002 mAP there and
+    cost a known deck 0.014, where the base one cost it 0.007 (warwick, 400 and 40 fresh scenes each:
+    MODEL_CARD.md, session 27)."""
+    return sum(base.values()) >= sum(tuned.values())
 
 
 def report_lines(report: dict) -> list[str]:
@@ -262,7 +279,7 @@ def report_lines(report: dict) -> list[str]:
              f"accuracy {report['corners_before'][name]:.4f} -> {report['corners_after'][name]:.4f}"
              for name in report["before"]]
     if report["kept"]:
-        lines.append(f"  kept as they were, already reading the deck's crops right (the corner classifier at least "
+        lines.append(f"  kept as they were (already reading the deck's crops right: the corner classifier at least "
                      f"{KNOWN_ACCURACY:g}, the box classifier {BOX_KNOWN_ACCURACY:g}; it read {report['boxes_before']:.4f}): "
                      f"{', '.join(report['kept'])}")
     lines.append(f"  the detector keeps {report['blend']:g} of its change, its weights averaged with the base's")
