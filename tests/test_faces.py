@@ -106,15 +106,17 @@ def test_the_faces_refuse_a_sure_agreement_on_another_card_read_an_index_the_det
         cards, boxes, problem = arbitrate(*unseen, faces=faces)
         assert problem is None and cards.tolist() == truth.tolist() and boxes[3] == -1
     # where the detector found no index, sure faces read their card against a classifier in doubt
-    # (giving it more than veto), and never against one that is not
+    # (giving it more than veto, or short of its bar to read its own card alone), and never against one that is not
     elsewhere = truth.copy()
     elsewhere[3] = other[4]
     doubt = probs.copy()
     doubt[3] = 0.01 / 50
     doubt[3, truth[3]], doubt[3, elsewhere[3]] = 0.6, 0.39
-    cards, boxes, problem = arbitrate(*unseen[:2], doubt, 0.5, veto=0.02, faces=FaceReads(elsewhere, elsewhere, elsewhere))
-    assert problem is None and cards.tolist() == elsewhere.tolist() and boxes[3] == -1
-    assert arbitrate(*unseen[:2], doubt, 0.5, veto=0.5, faces=FaceReads(elsewhere, elsewhere, elsewhere))[2] == (
+    sure_elsewhere = FaceReads(elsewhere, elsewhere, elsewhere)
+    for bars in (dict(veto=0.02, alone=0.5), dict(veto=0.5, alone=0.97)):
+        cards, boxes, problem = arbitrate(*unseen[:2], doubt, 0.5, **bars, faces=sure_elsewhere)
+        assert problem is None and cards.tolist() == elsewhere.tolist() and boxes[3] == -1
+    assert arbitrate(*unseen[:2], doubt, 0.5, veto=0.5, alone=0.5, faces=sure_elsewhere)[2] == (
         f"slot 3: the deck's own faces read {DETECTOR_CLASSES[elsewhere[3]]}, the corner check reads "
         f"{DETECTOR_CLASSES[truth[3]]} (0.60)")
     assert arbitrate(*unseen[:2], doubt, 0.5, veto=0.02, faces=FaceReads(elsewhere, unsure, elsewhere))[2] == (
