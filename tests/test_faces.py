@@ -2,7 +2,7 @@
 own faces, either way up; a card the nets and the detector agree on is refused where the faces
 read another surely, a slot whose index no one found is read where the faces and the classifier
 agree, and the faces and the detector together outvote a classifier that gives their card more than
-it may give the detector's card to read its own alone. Where no index was found, sure faces outvote a
+it may give the detector's card to read its own alone. Where no index was found, the faces outvote a
 classifier in doubt; where the faces match another card best, an agreement needs the classifier sure
 enough to read alone."""
 from __future__ import annotations
@@ -119,8 +119,14 @@ def test_the_faces_refuse_a_sure_agreement_on_another_card_read_an_index_the_det
     assert arbitrate(*unseen[:2], doubt, 0.5, veto=0.5, alone=0.5, faces=sure_elsewhere)[2] == (
         f"slot 3: the deck's own faces read {DETECTOR_CLASSES[elsewhere[3]]}, the corner check reads "
         f"{DETECTOR_CLASSES[truth[3]]} (0.60)")
-    assert arbitrate(*unseen[:2], doubt, 0.5, veto=0.02, faces=FaceReads(elsewhere, unsure, elsewhere))[2] == (
-        "slot 3: no corner index found")  # seconding faces do not read alone
+    # ... and faces less sure, at their bar to second a reader, against one that gives their card more than veto
+    seconding_elsewhere = FaceReads(elsewhere, unsure, elsewhere)
+    cards, boxes, problem = arbitrate(*unseen[:2], doubt, 0.5, veto=0.02, alone=0.5, faces=seconding_elsewhere)
+    assert problem is None and cards.tolist() == elsewhere.tolist() and boxes[3] == -1
+    assert arbitrate(*unseen[:2], doubt, 0.5, veto=0.5, alone=0.97, faces=seconding_elsewhere)[2] == (
+        "slot 3: no corner index found")  # not against a classifier that gives it no more than veto
+    cards, _, problem = arbitrate(*unseen[:2], doubt, 0.5, veto=0.5, alone=0.5, faces=seconding_elsewhere)
+    assert problem is None and cards.tolist() == truth.tolist()  # ... which reads its own card where sure enough alone
     # the detector reads another card at slot 4 and the faces second it: they outvote the classifier
     # only where it gives that card more than it may give the detector's card to read its own alone
     misread = candidates.classes.copy()

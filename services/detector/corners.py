@@ -413,10 +413,10 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
     (bellot's 10H read as 9H, the classifier's 10H at 1.00). A card read against the detector
     must share its rank or its suit with the detector's card or the faces' best, however unsure:
     where the three agree on nothing, glare has hidden the index (MODEL_CARD.md, session 25). Where
-    the detector found no index, sure faces read their card against a classifier in doubt: one that
-    gives it more than ``veto``, or is short of ``alone`` for its own card; and a card the detector
-    and the classifier agree on, where the faces match another best, needs the classifier at
-    ``alone`` (MODEL_CARD.md, sessions 26-27)."""
+    the detector found no index, the faces at their bar to second read their card against a
+    classifier that gives it more than ``veto``, and sure faces also against one short of ``alone``
+    for its own card; and a card the detector and the classifier agree on, where the faces match
+    another best, needs the classifier at ``alone`` (MODEL_CARD.md, sessions 26-27)."""
     cards, (boxes, detector_cards) = probs.argmax(1), slot_boxes(candidates, slots)
     registered = len(np.unique(slots)) >= REGISTERED_SLOTS
     confirmed = agreed(probs, detector_cards, sure)
@@ -428,8 +428,8 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
 
         outvoted = doubted(faces.seconding) & (faces.seconding == detector_cards)
         short = (faces.sure >= 0) & (faces.sure != cards) & (probs[rows, cards] < alone)  # of its bar to read alone
-        unseen = (doubted(faces.sure) | short) & (detector_cards < 0) & registered
-        cards = np.where(outvoted, faces.seconding, np.where(unseen, faces.sure, cards))
+        unseen = (doubted(faces.seconding) | short) & (detector_cards < 0) & registered
+        cards = np.where(outvoted | unseen, faces.seconding, cards)
         for slot in np.flatnonzero((faces.sure >= 0) & (faces.sure != cards)):
             return cards, boxes, (f"slot {slot}: the deck's own faces read {DETECTOR_CLASSES[faces.sure[slot]]}, the corner "
                                   f"check reads {DETECTOR_CLASSES[cards[slot]]} ({probs[slot, cards[slot]]:.2f})")
