@@ -105,28 +105,24 @@ def test_the_faces_refuse_a_sure_agreement_on_another_card_read_an_index_the_det
     for faces in (sure, seconding):
         cards, boxes, problem = arbitrate(*unseen, faces=faces)
         assert problem is None and cards.tolist() == truth.tolist() and boxes[3] == -1
-    # where the detector found no index, sure faces read their card against a classifier in doubt
-    # (giving it more than veto, or short of its bar to read its own card alone), and never against one that is not
+    # where the detector found no index, the faces, sure or at their bar to second a reader, read their
+    # card against a classifier in doubt (giving it more than veto), and never against one that is not,
+    # however short of its bar to read alone (sure faces read a bellot 10S as 8S against one at 0.79)
     elsewhere = truth.copy()
     elsewhere[3] = other[4]
     doubt = probs.copy()
     doubt[3] = 0.01 / 50
     doubt[3, truth[3]], doubt[3, elsewhere[3]] = 0.6, 0.39
-    sure_elsewhere = FaceReads(elsewhere, elsewhere, elsewhere)
-    for bars in (dict(veto=0.02, alone=0.5), dict(veto=0.5, alone=0.97)):
-        cards, boxes, problem = arbitrate(*unseen[:2], doubt, 0.5, **bars, faces=sure_elsewhere)
+    for faces in (FaceReads(elsewhere, elsewhere, elsewhere), FaceReads(elsewhere, unsure, elsewhere)):
+        cards, boxes, problem = arbitrate(*unseen[:2], doubt, 0.5, veto=0.02, alone=0.97, faces=faces)
         assert problem is None and cards.tolist() == elsewhere.tolist() and boxes[3] == -1
-    assert arbitrate(*unseen[:2], doubt, 0.5, veto=0.5, alone=0.5, faces=sure_elsewhere)[2] == (
+    assert arbitrate(*unseen[:2], doubt, 0.5, veto=0.5, alone=0.97, faces=FaceReads(elsewhere, elsewhere, elsewhere))[2] == (
         f"slot 3: the deck's own faces read {DETECTOR_CLASSES[elsewhere[3]]}, the corner check reads "
         f"{DETECTOR_CLASSES[truth[3]]} (0.60)")
-    # ... and faces less sure, at their bar to second a reader, against one that gives their card more than veto
-    seconding_elsewhere = FaceReads(elsewhere, unsure, elsewhere)
-    cards, boxes, problem = arbitrate(*unseen[:2], doubt, 0.5, veto=0.02, alone=0.5, faces=seconding_elsewhere)
-    assert problem is None and cards.tolist() == elsewhere.tolist() and boxes[3] == -1
-    assert arbitrate(*unseen[:2], doubt, 0.5, veto=0.5, alone=0.97, faces=seconding_elsewhere)[2] == (
-        "slot 3: no corner index found")  # not against a classifier that gives it no more than veto
-    cards, _, problem = arbitrate(*unseen[:2], doubt, 0.5, veto=0.5, alone=0.5, faces=seconding_elsewhere)
-    assert problem is None and cards.tolist() == truth.tolist()  # ... which reads its own card where sure enough alone
+    assert arbitrate(*unseen[:2], doubt, 0.5, veto=0.5, alone=0.97, faces=FaceReads(elsewhere, unsure, elsewhere))[2] == (
+        "slot 3: no corner index found")
+    cards, _, problem = arbitrate(*unseen[:2], doubt, 0.5, veto=0.5, alone=0.5, faces=FaceReads(elsewhere, unsure, elsewhere))
+    assert problem is None and cards.tolist() == truth.tolist()  # the classifier reads its own card where sure enough alone
     # the detector reads another card at slot 4 and the faces second it: they outvote the classifier
     # only where it gives that card more than it may give the detector's card to read its own alone
     misread = candidates.classes.copy()

@@ -414,9 +414,10 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
     must share its rank or its suit with the detector's card or the faces' best, however unsure:
     where the three agree on nothing, glare has hidden the index (MODEL_CARD.md, session 25). Where
     the detector found no index, the faces at their bar to second read their card against a
-    classifier that gives it more than ``veto``, and sure faces also against one short of ``alone``
-    for its own card; and a card the detector and the classifier agree on, where the faces match
-    another best, needs the classifier at ``alone`` (MODEL_CARD.md, sessions 26-27)."""
+    classifier that gives it more than ``veto``, however unsure of its own card the classifier is
+    (sure faces read a bellot 10S as 8S against a classifier at 0.79); and a card the detector and
+    the classifier agree on, where the faces match another best, needs the classifier at ``alone``
+    (MODEL_CARD.md, sessions 26-27)."""
     cards, (boxes, detector_cards) = probs.argmax(1), slot_boxes(candidates, slots)
     registered = len(np.unique(slots)) >= REGISTERED_SLOTS
     confirmed = agreed(probs, detector_cards, sure)
@@ -427,8 +428,7 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
             return (read >= 0) & (read != cards) & (probs[rows, np.maximum(read, 0)] > veto)
 
         outvoted = doubted(faces.seconding) & (faces.seconding == detector_cards)
-        short = (faces.sure >= 0) & (faces.sure != cards) & (probs[rows, cards] < alone)  # of its bar to read alone
-        unseen = (doubted(faces.seconding) | short) & (detector_cards < 0) & registered
+        unseen = doubted(faces.seconding) & (detector_cards < 0) & registered
         cards = np.where(outvoted | unseen, faces.seconding, cards)
         for slot in np.flatnonzero((faces.sure >= 0) & (faces.sure != cards)):
             return cards, boxes, (f"slot {slot}: the deck's own faces read {DETECTOR_CLASSES[faces.sure[slot]]}, the corner "
