@@ -423,12 +423,10 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
     confirmed = agreed(probs, detector_cards, sure)
     if faces is not None:
         rows = np.arange(len(probs))
-
-        def doubted(read: np.ndarray) -> np.ndarray:  # another card than the classifier's, given more than veto
-            return (read >= 0) & (read != cards) & (probs[rows, np.maximum(read, 0)] > veto)
-
-        outvoted = doubted(faces.seconding) & (faces.seconding == detector_cards)
-        unseen = doubted(faces.seconding) & (detector_cards < 0) & registered
+        read = faces.seconding  # another card than the classifier's, to which it gives more than veto:
+        doubted = (read >= 0) & (read != cards) & (probs[rows, np.maximum(read, 0)] > veto)
+        outvoted = doubted & (read == detector_cards)
+        unseen = doubted & (detector_cards < 0) & registered
         cards = np.where(outvoted | unseen, faces.seconding, cards)
         for slot in np.flatnonzero((faces.sure >= 0) & (faces.sure != cards)):
             return cards, boxes, (f"slot {slot}: the deck's own faces read {DETECTOR_CLASSES[faces.sure[slot]]}, the corner "
