@@ -13,8 +13,8 @@ import pytest
 from services.core import optics
 from services.core.cards import DETECTOR_CLASSES, full_deck, parse_card
 from services.core.config import ConfigError, load_config
-from services.core.decks import (SHIPPED_DECKS, DeckError, drawn_deck, find_index_box, load_deck_folder,
-                                 resolve_deck, shipped_deck_names)
+from services.core.decks import (SHIPPED_DECKS, DeckError, drawn_deck, find_index_box, find_index_boxes,
+                                 load_deck_folder, resolve_deck, shipped_deck_names)
 from services.detector.dataset import load_dataset
 from services.detector.synthetic import _Canvas, write_yolo_dataset
 from tests.conftest import ROOT
@@ -45,24 +45,47 @@ def test_shipped_decks_are_public_domain_and_load():
 
 
 def test_index_finder_agrees_with_the_measured_boxes():
-    """The finder, run on every face, against the boxes measured by hand and by template."""
-    agree, total, deck_means = 0, 0, {}
+    """The finder, run on every face and checked against the deck's other faces, against the boxes
+    measured by hand and by template."""
+    agree, alone, total, deck_means = 0, 0, 0, {}
     for folder in DECK_FOLDERS:
         meta = json.loads((folder / "index.json").read_text())
         w, h = meta["size"]
         deck = load_deck_folder(folder)
+        faces = {card: (deck.face(card).image, deck.face(card).alpha) for card in full_deck()}
+        found = find_index_boxes(faces)
         scores = []
         for card in full_deck():
-            face = deck.face(card)
             x0, y0, x1, y1 = meta["index_boxes"][str(card)]
-            found = find_index_box(face.image, face.alpha)
-            scores.append(0.0 if found is None else iou(found, (x0 * w, y0 * h, x1 * w, y1 * h)))
+            measured = (x0 * w, y0 * h, x1 * w, y1 * h)
+            scores.append(0.0 if found[card] is None else iou(found[card], measured))
+            each = find_index_box(*faces[card])
+            alone += each is not None and iou(each, measured) >= 0.7
         deck_means[folder.name] = float(np.mean(scores))
         agree += sum(s >= 0.7 for s in scores)
         total += len(scores)
-    assert agree / total >= 0.93, deck_means
+    # 0.966 with the peers on the 20 decks and the shipped ones, 0.953 each face alone
+    assert agree / total >= 0.96 and agree > alone, (agree, alone, total)
     # every deck, those whose suit sign touches a printed frame (nicu) included
     assert min(deck_means.values()) >= 0.8, deck_means
+
+
+def test_an_index_merged_with_the_picture_under_it_is_taken_back_to_its_peers():
+    """A suit sign touching the art below it (a court's picture on a photographed card) takes the
+    art into the box of that face alone; against the deck's other faces its bottom edge is theirs."""
+    deck = resolve_deck("knoll")
+    faces = {card: (deck.face(card).image.copy(), deck.face(card).alpha) for card in full_deck()}
+    card = parse_card("7H")
+    x0, y0, x1, y1 = (int(v) for v in deck.face(card).boxes[0])
+    cv2.rectangle(faces[card][0], (x0 + 3, y1 - 4), (x1 - 3, y1 + 40), (40, 40, 200), -1)
+    merged = find_index_box(*faces[card])
+    assert merged[3] > y1 + 30  # the face alone: the art went with the suit sign
+    found = find_index_boxes(faces)
+    assert abs(found[card][3] - deck.face(card).boxes[0][3]) <= 3, (found[card], deck.face(card).boxes[0])
+    assert iou(found[card], deck.face(card).boxes[0]) >= 0.85
+    untouched = [c for c in full_deck() if c != card]
+    assert np.mean([iou(found[c], deck.face(c).boxes[0]) for c in untouched]) >= \
+        np.mean([iou(find_index_box(*faces[c]), deck.face(c).boxes[0]) for c in untouched])
 
 
 def test_boxes_come_from_the_finder_when_index_json_has_none(tmp_path):

@@ -25,7 +25,7 @@ import numpy as np
 
 from .cardface import STYLES, card_mask, render_back, render_face
 from .datasets import contact_sheet
-from .cards import Card, full_deck
+from .cards import Card, full_deck, parse_card
 from .errors import ConfigError
 
 SHIPPED_DECKS = Path(__file__).with_name("shipped_decks")
@@ -152,6 +152,48 @@ def find_index_box(image: np.ndarray, alpha: np.ndarray) -> Box | None:
     return float(max(0, x1 - m)), float(max(0, y1 - m)), float(min(w, x2 + m)), float(min(h, y2 + m))
 
 
+# An edge of a found box that fewer than two of its peers share within this share of the deck's
+# median index height is the finder's mistake. On 52 twin photos of bellot, three courts' suit signs
+# went with the picture under them (50-73 px too low) and a K with the big diamond beside it: cards
+# more than 5 px off 7 -> 4. On the faces of the 20 decks at 4 px/mm, 73 -> 57 and no deck with more;
+# at their own size, boxes agreeing with index.json (IoU 0.7) 95.3 -> 96.6 %. At 0.05 and 0.04 some
+# decks' right boxes moved off.
+PEER_TOLERANCE = 0.08
+COURTS = ("J", "Q", "K")
+
+
+def find_index_boxes(faces: dict[Card, tuple[np.ndarray, np.ndarray]]) -> dict[Card, Box | None]:
+    """:func:`find_index_box` on each of a deck's faces (card -> (image, alpha), one size), an
+    edge that no two of its peers share taken from them: from the other cards of its rank (the
+    right edge) or of its kind (courts, or the others). Its peers are the cards of its rank, of
+    its suit and kind, and of its kind; "share": within PEER_TOLERANCE of the median index height.
+    A deck's index sits at one place, each rank as wide on every suit, each suit sign as tall
+    within a kind, so an edge alone is a glyph merged with the art beside it or lost to glare."""
+    first = {card: find_index_box(image, alpha) for card, (image, alpha) in faces.items()}
+    cards = [card for card, box in first.items() if box is not None]
+    if len(cards) < 3:
+        return first
+    boxes = np.array([first[card] for card in cards], np.float64)
+    tolerance = max(2.0, PEER_TOLERANCE * float(np.median(boxes[:, 3] - boxes[:, 1])))
+    ranks = np.array([card.rank for card in cards])
+    suits = np.array([card.suit for card in cards])
+    court = np.array([card.rank_text in COURTS for card in cards])
+    out = dict(first)
+    for i, card in enumerate(cards):
+        others = np.arange(len(cards)) != i
+        kind = (court == court[i]) & others
+        rank = (ranks == ranks[i]) & others
+        peers = (rank, (suits == suits[i]) & kind, kind)
+        box = boxes[i].copy()
+        for edge in range(4):
+            near = np.abs(boxes[:, edge] - box[edge]) <= tolerance
+            if max(int(np.sum(near & group)) for group in peers) < 2 and kind.sum() >= 2:
+                source = rank if edge == 2 and rank.sum() >= 2 else kind
+                box[edge] = float(np.median(boxes[source, edge]))
+        out[card] = tuple(float(v) for v in box)
+    return out
+
+
 def _merge_row(rank: tuple, blobs: list) -> tuple:
     """The rank glyph with the pieces beside it on its line (the 0 of a 10, a broken glyph):
     top-aligned with it, about as tall, close by."""
@@ -241,7 +283,7 @@ def load_deck_folder(folder: Path | str) -> Deck:
     meta = _index_json(folder)
     boxes = {k.upper(): v for k, v in meta.get("index_boxes", {}).items()}
     corners = meta.get("index_corners", ["top-left", "bottom-right"])
-    faces, size = {}, None
+    images, size = {}, None
     for card in full_deck():
         path = _face_file(folder, card)
         image, alpha = _read_image(path)
@@ -252,13 +294,18 @@ def load_deck_folder(folder: Path | str) -> Deck:
         size = size or (w, h)
         if (w, h) != size:
             raise DeckError(f"{path}: {w} x {h} px, the deck's other faces are {size[0]} x {size[1]}")
+        images[card] = (image, alpha)
+    w, h = size
+    found = find_index_boxes({card: face for card, face in images.items() if str(card) not in boxes})
+    faces = {}
+    for card, (image, alpha) in images.items():
         if str(card) in boxes:
             x0, y0, x1, y1 = boxes[str(card)]
             box = (x0 * w, y0 * h, x1 * w, y1 * h)
+        elif found[card] is None:
+            raise DeckError(f"{_face_file(folder, card)}: no corner index found, and index.json gives no box for {card}")
         else:
-            box = find_index_box(image, alpha)
-            if box is None:
-                raise DeckError(f"{path}: no corner index found, and index.json gives no box for {card}")
+            box = found[card]
         faces[card] = Face(image, alpha, corner_boxes(box, w, h, corners))
     back_path = folder / "back.png"
     back = _read_image(back_path) if back_path.exists() else None
@@ -367,7 +414,8 @@ def even_light(faces: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 def write_deck(faces: dict[str, tuple[np.ndarray, dict]], out: Path, source: str) -> Path:
     """A deck folder in the collection's layout from rectified faces (card -> (BGR face of FACE_PX,
-    where it came from)), index boxes found on each, with a contact sheet; written whole or not at all."""
+    where it came from)), index boxes found on each and checked against the others
+    (:func:`find_index_boxes`), with a contact sheet; written whole or not at all."""
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise DeckError(f"{out}: the folder exists and is not empty; choose a new deck folder")
@@ -378,9 +426,9 @@ def write_deck(faces: dict[str, tuple[np.ndarray, dict]], out: Path, source: str
     with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
         staging = Path(tmp) / "deck"
         staging.mkdir()
+        found = find_index_boxes({parse_card(name): (evened[name], mask) for name in faces})
         for name, (_, where) in faces.items():
-            face = evened[name]
-            box = find_index_box(face, mask)
+            face, box = evened[name], found[parse_card(name)]
             if box is None:
                 raise DeckError(f"{where}: no corner index found on {name}")
             boxes[name] = [round(box[0] / w, 4), round(box[1] / h, 4), round(box[2] / w, 4), round(box[3] / h, 4)]
