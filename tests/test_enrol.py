@@ -173,7 +173,7 @@ def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path, capsys):
 
     from services.detector.boxes import SHIPPED_BOXES, BoxClassifier
     from services.detector.corners import CornerClassifier
-    from services.detector.finetune import BASE_BOXES_READ_BETTER, DeckData, finetune_on_deck
+    from services.detector.finetune import DeckData, finetune_on_deck, report_lines
     from services.detector.inference import SHIPPED_MODEL, Model
 
     started = time.time()
@@ -194,7 +194,8 @@ def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path, capsys):
     choice = report["boxes_choice"]
     base_better = sum(choice["base"].values()) >= sum(choice["fine-tuned"].values())
     assert report["two_stage_after"] == choice["base" if base_better else "fine-tuned"]
-    assert report["kept"] == ([BASE_BOXES_READ_BETTER] if base_better else [])
+    assert report["kept"] == []
+    assert any(line.startswith("  the base box classifier kept") for line in report_lines(report)) == base_better
     assert Path(report["boxes_onnx"]) == (SHIPPED_BOXES if base_better else tmp_path / "ft/boxes/box-0/cards-corners.onnx")
     assert "sylly" not in report["replayed"] and {"knoll", "classic"} <= set(report["replayed"])  # not its own deck
     assert set(report["two_stage_before"]) == set(report["two_stage_after"]) == {"sylly", "known decks"}

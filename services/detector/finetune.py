@@ -60,7 +60,6 @@ KNOWN_ACCURACY = 0.98
 # ... the box classifier at this share: fine-tuned on nicu it lost up to 0.016 mAP on a base deck (knoll,
 # with the second stage), kept at 0.989 it read nicu's scenes with the tuned detector 0.987 (MODEL_CARD.md)
 BOX_KNOWN_ACCURACY = 0.98
-BASE_BOXES_READ_BETTER = "box classifier (the base one read the held-out scenes better than its fine-tune)"
 # the share of its own change the fine-tuned detector keeps, its weights averaged with the base's
 # (WiSE-FT): nicu at 1.0 / 0.7 / 0.5, 400 of its scenes 0.987 / 0.984 / 0.981 and the base decks' most
 # lost -0.017 / -0.022 / -0.008 (with the second stage and the base box classifier; 40 scenes each; MODEL_CARD.md)
@@ -249,7 +248,6 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
         boxes_choice = {"base": _scores(TwoStage(tuned, base_boxes), held_out), "fine-tuned": two_stage_after}
         if _base_reads_better(boxes_choice["base"], two_stage_after):
             boxes_onnx, two_stage_after = base_boxes.path, boxes_choice["base"]
-            kept.append(BASE_BOXES_READ_BETTER)
     report = {"onnx": str(onnx), "rack_onnx": str(rack), "blend": blend, "corners_onnx": str(corners_onnx),
               "boxes_onnx": str(boxes_onnx), "deck": deck.name,
               "before": before, "after": after, "two_stage_before": two_stage_before,
@@ -278,14 +276,14 @@ def report_lines(report: dict) -> list[str]:
              f"{report['two_stage_before'][name]:.4f} -> {report['two_stage_after'][name]:.4f}; corner classifier's "
              f"accuracy {report['corners_before'][name]:.4f} -> {report['corners_after'][name]:.4f}"
              for name in report["before"]]
-    already = [name for name in report["kept"] if name != BASE_BOXES_READ_BETTER]
-    if already:
+    if report["kept"]:
         lines.append(f"  kept as they were, already reading the deck's crops right (the corner classifier at least "
                      f"{KNOWN_ACCURACY:g}, the box classifier {BOX_KNOWN_ACCURACY:g}; it read {report['boxes_before']:.4f}): "
-                     f"{', '.join(already)}")
-    if BASE_BOXES_READ_BETTER in report["kept"]:
-        choice = {name: " + ".join(f"{v:.4f}" for v in scores.values()) for name, scores in report["boxes_choice"].items()}
+                     f"{', '.join(report['kept'])}")
+    choice = report["boxes_choice"]
+    if choice and _base_reads_better(choice["base"], choice["fine-tuned"]):
+        sums = {name: " + ".join(f"{v:.4f}" for v in scores.values()) for name, scores in choice.items()}
         lines.append(f"  the base box classifier kept: with it the second stage read the held-out scenes (the deck + the "
-                     f"known decks) {choice['base']}, with the fine-tuned one {choice['fine-tuned']}")
+                     f"known decks) {sums['base']}, with the fine-tuned one {sums['fine-tuned']}")
     lines.append(f"  the detector keeps {report['blend']:g} of its change, its weights averaged with the base's")
     return lines
