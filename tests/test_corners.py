@@ -197,7 +197,9 @@ def test_typeset_indices_are_inked_as_their_suits_inside_their_box_and_written_w
         ink = index[index.max(2) - index.min(2) > 60] if card[-1] in "HD" else index[index.max(2) < 110]
         assert len(ink) > 0.08 * index[..., 0].size, card  # the box holds the index's ink
         redness = (ink[:, 2] - ink[:, :2].max(1)).mean()
-        assert (redness > 100) if card[-1] in "HD" else (abs(redness) < 15), (card, redness)
+        # red ink is R 160-240 over G, B up to 70, less at a thin glyph's antialiased edge: 86-190 over
+        # 360 red indices of 30 seeds (one font set: a bar of 100 failed a thin 10H at 98.9); black within 1.3
+        assert (redness > 60) if card[-1] in "HD" else (abs(redness) < 15), (card, redness)
         assert alpha[0, 0] < 128 and alpha[int(y2), int(x2)] == 255  # a rounded card corner, the index on the card
     out = write_font_crops(tmp_path / "typeset", 30, 9, progress=False)
     crops, classes, decks = load_corner_crops([out])
