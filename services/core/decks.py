@@ -163,12 +163,13 @@ COURTS = ("J", "Q", "K")
 
 
 def find_index_boxes(faces: dict[Card, tuple[np.ndarray, np.ndarray]]) -> dict[Card, Box | None]:
-    """:func:`find_index_box` on each of a deck's faces (card -> (image, alpha), one size), an
-    edge that no two of its peers share taken from them: from the other cards of its rank (the
-    right edge) or of its kind (courts, or the others). Its peers are the cards of its rank, of
-    its suit and kind, and of its kind; "share": within PEER_TOLERANCE of the median index height.
-    A deck's index sits at one place, each rank as wide on every suit, each suit sign as tall
-    within a kind, so an edge alone is a glyph merged with the art beside it or lost to glare."""
+    """:func:`find_index_box` on each of a deck's faces (card -> (image, alpha), all one size), then
+    each edge checked against the card's peers: the other cards of its rank, of its suit and kind
+    (courts, or the others), and of its kind. An edge that no two cards of any one of those share
+    (within PEER_TOLERANCE of the median index height) is the finder's mistake, a glyph merged with
+    the art beside it or lost to glare, and is taken from them: the right edge from its rank's median
+    (a rank is as wide on every suit), the others from its kind's (the index sits at one place, each
+    suit sign as tall within a kind)."""
     first = {card: find_index_box(image, alpha) for card, (image, alpha) in faces.items()}
     cards = [card for card, box in first.items() if box is not None]
     if len(cards) < 3:
