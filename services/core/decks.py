@@ -427,9 +427,10 @@ def write_deck(faces: dict[str, tuple[np.ndarray, dict]], out: Path, source: str
     with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
         staging = Path(tmp) / "deck"
         staging.mkdir()
-        found = find_index_boxes({parse_card(name): (evened[name], mask) for name in faces})
+        card_of = {name: parse_card(name) for name in faces}
+        found = find_index_boxes({card: (evened[name], mask) for name, card in card_of.items()})
         for name, (_, where) in faces.items():
-            face, box = evened[name], found[parse_card(name)]
+            face, box = evened[name], found[card_of[name]]
             if box is None:
                 raise DeckError(f"{where}: no corner index found on {name}")
             boxes[name] = [round(box[0] / w, 4), round(box[1] / h, 4), round(box[2] / w, 4), round(box[3] / h, 4)]

@@ -427,7 +427,7 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
         doubted = (read >= 0) & (read != cards) & (probs[rows, np.maximum(read, 0)] > veto)
         outvoted = doubted & (read == detector_cards)
         unseen = doubted & (detector_cards < 0) & registered
-        cards = np.where(outvoted | unseen, faces.seconding, cards)
+        cards = np.where(outvoted | unseen, read, cards)
         for slot in np.flatnonzero((faces.sure >= 0) & (faces.sure != cards)):
             return cards, boxes, (f"slot {slot}: the deck's own faces read {DETECTOR_CLASSES[faces.sure[slot]]}, the corner "
                                   f"check reads {DETECTOR_CLASSES[cards[slot]]} ({probs[slot, cards[slot]]:.2f})")
