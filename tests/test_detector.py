@@ -188,6 +188,39 @@ def test_short_training_run_exports_a_loadable_model(tmp_path):
     assert (tmp_path / "run" / "training.png").exists() and (tmp_path / "run" / "log.csv").read_text().startswith("epoch")
 
 
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_a_run_in_either_precision_exports_the_net_it_trained(tmp_path, precision):
+    """The bfloat16 forward trains float32 weights (channels-last in training), and the exported
+    ONNX computes what they compute."""
+    import onnxruntime as ort
+
+    from services.detector.model import CornerNet, Exported
+    from services.detector.synthetic import write_yolo_dataset
+    from services.detector.train import TrainSettings, train, width_of
+
+    data = write_yolo_dataset(tmp_path / "data", 4, seed=5, progress=False).parent
+    result = train(TrainSettings(train=[str(data)], val=None, out=str(tmp_path / "run"), epochs=1, steps_per_epoch=2,
+                                 batch=2, crop=160, threads=1, precision=precision), log=lambda *_: None)
+    weights = torch.load(result["pt"], weights_only=False)["ema"]
+    assert all(w.dtype != torch.bfloat16 for w in weights.values())
+    net = CornerNet(52, width_of(weights)).eval()
+    net.load_state_dict(weights)
+    x = torch.rand(1, 3, 480, 640, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        expected = Exported(net, 480, 640)(x).numpy()
+    got = ort.InferenceSession(result["onnx"]).run(None, {"images": x.numpy()})[0]
+    assert np.allclose(got, expected, atol=1e-3)
+
+
+def test_an_unknown_precision_is_refused_before_anything_is_written(tmp_path):
+    from services.core.errors import ConfigError
+    from services.detector.train import TrainSettings, train
+
+    with pytest.raises(ConfigError, match="precision 'fp16'.*auto, bf16, fp32"):
+        train(TrainSettings(train=[], val=None, out=str(tmp_path / "run"), precision="fp16"), log=lambda *_: None)
+    assert not (tmp_path / "run").exists()
+
+
 def test_a_stopped_training_run_resumes_as_if_it_had_not_stopped(tmp_path):
     from services.detector.synthetic import write_yolo_dataset
     from services.detector.train import TrainSettings, resume_settings, train

@@ -95,7 +95,7 @@ def _train(args) -> int:
     settings = TrainSettings(train=data, val=val, out=args.out, epochs=args.epochs, batch=args.batch, lr=args.lr,
                              seed=args.seed, width=args.width, threads=args.threads, steps_per_epoch=args.steps,
                              init=args.init, synthetic=synthetic, synthetic_ratio=args.synthetic_ratio,
-                             minutes=args.minutes or 0.0, extra={"command": " ".join(sys.argv)})
+                             minutes=args.minutes or 0.0, precision=args.precision, extra={"command": " ".join(sys.argv)})
     return _report(train(settings))
 
 
@@ -211,6 +211,8 @@ def _command(argv: list) -> int:
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--steps", type=int, default=0, help="steps per epoch (0: one pass)")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--precision", default="auto",
+                   help="the forward pass in bf16 or fp32 (auto: bf16 where the CPU computes it natively)")
     p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (AdamW, warm-up then cosine)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--width", type=int, default=0,

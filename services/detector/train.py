@@ -55,7 +55,24 @@ class TrainSettings:
     model_name: str = "cards-detector"
     freeze_norm: bool = False  # keep the --from model's normalisation statistics (short fine-tunes on little data)
     onnx: bool = True  # export the ONNX model at the end (a fine-tune that blends the weights first exports its own)
+    # the forward pass in bfloat16 ("bf16"; weights, optimiser and loss stay float32) or not ("fp32");
+    # "auto": bf16 where the CPU computes it natively (training_precision)
+    precision: str = "auto"
     extra: dict = field(default_factory=dict)
+
+
+PRECISIONS = ("auto", "bf16", "fp32")
+
+
+def training_precision(choice: str) -> str:
+    """"bf16" or "fp32" for a ``precision`` setting. On this project's 2-core AVX512-BF16 CPU a
+    fine-tune's step (16 crops of 320 px) took 290 ms in float32 and 190-290 ms in bfloat16 with
+    channels-last weights (MODEL_CARD.md, session 29); where bfloat16 is emulated it is slower."""
+    if choice not in PRECISIONS:
+        raise ConfigError(f"precision {choice!r}: expected one of {', '.join(PRECISIONS)}")
+    if choice == "auto":
+        return "bf16" if torch.ops.mkldnn._is_mkldnn_bf16_supported() else "fp32"
+    return choice
 
 
 # --- data ----------------------------------------------------------------------------------
@@ -281,6 +298,7 @@ def train(settings: TrainSettings, log=print) -> dict:
         raise ConfigError(f"{settings.init}: a width-{width_of(init)} detector cannot be fine-tuned at width "
                           f"{settings.width} (--width must be at least {width_of(init)})")
     s = settings
+    bf16 = training_precision(s.precision) == "bf16"
     torch.manual_seed(s.seed)
     torch.set_num_threads(s.threads)
     out = Path(s.out)
@@ -291,6 +309,8 @@ def train(settings: TrainSettings, log=print) -> dict:
     net = CornerNet(len(DETECTOR_CLASSES), s.width)
     if init:
         _load_init(net, init)
+    if bf16:  # oneDNN's bfloat16 convolutions are fastest on channels-last tensors (the batches are)
+        net = net.to(memory_format=torch.channels_last)
     ema = copy.deepcopy(net).eval()
     opt = torch.optim.AdamW(net.parameters(), lr=s.lr, weight_decay=5e-4)
     batches = Batches(items, synthetic, s)
@@ -305,7 +325,8 @@ def train(settings: TrainSettings, log=print) -> dict:
         history, first_epoch, elapsed = state["history"], state["epoch"], state["elapsed_s"]
         prior_wall_s = state["prior_wall_s"]
     log(f"training on {len(items)} images ({sum(len(i.classes) for i in items)} boxes), "
-        f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters, {s.epochs} epochs x {steps_per_epoch} steps"
+        f"{sum(p.numel() for p in net.parameters()) / 1e6:.2f} M parameters, {s.epochs} epochs x {steps_per_epoch} steps, "
+        f"the forward in {'bfloat16' if bf16 else 'float32'}"
         + (f", resuming after epoch {first_epoch}" if s.resume else ""))
     step, started = first_epoch * steps_per_epoch, time.time() - elapsed
     budget_s = s.minutes * 60
@@ -328,7 +349,9 @@ def train(settings: TrainSettings, log=print) -> dict:
                 break
             for g in opt.param_groups:
                 g["lr"] = _lr_at(step, progress(), s.lr, warmup)
-            loss, cls_loss, box_loss = detection_loss(net(x), targets)
+            with torch.autocast("cpu", torch.bfloat16, enabled=bf16):
+                outputs = net(x)
+            loss, cls_loss, box_loss = detection_loss([(r.float(), c.float()) for r, c in outputs], targets)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
