@@ -62,12 +62,13 @@ def deck_spec(name: str, decks_dir: Path) -> str:
     return name if name in TRAINED_STYLES + HELD_OUT_STYLES + ("knoll", "sylly") else str(decks_dir / name)
 
 
-def map_per_deck(readers: dict, names, decks_dir: Path, scenes: int) -> dict[str, dict[str, float]]:
-    """mAP@0.5 of each of ``readers`` (name -> a detector or a TwoStage) per deck, on the same scenes."""
+def map_per_deck(readers: dict, names, decks_dir: Path, scenes: int, seed: int = SCENE_SEED) -> dict[str, dict[str, float]]:
+    """mAP@0.5 of each of ``readers`` (name -> a detector or a TwoStage) per deck, on the same scenes
+    (seeded ``seed`` + the deck's position in ``names``)."""
     out: dict[str, dict[str, float]] = {reader: {} for reader in readers}
     for k, name in enumerate(names):
         with tempfile.TemporaryDirectory() as tmp:
-            write_yolo_dataset(Path(tmp), scenes, SCENE_SEED + k, (resolve_deck(deck_spec(name, decks_dir)),),
+            write_yolo_dataset(Path(tmp), scenes, seed + k, (resolve_deck(deck_spec(name, decks_dir)),),
                                progress=False)
             items = load_dataset(tmp)
             for reader, model in readers.items():

@@ -12,6 +12,7 @@ styles).
 
     python bench/bench_enrol.py [--decks bellot nicu ...] [--minutes 20] [--photos 1000] [--shipped-replay]
     python bench/bench_enrol.py --decks nicu --reread runs/s21   # the rack reads again, a kept run's models
+    python bench/bench_enrol.py --decks nicu --remap runs/s21 --base-scenes 200 --scene-seed 1   # its mAP again
 """
 from __future__ import annotations
 
@@ -34,7 +35,7 @@ from services.detector.inference import SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_
 from services.detector.service import RackReader
 from sim.photos import write_card_photos
 
-from bench_detector import TRAINED_DECKS, TRAINED_STYLES, deck_spec, map_per_deck, refusal_line, wrong_read_lines
+from bench_detector import SCENE_SEED, TRAINED_DECKS, TRAINED_STYLES, deck_spec, map_per_deck, refusal_line, wrong_read_lines
 
 ROOT = Path(__file__).resolve().parent.parent
 HELD_OUT_DECKS = ("bellot", "nicu", "penguins", "spider", "warwick")
@@ -52,17 +53,17 @@ def enrolment_errors(photos: Path, truth: dict, deck_dir: Path, measured: Path) 
             f"deck's own pixels {np.mean(own <= 2):.0%})")
 
 
-def print_maps(name: str, report: dict, decks_dir: Path, scenes: int, base_scenes: int) -> None:
-    """mAP@0.5 before and after, alone and with the second stage, on fresh scenes of the deck's own
-    faces (labelled with its index.json, not the enrolled boxes) and of each base deck."""
+def print_maps(name: str, report: dict, decks_dir: Path, scenes: int, base_scenes: int, seed: int = SCENE_SEED) -> None:
+    """mAP@0.5 before and after, alone and with the second stage, on fresh scenes (``seed``) of the
+    deck's own faces (labelled with its index.json, not the enrolled boxes) and of each base deck."""
     before, after = Model(SHIPPED_DECKS_MODEL), Model(report["onnx"])
     readers = {"before": before, "after": after, "before, with the second stage": TwoStage(before, BoxClassifier(SHIPPED_BOXES)),
                "after, with the second stage": TwoStage(after, BoxClassifier(report["boxes_onnx"]))}
-    deck = map_per_deck(readers, [name], decks_dir, scenes)
+    deck = map_per_deck(readers, [name], decks_dir, scenes, seed)
     print(f"  mAP@0.5 on {scenes} fresh scenes of {name}'s own faces: alone {deck['before'][name]:.4f} -> "
           f"{deck['after'][name]:.4f}, with the second stage {deck['before, with the second stage'][name]:.4f} -> "
           f"{deck['after, with the second stage'][name]:.4f}")
-    base = map_per_deck(readers, TRAINED_DECKS + TRAINED_STYLES, decks_dir, base_scenes)
+    base = map_per_deck(readers, TRAINED_DECKS + TRAINED_STYLES, decks_dir, base_scenes, seed)
     for stage in ("", ", with the second stage"):
         loss = {d: base[f"before{stage}"][d] - base[f"after{stage}"][d] for d in base["before"]}
         worst = max(loss, key=loss.get)
@@ -89,14 +90,13 @@ def print_rack_reads(name: str, source: Path, report: dict, deck_dir: Path, phot
               + refusal_line(rack["first_refusals"]) + wrong_read_lines(rack), flush=True)
 
 
-def reread(kept: Path, name: str, source: Path, photos: int, seed: int) -> None:
-    """The rack reads again with the enrolled deck and fine-tuned models a run kept (``--keep``) in ``kept``/``name``."""
+def kept_report(kept: Path, name: str) -> dict:
+    """The report of the fine-tune a run kept (``--keep``) in ``kept``/``name``."""
     report_file = kept / name / "ft" / "finetune.json"
     if not report_file.is_file():
         raise SystemExit(f"{report_file}: no kept fine-tune of {name} there (run with --keep {kept} first)")
-    report = json.loads(report_file.read_text())
     print(f"{name}: the kept enrolment and fine-tune in {kept / name}", flush=True)
-    print_rack_reads(name, source, report, kept / name / "deck", photos, seed)
+    return json.loads(report_file.read_text())
 
 
 def main() -> None:
@@ -109,18 +109,26 @@ def main() -> None:
                         help="fresh scenes of the deck's own faces (its index.json boxes) for the mAP before and after")
     parser.add_argument("--base-scenes", type=int, default=40, help="fresh scenes of each base deck, the same before and after")
     parser.add_argument("--seed", type=int, default=2027)
+    parser.add_argument("--scene-seed", type=int, default=SCENE_SEED, help="of the fresh scenes for the mAP")
     parser.add_argument("--enrol-only", action="store_true", help="measure the enrolment alone, no fine-tune")
     parser.add_argument("--keep", metavar="DIR", help="keep each deck's photos, enrolled deck and models in DIR/DECK")
     parser.add_argument("--shipped-replay", action="store_true",
                         help="replay only the shipped decks and drawn styles (a machine without the trained decks)")
     parser.add_argument("--reread", metavar="DIR", help="no enrolment or fine-tune: the rack reads again with the "
                         "deck and models a run kept in DIR/DECK (--keep), the same photos")
+    parser.add_argument("--remap", metavar="DIR", help="no enrolment or fine-tune: the mAP figures again for the models "
+                        "a run kept in DIR/DECK (--keep), on --scenes / --base-scenes from --scene-seed")
     args = parser.parse_args()
     replay = () if args.shipped_replay else tuple(deck_spec(d, Path(args.decks_dir)) for d in TRAINED_DECKS)
     for k, name in enumerate(args.decks):
         source = Path(args.decks_dir) / name
         if args.reread:
-            reread(Path(args.reread), name, source, args.photos, args.seed + 100 + k)
+            kept = Path(args.reread)
+            print_rack_reads(name, source, kept_report(kept, name), kept / name / "deck", args.photos, args.seed + 100 + k)
+            continue
+        if args.remap:
+            print_maps(name, kept_report(Path(args.remap), name), Path(args.decks_dir), args.scenes, args.base_scenes,
+                       args.scene_seed)
             continue
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(args.keep) / name if args.keep else Path(tmp)
@@ -136,7 +144,7 @@ def main() -> None:
             print(f"  fine-tune: {r['wall_s'] / 60:.1f} min in all, {r['steps']} detector steps, {len(r['replayed'])} "
                   f"decks replayed; its own figures:")
             print("\n".join(report_lines(r)))
-            print_maps(name, r, Path(args.decks_dir), args.scenes, args.base_scenes)
+            print_maps(name, r, Path(args.decks_dir), args.scenes, args.base_scenes, args.scene_seed)
             print_rack_reads(name, source, r, deck_dir, args.photos, args.seed + 100 + k)
 
 

@@ -1,7 +1,8 @@
-"""The detector's training step on this CPU: milliseconds a step of a fine-tune from the shipped
-real-deck model (16 crops of 320 px, as ``poker-detector train --decks`` runs it), the forward in
-float32 and in bfloat16 (``TrainSettings.precision``). The same seeded steps in each; the two take
-turns, so a shared machine's slow minutes fall on both alike.
+"""The training steps of a fine-tune on this CPU, as ``poker-detector train --decks`` runs them:
+milliseconds a step of the detector (16 crops of 320 px, from the shipped real-deck model) and of
+the box classifier (128 box crops, from the shipped one), the forward in float32 and in bfloat16
+(``TrainSettings.precision``, ``CornerSettings.precision``). The same seeded steps in each; the
+variants take turns, so a shared machine's slow minutes fall on all of them alike.
 
     python bench/bench_training.py [--steps 40] [--rounds 3]
 """
@@ -9,21 +10,26 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from services.core.decks import resolve_deck, shipped_deck_names
 from services.detector import train as training
+from services.detector.boxes import BOX_ZOOM, SHIPPED_BOXES
+from services.detector.corners import BOX_VIEW
+from services.detector.cornerdata import write_box_crops
+from services.detector.cornertrain import CornerSettings, net_width, corner_nets, train_corners
 from services.detector.inference import SHIPPED_DECKS_MODEL
 from services.detector.synthetic import write_yolo_dataset
-from services.core.decks import resolve_deck, shipped_deck_names
 
 
-def step_ms(settings: training.TrainSettings) -> float:
-    """Wall milliseconds a step of ``settings``' run (its data read and cropped included)."""
-    history = training.train(settings, log=lambda *_: None)["history"][-1]
+def step_ms(settings) -> float:
+    """Wall milliseconds a step of a run of the detector's or a classifier's ``settings`` (its data
+    read and augmented included)."""
+    run = training.train if isinstance(settings, training.TrainSettings) else train_corners
+    history = run(settings, log=lambda *_: None)["history"][-1]
     return 1000 * history["elapsed_s"] / history["steps"]
 
 
@@ -33,21 +39,28 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3, help="runs of each variant, taking turns")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        data = Path(tmp) / "scenes"
-        write_yolo_dataset(data, 200, 29, tuple(resolve_deck(n) for n in shipped_deck_names()), progress=False)
-        base = training.TrainSettings(train=[str(data)], val=None, out=str(Path(tmp) / "run"), epochs=1,
-                                      steps_per_epoch=args.steps, lr=1e-3, init=str(SHIPPED_DECKS_MODEL),
-                                      freeze_norm=True, onnx=False)
-        times: dict[str, list[float]] = {"fp32": [], "bf16": []}
+        decks = tuple(resolve_deck(n) for n in shipped_deck_names())
+        scenes = write_yolo_dataset(Path(tmp) / "scenes", 200, 29, decks, progress=False).parent
+        crops = write_box_crops(Path(tmp) / "box-crops", 300, 30, decks, progress=False)
+        loops = {
+            "detector": training.TrainSettings(train=[str(scenes)], val=None, out=str(Path(tmp) / "run"), epochs=1,
+                                               steps_per_epoch=args.steps, lr=1e-3, init=str(SHIPPED_DECKS_MODEL),
+                                               freeze_norm=True, onnx=False),
+            "box classifier": CornerSettings(train=[str(crops)], val=[], out=str(Path(tmp) / "boxes"), epochs=1,
+                                             lr=1e-3, init=str(SHIPPED_BOXES), zoom=BOX_ZOOM,
+                                             width=net_width(corner_nets(SHIPPED_BOXES)[BOX_VIEW.name][0]))}
+        times = {(loop, p): [] for loop in loops for p in ("fp32", "bf16")}
         for k in range(args.rounds):
-            for precision, runs in times.items():
-                runs.append(step_ms(replace(base, precision=precision)))
-            print(f"round {k + 1}/{args.rounds}: " + ", ".join(f"{n} {t[-1]:.0f}" for n, t in times.items()), flush=True)
-    print(f"detector fine-tune step ({args.steps} steps a run, {args.rounds} runs each; median ms a step)"
-          f" -- 'auto' picks {training.training_precision('auto')} here")
-    reference = float(np.median(times["fp32"]))
-    for name, t in times.items():
-        print(f"  {name:<6} {np.median(t):6.0f} ms   x{reference / np.median(t):.2f}")
+            for (loop, precision), runs in times.items():
+                runs.append(step_ms(replace(loops[loop], precision=precision)))
+            print(f"round {k + 1}/{args.rounds}: " + ", ".join(f"{loop} {p} {t[-1]:.0f}" for (loop, p), t in times.items()),
+                  flush=True)
+    print(f"a fine-tune's training steps (median ms a step, {args.rounds} runs each; the detector {args.steps} steps a "
+          f"run) -- 'auto' picks {training.training_precision('auto')} here")
+    for loop in loops:
+        reference = float(np.median(times[loop, "fp32"]))
+        print(f"  {loop:<15} " + "   ".join(f"{p} {np.median(times[loop, p]):5.0f} ms (x{reference / np.median(times[loop, p]):.2f})"
+                                           for p in ("fp32", "bf16")))
 
 
 if __name__ == "__main__":

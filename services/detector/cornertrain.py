@@ -29,7 +29,7 @@ from services.core.errors import ConfigError
 from .cornerdata import crops_view, load_corner_crops
 from .corners import INDEX_VIEW, VIEWS, View, probability
 from .model import card_probabilities, conv
-from .train import _lr_at, update_ema, write_logs, write_metadata
+from .train import _lr_at, for_training, forward, training_precision, update_ema, write_logs, write_metadata
 
 SERIES = (("loss", (200, 0, 0), True), ("accuracy", (0, 160, 0), False), ("confident_wrong", (0, 0, 200), False))
 FINETUNE_WARMUP = 20  # steps: a trained classifier needs only a short warm-up
@@ -56,6 +56,7 @@ class CornerSettings:
     # the share of crops given a highlight as the rack photo's (optics.glare), on the fly (face nets
     # fine-tuned at 0.2 read more first photos and accepted more wrong ones: MODEL_CARD.md, session 23)
     glare: float = 0.0
+    precision: str = "auto"  # the forward in bfloat16 or float32 (train.training_precision)
     extra: dict = field(default_factory=dict)
 
 
@@ -229,6 +230,7 @@ def score(net: nn.Module, crops: np.ndarray, classes: np.ndarray, sure: float = 
 def train_corners(s: CornerSettings, log=print) -> dict:
     if not 0 <= s.glare <= 1:
         raise ConfigError(f"--glare {s.glare}: the share of crops given a highlight is from 0 to 1")
+    bf16 = training_precision(s.precision) == "bf16"
     torch.manual_seed(s.seed)
     torch.set_num_threads(s.threads)
     out = Path(s.out)
@@ -245,6 +247,7 @@ def train_corners(s: CornerSettings, log=print) -> dict:
         if net_width(members[s.member]) != s.width:
             raise ConfigError(f"{s.init}: a classifier of another width than --width {s.width}")
         net.load_state_dict(members[s.member])
+    net = for_training(net, bf16)
     ema = copy.deepcopy(net).eval()
     opt = torch.optim.AdamW(net.parameters(), lr=s.lr, weight_decay=5e-4)
     steps = max(1, len(crops) // s.batch)
@@ -271,7 +274,7 @@ def train_corners(s: CornerSettings, log=print) -> dict:
             progress = max(step / total, (time.time() - started) / budget_s if budget_s else 0.0)
             for g in opt.param_groups:
                 g["lr"] = _lr_at(step, progress, s.lr, warmup=FINETUNE_WARMUP if s.init else min(200, total // 10))
-            rank, suit = net(augment(crops[idx], rng, s.zoom, s.glare, frame))
+            rank, suit = forward(net, augment(crops[idx], rng, s.zoom, s.glare, frame), bf16)
             y = labels[idx]
             loss = F.cross_entropy(rank, y[:, 0], label_smoothing=0.05) + F.cross_entropy(suit, y[:, 1], label_smoothing=0.05)
             opt.zero_grad()

@@ -66,13 +66,32 @@ PRECISIONS = ("auto", "bf16", "fp32")
 
 def training_precision(choice: str) -> str:
     """"bf16" or "fp32" for a ``precision`` setting. On this project's 2-core AVX512-BF16 CPU a
-    fine-tune's step (16 crops of 320 px) took 290 ms in float32 and 190-290 ms in bfloat16 with
-    channels-last weights (MODEL_CARD.md, session 29); where bfloat16 is emulated it is slower."""
+    fine-tune's step (16 crops of 320 px, data included) took 287-502 ms in float32 and 220-330 ms in
+    bfloat16 with channels-last weights, the two taking turns (``bench/bench_training.py``, MODEL_CARD.md
+    session 29); where the CPU has no bfloat16 arithmetic it is emulated, and slower."""
     if choice not in PRECISIONS:
         raise ConfigError(f"precision {choice!r}: expected one of {', '.join(PRECISIONS)}")
     if choice == "auto":
         return "bf16" if torch.ops.mkldnn._is_mkldnn_bf16_supported() else "fp32"
     return choice
+
+
+def for_training(net: torch.nn.Module, bf16: bool) -> torch.nn.Module:
+    """``net`` laid out for a bfloat16 forward (oneDNN's bfloat16 convolutions are fastest on
+    channels-last tensors) where ``bf16``; as it is otherwise."""
+    return net.to(memory_format=torch.channels_last) if bf16 else net
+
+
+def forward(net: torch.nn.Module, x: torch.Tensor, bf16: bool):
+    """``net(x)`` in a bfloat16 autocast where ``bf16``, its outputs (tensors, or tuples and lists
+    of them) in float32 for the loss."""
+    with torch.autocast("cpu", torch.bfloat16, enabled=bf16):
+        outputs = net(x)
+    return _float32(outputs)
+
+
+def _float32(outputs):
+    return outputs.float() if isinstance(outputs, torch.Tensor) else type(outputs)(_float32(o) for o in outputs)
 
 
 # --- data ----------------------------------------------------------------------------------
@@ -309,8 +328,7 @@ def train(settings: TrainSettings, log=print) -> dict:
     net = CornerNet(len(DETECTOR_CLASSES), s.width)
     if init:
         _load_init(net, init)
-    if bf16:  # oneDNN's bfloat16 convolutions are fastest on channels-last tensors (the batches are)
-        net = net.to(memory_format=torch.channels_last)
+    net = for_training(net, bf16)  # the batches are channels-last already
     ema = copy.deepcopy(net).eval()
     opt = torch.optim.AdamW(net.parameters(), lr=s.lr, weight_decay=5e-4)
     batches = Batches(items, synthetic, s)
@@ -349,9 +367,7 @@ def train(settings: TrainSettings, log=print) -> dict:
                 break
             for g in opt.param_groups:
                 g["lr"] = _lr_at(step, progress(), s.lr, warmup)
-            with torch.autocast("cpu", torch.bfloat16, enabled=bf16):
-                outputs = net(x)
-            loss, cls_loss, box_loss = detection_loss([(r.float(), c.float()) for r, c in outputs], targets)
+            loss, cls_loss, box_loss = detection_loss(forward(net, x, bf16), targets)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
