@@ -12,7 +12,7 @@ styles).
 
     python bench/bench_enrol.py [--decks bellot nicu ...] [--minutes 20] [--photos 1000] [--shipped-replay]
     python bench/bench_enrol.py --decks nicu --reread runs/s21   # the rack reads again, a kept run's models
-    python bench/bench_enrol.py --decks nicu --remap runs/s21 --base-scenes 200 --scene-seed 1   # its mAP again
+    python bench/bench_enrol.py --decks nicu --remap runs/s21 --scene-seed 1   # its mAP again, on other scenes
 """
 from __future__ import annotations
 
@@ -107,7 +107,8 @@ def main() -> None:
     parser.add_argument("--photos", type=int, default=1000, help="rack photos of each deck after the swap")
     parser.add_argument("--scenes", type=int, default=400,
                         help="fresh scenes of the deck's own faces (its index.json boxes) for the mAP before and after")
-    parser.add_argument("--base-scenes", type=int, default=40, help="fresh scenes of each base deck, the same before and after")
+    # at 40 a base deck's change is mostly the sample's: penguins' flying-high -0.0179 on 40, +0.0011 on 200 (session 29)
+    parser.add_argument("--base-scenes", type=int, default=200, help="fresh scenes of each base deck, the same before and after")
     parser.add_argument("--seed", type=int, default=2027)
     parser.add_argument("--scene-seed", type=int, default=SCENE_SEED, help="of the fresh scenes for the mAP")
     parser.add_argument("--enrol-only", action="store_true", help="measure the enrolment alone, no fine-tune")

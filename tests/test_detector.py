@@ -212,12 +212,17 @@ def test_a_run_in_either_precision_exports_the_net_it_trained(tmp_path, precisio
     assert np.allclose(got, expected, atol=1e-3)
 
 
-def test_an_unknown_precision_is_refused_before_anything_is_written(tmp_path):
+def test_an_unknown_precision_is_refused_before_anything_is_written(tmp_path, capsys):
     from services.core.errors import ConfigError
+    from services.detector.cli import main
+    from services.detector.synthetic import write_yolo_dataset
     from services.detector.train import TrainSettings, train
 
     with pytest.raises(ConfigError, match="precision 'fp16'.*auto, bf16, fp32"):
         train(TrainSettings(train=[], val=None, out=str(tmp_path / "run"), precision="fp16"), log=lambda *_: None)
+    data = write_yolo_dataset(tmp_path / "data", 2, seed=5, progress=False).parent
+    assert main(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--precision", "fp16"]) == 2
+    assert "precision 'fp16'" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
 
 

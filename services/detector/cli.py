@@ -27,6 +27,8 @@ from services.core.errors import PokerError
 from .corners import VIEWS
 from .inference import SHIPPED_DECKS_RACK_MODEL, SHIPPED_MODEL as DEFAULT_MODEL
 
+PRECISION_HELP = "the forward pass in bf16 or fp32 (auto, the default: bf16 where the CPU computes it natively)"
+
 
 def deck_list(decks: list[str] | None, styles: str | None) -> tuple:
     """Decks from ``--decks`` folders or names and ``--styles`` drawn styles (default: the drawn
@@ -168,7 +170,8 @@ def _corners(args) -> int:
         settings = CornerSettings(train=args.data, val=args.val or [], out=args.out, epochs=args.epochs, lr=args.lr,
                                   seed=args.seed, width=args.width, init=args.init, member=args.member,
                                   minutes=args.minutes or 0.0,
-                                  zoom=args.zoom, glare=args.glare, extra={"command": " ".join(sys.argv)})
+                                  zoom=args.zoom, glare=args.glare, precision=args.precision,
+                                  extra={"command": " ".join(sys.argv)})
     return _report(train_corners(settings))
 
 
@@ -211,8 +214,7 @@ def _command(argv: list) -> int:
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--steps", type=int, default=0, help="steps per epoch (0: one pass)")
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--precision", default="auto",
-                   help="the forward pass in bf16 or fp32 (auto: bf16 where the CPU computes it natively)")
+    p.add_argument("--precision", default="auto", help=PRECISION_HELP)
     p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (AdamW, warm-up then cosine)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--width", type=int, default=0,
@@ -276,6 +278,7 @@ def _command(argv: list) -> int:
     p.add_argument("--zoom", type=float, default=1.1, help="train: scale the crops by up to this much either way")
     p.add_argument("--glare", type=float, default=0.0,
                    help="train: the share of crops given a highlight as the rack photo's, on the fly (default 0: none)")
+    p.add_argument("--precision", default="auto", help=f"train: {PRECISION_HELP}")
     args = parser.parse_args(argv)
     try:
         return {"synth": _synth, "enrol": _enrol, "train": _train, "eval": _eval, "export": _export,
