@@ -171,8 +171,11 @@ def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path, capsys):
     import re
     import time
 
+    import torch
+
     from services.detector.boxes import SHIPPED_BOXES, BoxClassifier
-    from services.detector.corners import CornerClassifier
+    from services.detector.corners import BOX_VIEW, CornerClassifier
+    from services.detector.cornertrain import corner_nets
     from services.detector.finetune import DeckData, finetune_on_deck, report_lines
     from services.detector.inference import SHIPPED_MODEL, Model
 
@@ -185,6 +188,9 @@ def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path, capsys):
     assert time.time() - started < 0.75 * 60 + 30  # stopped on its budget (a generous margin for a busy machine)
     assert report["steps"] >= 1 and set(report["before"]) == set(report["after"]) == {"sylly", "known decks"}
     assert report["after"] == report["before"]  # blend 0: the detector's weights taken all the way back to the base's
+    tuned_boxes, base_boxes = (corner_nets(path)[BOX_VIEW.name][0]
+                               for path in (tmp_path / "ft/boxes/box-0/cards-corners.onnx", SHIPPED_BOXES))
+    assert all(torch.equal(tuned_boxes[k], w) for k, w in base_boxes.items() if w.is_floating_point())  # ... and the box classifier's
     assert Model(report["onnx"]).input_hw == (480, 640) and Model(report["rack_onnx"]).input_hw == (192, 640)
     assert set(report["corners_before"]) == set(report["corners_after"]) == {"sylly", "known decks"}
     CornerClassifier(report["corners_onnx"])  # loads as a corner classifier

@@ -7,9 +7,9 @@ given to replay (``--replay``: the decks the model was trained on, where this ma
 it learns the new faces without forgetting those (a deck it was trained on and does not replay is
 partly forgotten: MODEL_CARD.md). So are the corner classifier (on rack crops and faces) and the
 detector's second stage, the box classifier (on the scenes' index boxes), unless it already reads
-the new deck's crops (KNOWN_ACCURACY, BOX_KNOWN_ACCURACY). The fine-tuned detector's weights are
-then taken half-way back to the base's (BLEND, WiSE-FT), which keeps the base decks while holding
-most of what was learnt of the new one. The budget covers the whole command: data, training, export
+the new deck's crops (KNOWN_ACCURACY, BOX_KNOWN_ACCURACY). The fine-tuned detector's and box
+classifier's weights are then taken half-way back to the base's (BLEND, WiSE-FT), which keeps the
+base decks while holding most of what was learnt of the new one. The budget covers the whole command: data, training, export
 and the before / after figures on fresh held-out scenes of the new deck and of the known decks.
 """
 from __future__ import annotations
@@ -62,7 +62,9 @@ KNOWN_ACCURACY = 0.98
 BOX_KNOWN_ACCURACY = 0.98
 # the share of its own change the fine-tuned detector keeps, its weights averaged with the base's
 # (WiSE-FT): nicu at 1.0 / 0.7 / 0.5, 400 of its scenes 0.987 / 0.984 / 0.981 and the base decks' most
-# lost -0.017 / -0.022 / -0.008 (with the second stage and the base box classifier; 40 scenes each; MODEL_CARD.md)
+# lost -0.017 / -0.022 / -0.008 (with the second stage and the base box classifier; 40 scenes each; MODEL_CARD.md);
+# and the box classifier's: bellot's at 1.0 / 0.7 / 0.5, 400 of its scenes 0.9728 / 0.9709 / 0.9683 with the
+# tuned detector and the base decks' worst of five -0.0175 / -0.0093 / -0.0064 (serif; 200 scenes each; session 29)
 BLEND = 0.5
 TRAINING_CROPS = ("faces", "rack", "replay")
 
@@ -143,19 +145,35 @@ def _box_accuracy(classifier: BoxClassifier, crops: str | Path) -> float:
 
 def _finetune_nets(classifier: str | Path, crops: dict[str, list[str]], out: Path, minutes: float, seed: int,
                    deck_name: str, zoom: float = CornerSettings.zoom, alone: float | None = None,
-                   suit: float | None = None) -> tuple[Path, float]:
+                   suit: float | None = None, blend: float = 1.0) -> tuple[Path, float]:
     """Each net of ``classifier`` fine-tuned on the crop folders of its view (``crops``, by view
-    name), the budget shared among them, then combined again (keeping the ensemble's bars ``alone`` and ``suit``);
-    returns the new classifier and the training's wall seconds."""
-    members = [(name, k, net_width(weights)) for name, nets in corner_nets(classifier).items()
-               for k, weights in enumerate(nets)]
+    name), the budget shared among them, keeping ``blend`` of its change (its weights averaged with
+    its base's), then combined again (keeping the ensemble's bars ``alone`` and ``suit``); returns
+    the new classifier and the training's wall seconds."""
+    from .cornertrain import _net, export_corners
+
+    base = corner_nets(classifier)
+    members = [(name, k, net_width(weights)) for name, nets in base.items() for k, weights in enumerate(nets)]
     runs = [train_corners(CornerSettings(train=crops[name], val=[], out=str(out / f"{name}-{k}"), epochs=1000, lr=1e-3,
                                          seed=seed, width=width, init=classifier, member=k, minutes=minutes / len(members),
                                          zoom=zoom, extra={"finetuned_on": deck_name}), log=lambda *_: None)
             for name, k, width in members]
+    if blend < 1:
+        for (name, k, _), run in zip(members, runs):
+            tuned = corner_nets(run["onnx"])[name][0]
+            export_corners({name: [_net(_toward(base[name][k], tuned, blend))]}, Path(run["onnx"]),
+                           {"finetuned_on": deck_name, "blend": blend})
     onnx = combine_corners([r["onnx"] for r in runs], out / "cards-corners.onnx", alone, suit) if len(runs) > 1 \
         else Path(runs[0]["onnx"])
     return onnx, sum(r["train_wall_s"] for r in runs)
+
+
+def _toward(base: dict, tuned: dict, share: float) -> dict:
+    """The weights ``tuned`` moved back toward ``base``, keeping ``share`` of their change (WiSE-FT)."""
+    import torch
+
+    return {k: torch.lerp(base[k].float(), v.float(), share).to(v.dtype) if v.is_floating_point() else v
+            for k, v in tuned.items()}
 
 
 def _blend_with_base(checkpoint: Path, base_model: str, share: float) -> Path:
@@ -167,8 +185,7 @@ def _blend_with_base(checkpoint: Path, base_model: str, share: float) -> Path:
 
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     base, _ = _read_init(base_model)
-    state["ema"] = {k: torch.lerp(base[k].float(), v.float(), share).to(v.dtype) if v.is_floating_point() else v
-                    for k, v in state["ema"].items()}
+    state["ema"] = _toward(base, state["ema"], share)
     torch.save(state, checkpoint)
     return checkpoint
 
@@ -181,7 +198,7 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     """Fine-tune ``model``, the corner classifier ``corners`` and the box classifier ``boxes`` on
     the deck in ``deck_dir`` (a classifier already reading the deck's crops ``known_accuracy`` right,
     the box classifier ``box_known_accuracy``, is kept as it is; None: fine-tuned), keeping ``blend``
-    of the detector's change (1: all of it), replaying the known decks and those
+    of the detector's and the box classifier's change (1: all of it), replaying the known decks and those
     ``replay`` names (known_decks); the new models (detector at full frame and
     rack input, corner classifier, box classifier) and their figures (the detector's mAP alone and
     with its second stage) land in ``out``."""
@@ -239,7 +256,7 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
         corners, {name: [str(c[k]) for k in TRAINING_CROPS] for name, c in crops.items()}, Path(out) / "corners",
         corner_min, seed, deck.name, alone=base_corners.alone, suit=base_corners.suit or None)
     boxes_onnx, boxes_s = (base_boxes.path, 0.0) if keep_boxes else _finetune_nets(
-        boxes, {BOX_VIEW.name: box_crops}, Path(out) / "boxes", box_min, seed, deck.name, zoom=BOX_ZOOM)
+        boxes, {BOX_VIEW.name: box_crops}, Path(out) / "boxes", box_min, seed, deck.name, zoom=BOX_ZOOM, blend=blend)
     tuned = Model(onnx)
     after = _scores(tuned, held_out)
     two_stage_after = _scores(TwoStage(tuned, BoxClassifier(boxes_onnx)), held_out)
@@ -285,5 +302,6 @@ def report_lines(report: dict) -> list[str]:
         sums = {name: " + ".join(f"{v:.4f}" for v in scores.values()) for name, scores in choice.items()}
         lines.append(f"  the base box classifier kept: with it the second stage read the held-out scenes (the deck + the "
                      f"known decks) {sums['base']}, with the fine-tuned one {sums['fine-tuned']}")
-    lines.append(f"  the detector keeps {report['blend']:g} of its change, its weights averaged with the base's")
+    blended = "the detector" + ("" if "box classifier" in report["kept"] else " and the fine-tuned box classifier")
+    lines.append(f"  {blended}: {report['blend']:g} of the change kept, the weights averaged with the base's")
     return lines
