@@ -9,8 +9,9 @@ partly forgotten: MODEL_CARD.md). So are the corner classifier (on rack crops an
 detector's second stage, the box classifier (on the scenes' index boxes), unless it already reads
 the new deck's crops (KNOWN_ACCURACY, BOX_KNOWN_ACCURACY). The fine-tuned detector's and box
 classifier's weights are then taken half-way back to the base's (BLEND, WiSE-FT), which keeps the
-base decks while holding most of what was learnt of the new one. The budget covers the whole command: data, training, export
-and the before / after figures on fresh held-out scenes of the new deck and of the known decks.
+base decks while holding most of what was learnt of the new one. The budget covers the whole
+command: data, training, export and the before / after figures on fresh held-out scenes of the new
+deck and of the known decks.
 """
 from __future__ import annotations
 
