@@ -150,7 +150,7 @@ def test_a_pasted_face_is_labelled_at_its_index():
     H = cv2.getRotationMatrix2D((0, 0), 10, 0.5)  # turned 10 degrees, half size
     H = np.vstack([H + [[0, 0, 250], [0, 0, 100]], [0, 0, 1]])
     canvas.paste_card(face, card, H)
-    boxes, classes = canvas.visible_labels()
+    boxes, classes, _, _ = canvas.visible_labels()
     assert [DETECTOR_CLASSES[c] for c in classes] == ["9D", "9D"]  # top-left and bottom-right
     quad = cv2.perspectiveTransform(np.float32([[[x, y] for x in face.boxes[0][::2] for y in face.boxes[0][1::2]]]), H)[0]
     assert np.allclose(boxes[0], [*quad.min(0), *quad.max(0)], atol=0.5)
@@ -159,11 +159,32 @@ def test_a_pasted_face_is_labelled_at_its_index():
     assert (red > 100).mean() > 0.1  # the red 9 and diamond, not felt or paper
 
 
+def test_an_index_hidden_in_part_is_kept_apart_from_the_labels():
+    """An index a neighbour covers in part, or the frame cuts, is not labelled but given as partly
+    hidden (clipped to the image); one covered whole is neither."""
+    deck = resolve_deck("knoll")
+    card = parse_card("9D")
+    face = deck.face(card)
+    canvas = _Canvas(np.full((480, 640, 3), (40, 120, 40), np.uint8))
+    left = -(face.boxes[0][0] + face.boxes[0][2]) / 4  # at half size, the top-left index half past the frame
+    canvas.paste_card(face, card, np.array([[0.5, 0, left], [0, 0.5, 100], [0, 0, 1]]))
+    boxes, classes, hidden, hidden_classes = canvas.visible_labels()
+    assert [DETECTOR_CLASSES[c] for c in classes] == ["9D"] and [DETECTOR_CLASSES[c] for c in hidden_classes] == ["9D"]
+    assert hidden[0][0] == 0 and hidden[0][2] > 0  # the top-left index, cut by the frame, clipped to it
+    bx1, by1, bx2, by2 = boxes[0]  # the bottom-right index, then half covered by a neighbour
+    canvas.occlude(np.array([[bx1 - 2, by1 - 2], [(bx1 + bx2) / 2, by1 - 2], [(bx1 + bx2) / 2, by2 + 2], [bx1 - 2, by2 + 2]]), (0, 0, 0))
+    boxes, classes, hidden, hidden_classes = canvas.visible_labels()
+    assert len(boxes) == 0 and len(hidden) == 2
+    canvas.occlude(np.array([[bx1 - 2, by1 - 2], [bx2 + 2, by1 - 2], [bx2 + 2, by2 + 2], [bx1 - 2, by2 + 2]]), (0, 0, 0))
+    assert len(canvas.visible_labels()[2]) == 1  # covered whole: not even partly hidden
+
+
 def test_synth_with_decks_writes_labels_decks_and_samples(tmp_path):
     decks = (resolve_deck("sylly"), drawn_deck("classic"))
     write_yolo_dataset(tmp_path, 6, seed=3, decks=decks, progress=False)
     items = load_dataset(tmp_path)
     assert len(items) == 6 and sum(len(it.boxes) for it in items) > 6
+    assert sum(len(it.hidden_boxes) for it in items) > 0  # the partly hidden indices, read back
     lines = (tmp_path / "decks.txt").read_text().split()
     assert lines[1::2] == ["sylly", "classic"] * 3
     sheet = cv2.imread(str(tmp_path / "samples.jpg"))

@@ -174,6 +174,49 @@ def test_metrics_perfect_and_wrong_predictions():
     assert s["map50"] == 0.0 and s["confused_pairs"][0]["count"] == 1
 
 
+def test_a_found_index_hidden_in_part_counts_neither_way():
+    """A detection of an index the scene left unlabelled because a neighbour hides part of it (a
+    second ace of spades, scored above the labelled one) is not a false positive; of another card
+    there, or with no such index, it is."""
+    from services.detector.metrics import Evaluator
+
+    found = np.vstack([BOXES, [[400, 300, 420, 340]]])
+    ace = DETECTOR_CLASSES.index("AS")
+
+    def map50(hidden_classes) -> float:
+        ev = Evaluator()
+        ev.add(found, [0.9, 0.8, 0.95], CLASSES + [ace], BOXES, CLASSES, found[2:] + 1, hidden_classes)
+        return ev.summary()["map50"]
+
+    assert map50([ace]) == pytest.approx(1.0)
+    assert map50([DETECTOR_CLASSES.index("AC")]) < 0.9
+    assert map50([]) < 0.9
+
+
+def test_training_ignores_the_cells_of_an_index_hidden_in_part():
+    """The objectness loss does not depend on what the net says at the cells an ignored box (an
+    index hidden in part, or cut by the crop) would own, and does elsewhere."""
+    from services.detector.model import CornerNet
+    from services.detector.train import detection_loss
+
+    torch.manual_seed(0)
+    x = torch.rand(1, 3, 128, 128)
+    gt = (torch.tensor([[10.0, 10.0, 30.0, 50.0]]), torch.tensor([CLASSES[0]]))
+    ignored = torch.tensor([[80.0, 70.0, 100.0, 110.0]])
+    net = CornerNet(width=16)
+
+    def loss(ignore: torch.Tensor, at: tuple[int, int]) -> float:  # with level P3's logits changed at cell ``at``
+        outputs = [(r.detach().clone(), c.detach().clone()) for r, c in net(x)]
+        outputs[0][1][0, 0, at[1] // 8, at[0] // 8] += 5.0
+        return float(detection_loss(outputs, [(*gt, ignore)])[1])
+
+    none = torch.zeros((0, 4))
+    inside = [(90, 90), (85, 75), (95, 105)]  # cells of the ignored box
+    assert max(loss(ignored, at) for at in inside) - min(loss(ignored, at) for at in inside) < 1e-6
+    assert max(loss(none, at) for at in inside) - min(loss(none, at) for at in inside) > 1e-3
+    assert abs(loss(ignored, (60, 20)) - loss(ignored, inside[0])) > 1e-3  # a cell of neither box still counts
+
+
 def test_short_training_run_exports_a_loadable_model(tmp_path):
     from services.detector.synthetic import write_yolo_dataset
     from services.detector.train import TrainSettings, train

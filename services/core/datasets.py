@@ -1,5 +1,6 @@
 """YOLO-format dataset folders as this project writes them (``images/``, ``labels/``,
-``data.yaml``, the class order of :data:`services.core.cards.DETECTOR_CLASSES`), and the contact
+``data.yaml``, the class order of :data:`services.core.cards.DETECTOR_CLASSES`; for generated
+scenes also ``partly-hidden/``, the indices hidden in part, which count neither way), and the contact
 sheets of samples written beside them for a person to check."""
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ import cv2
 import numpy as np
 
 from .cards import DETECTOR_CLASSES
+
+HIDDEN_FOLDER = "partly-hidden"  # beside labels/, in its format
 
 
 def contact_sheet(images: list[np.ndarray], boxes: list[np.ndarray], titles: list[str], columns: int = 4,
@@ -29,13 +32,17 @@ def contact_sheet(images: list[np.ndarray], boxes: list[np.ndarray], titles: lis
     return np.concatenate([np.concatenate(tiles[r:r + columns], 1) for r in range(0, len(tiles), columns)], 0)
 
 
-def write_labels(out: Path, name: str, image: np.ndarray, boxes: np.ndarray, classes: np.ndarray) -> None:
-    """One image and its YOLO label file (class, centre and size as fractions of the image)."""
+def write_labels(out: Path, name: str, image: np.ndarray, boxes: np.ndarray, classes: np.ndarray,
+                 hidden: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+    """One image and its YOLO label file (class, centre and size as fractions of the image), and
+    where given the (boxes, classes) of its partly hidden indices in HIDDEN_FOLDER."""
     h, w = image.shape[:2]
     cv2.imwrite(str(out / "images" / f"{name}.jpg"), image, [cv2.IMWRITE_JPEG_QUALITY, 95])
-    lines = [f"{c} {(b[0] + b[2]) / 2 / w:.6f} {(b[1] + b[3]) / 2 / h:.6f} {(b[2] - b[0]) / w:.6f} {(b[3] - b[1]) / h:.6f}"
-             for b, c in zip(boxes, classes)]
-    (out / "labels" / f"{name}.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
+    for folder, (bxs, cls) in [("labels", (boxes, classes))] + ([(HIDDEN_FOLDER, hidden)] if hidden is not None else []):
+        lines = [f"{c} {(b[0] + b[2]) / 2 / w:.6f} {(b[1] + b[3]) / 2 / h:.6f} {(b[2] - b[0]) / w:.6f} {(b[3] - b[1]) / h:.6f}"
+                 for b, c in zip(bxs, cls)]
+        (out / folder).mkdir(exist_ok=True)
+        (out / folder / f"{name}.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
 
 
 def write_data_yaml(out: Path) -> Path:

@@ -3,18 +3,20 @@ with ``images/`` and ``labels/`` (one ``class cx cy w h`` line per box, normalis
 
 Class names are mapped to the project's cards by name (any case, ``10`` or ``T``), so a
 dataset whose class order differs from the model's reads correctly. A missing label file is an
-image with no boxes.
+image with no boxes. Generated scenes also give their partly hidden indices (``partly-hidden/``,
+the same format), which the figures count neither way.
 """
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from services.core.cards import DETECTOR_CLASSES, card_from_class_name, class_index
+from services.core.datasets import HIDDEN_FOLDER
 from services.core.errors import BadRequest, CardError
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp"}
@@ -29,6 +31,9 @@ class Item:
     image: Path
     boxes: np.ndarray  # [N, 4] x1 y1 x2 y2 pixels
     classes: np.ndarray  # [N] project class index (DETECTOR_CLASSES order)
+    # the indices hidden in part (generated scenes): found or not, they count neither way
+    hidden_boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), np.float32))
+    hidden_classes: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 def _parse_names(yaml_path: Path) -> list[str]:
@@ -95,13 +100,13 @@ def _image_dirs(root: Path) -> tuple[list[Path], list[str]]:
     raise DatasetError(f"{root}: not a YOLO dataset (no data.yaml, no images/ folder)")
 
 
-def _label_path(image: Path) -> Path:
+def _label_path(image: Path, folder: str = "labels") -> Path:
     parts = list(image.parts)
     for i in range(len(parts) - 1, -1, -1):
         if parts[i] == "images":
-            parts[i] = "labels"
+            parts[i] = folder
             return Path(*parts).with_suffix(".txt")
-    return image.with_suffix(".txt")
+    return image.with_suffix(".txt") if folder == "labels" else image.parent / folder / f"{image.stem}.txt"
 
 
 def read_labels(path: Path, width: int, height: int, mapping: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -130,7 +135,7 @@ def read_labels(path: Path, width: int, height: int, mapping: np.ndarray) -> tup
 
 
 def load_dataset(root: str | Path) -> list[Item]:
-    """Every image of a YOLO-format dataset with its boxes in project class indices."""
+    """Every image of a YOLO-format dataset with its boxes (and partly hidden ones) in project class indices."""
     root = Path(root)
     if not root.exists():
         raise DatasetError(f"{root}: no such dataset")
@@ -141,7 +146,8 @@ def load_dataset(root: str | Path) -> list[Item]:
         for image in sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES):
             size = _image_size(image)
             boxes, classes = read_labels(_label_path(image), size[0], size[1], mapping)
-            items.append(Item(image, boxes, classes))
+            hidden = read_labels(_label_path(image, HIDDEN_FOLDER), size[0], size[1], mapping)
+            items.append(Item(image, boxes, classes, *hidden))
     if not items:
         raise DatasetError(f"{root}: no images found")
     return items

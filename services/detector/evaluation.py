@@ -35,7 +35,8 @@ def evaluate_dataset(model: Model, items, confidence: float = 0.1, progress: boo
         image = cv2.imread(str(item.image), cv2.IMREAD_COLOR)
         dets = model.detect(image, confidence=0.001, iou=0.45)
         keep = np.argsort(-dets.scores)[:300]
-        ev.add(dets.boxes[keep], dets.scores[keep], dets.classes[keep], item.boxes, item.classes)
+        ev.add(dets.boxes[keep], dets.scores[keep], dets.classes[keep], item.boxes, item.classes,
+               item.hidden_boxes, item.hidden_classes)
         if progress and (k + 1) % max(1, len(items) // 20) == 0:
             print(f"\revaluating {k + 1}/{len(items)}", end="", file=sys.stderr, flush=True)
     if progress:

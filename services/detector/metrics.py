@@ -1,5 +1,7 @@
 """Detection metrics: mAP@0.5 and mAP@0.5:0.95 (COCO 101-point), precision and recall at a
-confidence, per-class AP, and the most confused class pairs."""
+confidence, per-class AP, and the most confused class pairs. A box of an index hidden in part
+(generated scenes' ``partly-hidden``) counts neither way, as PASCAL VOC's "difficult" objects:
+not needed, and a detection of its card there not a false one."""
 from __future__ import annotations
 
 from collections import Counter
@@ -54,21 +56,15 @@ class Evaluator:
     _tp_at_conf: int = 0
     _pred_at_conf: int = 0
 
-    def add(self, boxes, scores, classes, gt_boxes, gt_classes) -> None:
+    def add(self, boxes, scores, classes, gt_boxes, gt_classes, hidden_boxes=(), hidden_classes=()) -> None:
         boxes, scores, classes = np.asarray(boxes).reshape(-1, 4), np.asarray(scores), np.asarray(classes)
         gt_boxes, gt_classes = np.asarray(gt_boxes).reshape(-1, 4), np.asarray(gt_classes)
         self._gt_counts.update(gt_classes.tolist())
+        tp = self._true_positives(boxes, scores, classes, gt_boxes, gt_classes)
+        hidden = box_iou(boxes, np.asarray(hidden_boxes, np.float32).reshape(-1, 4)) >= 0.5
+        kept = tp[:, 0] | ~(hidden & (classes[:, None] == np.asarray(hidden_classes)[None])).any(1)
+        boxes, scores, classes, tp = boxes[kept], scores[kept], classes[kept], tp[kept]
         ious = box_iou(boxes, gt_boxes)
-        order = np.argsort(-scores, kind="stable")
-        tp = np.zeros((len(scores), len(IOU_THRESHOLDS)), bool)
-        for t, thr in enumerate(IOU_THRESHOLDS):
-            taken = np.zeros(len(gt_boxes), bool)
-            for i in order:
-                candidates = np.flatnonzero((gt_classes == classes[i]) & ~taken & (ious[i] >= thr))
-                if len(candidates):
-                    j = candidates[np.argmax(ious[i, candidates])]
-                    taken[j] = True
-                    tp[i, t] = True
         self._scores.append(scores)
         self._classes.append(classes)
         self._tp.append(tp)
@@ -80,6 +76,22 @@ class Evaluator:
                 truth = int(gt_classes[ious[i].argmax()])
                 if truth != classes[i]:
                     self._confusions[(truth, int(classes[i]))] += 1
+
+    @staticmethod
+    def _true_positives(boxes, scores, classes, gt_boxes, gt_classes) -> np.ndarray:
+        """[len(boxes), 10]: each box a true positive at each IoU threshold (greedy by score)."""
+        ious = box_iou(boxes, gt_boxes)
+        order = np.argsort(-scores, kind="stable")
+        tp = np.zeros((len(scores), len(IOU_THRESHOLDS)), bool)
+        for t, thr in enumerate(IOU_THRESHOLDS):
+            taken = np.zeros(len(gt_boxes), bool)
+            for i in order:
+                candidates = np.flatnonzero((gt_classes == classes[i]) & ~taken & (ious[i] >= thr))
+                if len(candidates):
+                    j = candidates[np.argmax(ious[i, candidates])]
+                    taken[j] = True
+                    tp[i, t] = True
+        return tp
 
     def summary(self, worst: int = 10, pairs: int = 10) -> dict:
         scores = np.concatenate(self._scores) if self._scores else np.zeros(0)

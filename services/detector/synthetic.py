@@ -3,10 +3,14 @@ drawn styles, :mod:`services.core.decks`) laid out like the rack (rows, lower in
 a board) or scattered, on generated backgrounds, with perspective, rotation, scale and occlusion,
 then the light and optics of a real camera (:mod:`services.core.optics`). Boxes surround every
 printed corner index, as in the Roboflow playing-cards dataset; a box is kept only where at least
-90 % of it is visible.
+90 % of it is visible. An index hidden in part (a quarter of it seen at least, under a neighbour or
+past the frame) is not labelled but kept apart, as partly hidden: a detector finding it is neither
+right nor wrong (PASCAL VOC's "difficult" objects), so the figures do not count a found index the
+scene left unlabelled as a false one.
 
 ``write_yolo_dataset`` writes such scenes as a YOLO-format folder (``data.yaml``, ``images/``,
-``labels/``) that this project and Ultralytics both train on, with ``decks.txt`` (the deck of each
+``labels/``) that this project and Ultralytics both train on, the partly hidden indices in
+``partly-hidden/`` (the same format, read by :func:`dataset.load_dataset`), with ``decks.txt`` (the deck of each
 scene, for per-deck figures) and ``samples.jpg`` (a contact sheet of the first scenes with their
 boxes, for a person to check).
 """
@@ -27,6 +31,10 @@ from services.core.datasets import contact_sheet, write_data_yaml, write_labels
 from services.core.decks import Deck, Face, drawn_deck
 
 VISIBLE_FRACTION = 0.9
+# an unlabelled index seen at least this much is partly hidden (found or not, it counts neither
+# way): on 400 scenes of bellot, 272 of them beside 2,574 labelled; 46 of the 55 false boxes the
+# fine-tuned detector scored 0.7 or more were such indices, most of them seen whole but for a margin
+HIDDEN_FLOOR = 0.25
 
 
 @dataclass
@@ -34,6 +42,8 @@ class Scene:
     image: np.ndarray  # BGR uint8
     boxes: np.ndarray  # [N, 4] x1 y1 x2 y2 pixels
     classes: np.ndarray  # [N] detector class index
+    hidden_boxes: np.ndarray  # [M, 4] the partly hidden indices, clipped to the image
+    hidden_classes: np.ndarray  # [M]
 
 
 def _background(rng: np.random.Generator, w: int, h: int) -> np.ndarray:
@@ -121,25 +131,31 @@ class _Canvas:
         cv2.fillPoly(self.image, [poly.astype(np.int32)], colour, cv2.LINE_AA)
         cv2.fillPoly(self.owner, [poly.astype(np.int32)], -2)
 
-    def visible_labels(self) -> tuple[np.ndarray, np.ndarray]:
+    def visible_labels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(boxes, classes) of the indices seen whole (VISIBLE_FRACTION of them, inside the
+        image), then (boxes, classes) of the partly hidden ones (HIDDEN_FLOOR), clipped to it."""
         h, w = self.owner.shape
-        boxes, classes = [], []
+        labelled, hidden = ([], []), ([], [])
         for ident, quad, cls in self.labels:
             x1, y1 = quad.min(0)
             x2, y2 = quad.max(0)
-            if x1 < 0 or y1 < 0 or x2 > w or y2 > h:
-                continue
-            ox, oy = int(x1), int(y1)
+            ox, oy = int(np.floor(x1)), int(np.floor(y1))
             region = np.zeros((int(y2) - oy + 2, int(x2) - ox + 2), np.uint8)
             cv2.fillPoly(region, [np.round(quad - [ox, oy]).astype(np.int32)], 1)
-            owner = self.owner[oy:oy + region.shape[0], ox:ox + region.shape[1]]
-            region = region[:owner.shape[0], :owner.shape[1]]
             area = region.sum()
-            if area < 20 or (owner[region > 0] == ident).sum() < VISIBLE_FRACTION * area:
+            top, left = max(oy, 0), max(ox, 0)
+            owner = self.owner[top:oy + region.shape[0], left:ox + region.shape[1]]
+            inside = region[top - oy:top - oy + owner.shape[0], left - ox:left - ox + owner.shape[1]]
+            seen = (owner[inside > 0] == ident).sum()
+            if area < 20:
                 continue
-            boxes.append([x1, y1, x2, y2])
-            classes.append(cls)
-        return np.array(boxes, np.float32).reshape(-1, 4), np.array(classes, np.int64)
+            whole = x1 >= 0 and y1 >= 0 and x2 <= w and y2 <= h and seen >= VISIBLE_FRACTION * area
+            target = labelled if whole else hidden if seen >= HIDDEN_FLOOR * area else None
+            if target is not None:
+                target[0].append(np.clip([x1, y1, x2, y2], 0, [w, h, w, h]))
+                target[1].append(cls)
+        return tuple(np.array(v, dtype).reshape(shape) for boxes, classes in (labelled, hidden)
+                     for v, dtype, shape in ((boxes, np.float32, (-1, 4)), (classes, np.int64, (-1,))))
 
 
 def _rack_layout(rng, canvas: _Canvas, cards: list[Card], deck: Deck, w: int, h: int) -> None:
@@ -186,8 +202,7 @@ def make_scene(rng: np.random.Generator, deck: Deck, size: tuple[int, int] = (64
         _rack_layout(rng, canvas, cards, deck, w, h)
     else:
         _scatter_layout(rng, canvas, cards, deck, w, h)
-    boxes, classes = canvas.visible_labels()
-    return Scene(optics.realistic(rng, canvas.image), boxes, classes)
+    return Scene(optics.realistic(rng, canvas.image), *canvas.visible_labels())
 
 
 SHEET_SCENES = 16
@@ -207,7 +222,7 @@ def write_yolo_dataset(out: Path, count: int, seed: int, decks: tuple[Deck, ...]
         deck = decks[i % len(decks)]
         scene = make_scene(np.random.default_rng([seed, i]), deck, size)
         name = f"scene_{i:06d}"
-        write_labels(out, name, scene.image, scene.boxes, scene.classes)
+        write_labels(out, name, scene.image, scene.boxes, scene.classes, (scene.hidden_boxes, scene.hidden_classes))
         deck_of.append(f"{name}.jpg {deck.name}")
         if len(sheet) < SHEET_SCENES:
             sheet.append((scene.image, scene.boxes, deck.name))

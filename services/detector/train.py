@@ -95,8 +95,11 @@ def _float32(outputs):
 
 
 # --- data ----------------------------------------------------------------------------------
-def random_crop(rng: np.random.Generator, image: np.ndarray, boxes: np.ndarray, classes: np.ndarray, size: int):
-    """A random square crop at a random scale, resized to ``size``; boxes cut by it are dropped."""
+def random_crop(rng: np.random.Generator, image: np.ndarray, boxes: np.ndarray, classes: np.ndarray, size: int,
+                hidden: np.ndarray | None = None):
+    """A random square crop at a random scale, resized to ``size``; returns it, the boxes it keeps
+    whole (90 %), their classes, and the boxes to ignore: those it cuts, and the ``hidden`` ones
+    (partly hidden indices), each clipped to it."""
     h, w = image.shape[:2]
     scale = math.exp(rng.uniform(math.log(0.7), math.log(1.4)))
     side = size / scale
@@ -105,11 +108,15 @@ def random_crop(rng: np.random.Generator, image: np.ndarray, boxes: np.ndarray, 
     M = np.array([[scale, 0, -x0 * scale], [0, scale, -y0 * scale]], np.float32)
     out = cv2.warpAffine(image, M, (size, size), flags=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR,
                          borderValue=(114, 114, 114))
-    b = boxes * scale - np.array([x0, y0, x0, y0], np.float32) * scale
+    shift = np.array([x0, y0, x0, y0], np.float32) * scale
+    b = boxes * scale - shift
     clipped = np.clip(b, 0, size)
     area = (b[:, 2:] - b[:, :2]).prod(1)
     keep = (clipped[:, 2:] - clipped[:, :2]).clip(0).prod(1) >= 0.9 * area
-    return out, clipped[keep], classes[keep]
+    ignored = np.vstack([clipped[~keep], np.clip(np.reshape(hidden if hidden is not None else [], (-1, 4)) * scale - shift,
+                                                 0, size)]).astype(np.float32)
+    ignored = ignored[((ignored[:, 2:] - ignored[:, :2]) > 0).all(1)]
+    return out, clipped[keep], classes[keep], ignored
 
 
 class Batches:
@@ -129,9 +136,9 @@ class Batches:
             images, targets = [], []
             for item in picks:
                 img = cv2.imread(str(item.image), cv2.IMREAD_COLOR)
-                img, boxes, classes = random_crop(rng, img, item.boxes, item.classes, s.crop)
+                img, boxes, classes, ignored = random_crop(rng, img, item.boxes, item.classes, s.crop, item.hidden_boxes)
                 images.append(img)
-                targets.append((torch.from_numpy(boxes), torch.from_numpy(classes)))
+                targets.append((torch.from_numpy(boxes), torch.from_numpy(classes), torch.from_numpy(ignored)))
             x = torch.from_numpy(np.stack(images)[..., ::-1].copy()).permute(0, 3, 1, 2).float().div(255)
             yield x, targets
 
@@ -172,23 +179,27 @@ def giou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def detection_loss(outputs, targets):
-    """Objectness BCE on every cell, rank and suit cross-entropy and GIoU on the positives."""
+    """Objectness BCE on every cell but those an ignored box (an index hidden in part) would own,
+    rank and suit cross-entropy and GIoU on the positives. ``targets``: per image (boxes, classes,
+    ignored boxes)."""
     ltrb, logits = flatten(outputs)
     h, w = outputs[0][0].shape[2] * STRIDES[0], outputs[0][0].shape[3] * STRIDES[0]
     points, strides = grid_points(h, w)
     boxes = ltrb_to_boxes(ltrb, points, strides)
     obj_target = torch.zeros(logits.shape[:2])
+    obj_weight = torch.ones(logits.shape[:2])
     pred_pos, gt_pos, logit_pos, cls_pos = [], [], [], []
-    for b, (gt_boxes, gt_classes) in enumerate(targets):
+    for b, (gt_boxes, gt_classes, ignored) in enumerate(targets):
         owner = assign(points, strides, gt_boxes)
         pos = owner >= 0
         obj_target[b, pos] = 1.0
+        obj_weight[b, (assign(points, strides, ignored) >= 0) & ~pos] = 0.0
         pred_pos.append(boxes[b, pos])
         gt_pos.append(gt_boxes[owner[pos]])
         logit_pos.append(logits[b, pos])
         cls_pos.append(gt_classes[owner[pos]])
     n_pos = max(1, int(obj_target.sum()))
-    obj_loss = F.binary_cross_entropy_with_logits(logits[..., 0], obj_target, reduction="sum") / n_pos
+    obj_loss = F.binary_cross_entropy_with_logits(logits[..., 0], obj_target, obj_weight, reduction="sum") / n_pos
     pred_pos, gt_pos, logit_pos = torch.cat(pred_pos), torch.cat(gt_pos), torch.cat(logit_pos)
     card = _CLASS_TO_INDEX[torch.cat(cls_pos)]  # detector class -> Card.index = rank * 4 + suit
     if len(pred_pos):
@@ -216,7 +227,8 @@ def evaluate(net: CornerNet, items: list[Item], hw=EXPORT_HW) -> dict:
         x = torch.from_numpy(lb.apply(image, hw)[..., ::-1].copy()).permute(2, 0, 1)[None].float().div(255)
         dets = nms(decode(head(x).numpy(), Layout.YOLOV8, 0.001, top_k=3000), 0.45)
         dets = dets.take(np.arange(min(300, len(dets))))
-        ev.add(lb.unmap(dets.boxes), dets.scores, dets.classes, item.boxes, item.classes)
+        ev.add(lb.unmap(dets.boxes), dets.scores, dets.classes, item.boxes, item.classes, item.hidden_boxes,
+               item.hidden_classes)
     net.train(was_training)
     return ev.summary()
 
