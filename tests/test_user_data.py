@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from services.core.cards import DETECTOR_CLASSES
+from services.core.datasets import HIDDEN_FOLDER
 from services.detector.dataset import DatasetError, load_dataset
 from services.detector.evaluation import evaluate_dataset
 from services.detector.inference import Model
@@ -25,14 +26,16 @@ def canonical(tmp_path_factory) -> Path:
 
 
 def shuffled_copy(src: Path, dst: Path, seed: int = 3) -> Path:
-    """The same images and boxes, with another class order in data.yaml and the labels."""
+    """The same images and boxes, with another class order in data.yaml, the labels and the
+    partly hidden indices' labels."""
     order = list(np.random.default_rng(seed).permutation(len(DETECTOR_CLASSES)))  # new index -> old class
     new_of_old = {old: new for new, old in enumerate(order)}
     shutil.copytree(src / "images", dst / "images")
-    (dst / "labels").mkdir()
-    for label in (src / "labels").glob("*.txt"):
-        lines = [line.split() for line in label.read_text().splitlines() if line.strip()]
-        (dst / "labels" / label.name).write_text("".join(f"{new_of_old[int(f[0])]} {' '.join(f[1:])}\n" for f in lines))
+    for folder in ("labels", HIDDEN_FOLDER):
+        (dst / folder).mkdir()
+        for label in (src / folder).glob("*.txt"):
+            lines = [line.split() for line in label.read_text().splitlines() if line.strip()]
+            (dst / folder / label.name).write_text("".join(f"{new_of_old[int(f[0])]} {' '.join(f[1:])}\n" for f in lines))
     names = [DETECTOR_CLASSES[old].lower().replace("10", "T") for old in order]  # other spelling too
     (dst / "data.yaml").write_text("train: images\nval: images\nnames: [" + ", ".join(f"'{n}'" for n in names) + "]\n")
     return dst
@@ -42,6 +45,7 @@ def test_class_order_in_the_dataset_does_not_change_the_result(canonical, tmp_pa
     shuffled = shuffled_copy(canonical, tmp_path / "shuffled")
     a, b = load_dataset(canonical), load_dataset(shuffled)
     assert [i.classes.tolist() for i in a] == [i.classes.tolist() for i in b]
+    assert [i.hidden_classes.tolist() for i in a] == [i.hidden_classes.tolist() for i in b]
     model = Model(MODEL)
     ra = evaluate_dataset(model, a, progress=False)
     rb = evaluate_dataset(model, b, progress=False)
