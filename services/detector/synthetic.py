@@ -32,8 +32,9 @@ from services.core.decks import Deck, Face, drawn_deck
 
 VISIBLE_FRACTION = 0.9
 # an unlabelled index seen at least this much is partly hidden (found or not, it counts neither
-# way): on 400 scenes of bellot, 272 of them beside 2,574 labelled; 46 of the 55 false boxes the
-# fine-tuned detector scored 0.7 or more were such indices, most of them seen whole but for a margin
+# way): 301 of them beside 2,574 labelled on 400 scenes of bellot, where most of the false boxes a
+# fine-tuned detector scored 0.7 or more were such indices in plain sight; so counted, the same models
+# read knoll's and bellot's scenes 0.9797 -> 0.9852 and 0.9228 -> 0.9303 (MODEL_CARD.md, session 30)
 HIDDEN_FLOOR = 0.25
 
 
