@@ -96,7 +96,7 @@ def _float32(outputs):
 
 # --- data ----------------------------------------------------------------------------------
 def random_crop(rng: np.random.Generator, image: np.ndarray, boxes: np.ndarray, classes: np.ndarray, size: int,
-                hidden: np.ndarray | None = None):
+                hidden: np.ndarray = np.zeros((0, 4), np.float32)):
     """A random square crop at a random scale, resized to ``size``; returns it, the boxes it keeps
     whole (90 %), their classes, and the boxes to ignore: those it cuts, and the ``hidden`` ones
     (partly hidden indices), each clipped to it."""
@@ -113,8 +113,7 @@ def random_crop(rng: np.random.Generator, image: np.ndarray, boxes: np.ndarray, 
     clipped = np.clip(b, 0, size)
     area = (b[:, 2:] - b[:, :2]).prod(1)
     keep = (clipped[:, 2:] - clipped[:, :2]).clip(0).prod(1) >= 0.9 * area
-    ignored = np.vstack([clipped[~keep], np.clip(np.reshape(hidden if hidden is not None else [], (-1, 4)) * scale - shift,
-                                                 0, size)]).astype(np.float32)
+    ignored = np.vstack([clipped[~keep], np.clip(hidden * scale - shift, 0, size)]).astype(np.float32)
     ignored = ignored[((ignored[:, 2:] - ignored[:, :2]) > 0).all(1)]
     return out, clipped[keep], classes[keep], ignored
 
