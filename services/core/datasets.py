@@ -35,14 +35,18 @@ def contact_sheet(images: list[np.ndarray], boxes: list[np.ndarray], titles: lis
 def write_labels(out: Path, name: str, image: np.ndarray, boxes: np.ndarray, classes: np.ndarray,
                  hidden: tuple[np.ndarray, np.ndarray] | None = None) -> None:
     """One image and its YOLO label file (class, centre and size as fractions of the image), and
-    where given the (boxes, classes) of its partly hidden indices in HIDDEN_FOLDER."""
-    h, w = image.shape[:2]
+    where given the (boxes, classes) of its partly hidden indices in HIDDEN_FOLDER (made already)."""
     cv2.imwrite(str(out / "images" / f"{name}.jpg"), image, [cv2.IMWRITE_JPEG_QUALITY, 95])
-    for folder, (bxs, cls) in [("labels", (boxes, classes))] + ([(HIDDEN_FOLDER, hidden)] if hidden is not None else []):
-        lines = [f"{c} {(b[0] + b[2]) / 2 / w:.6f} {(b[1] + b[3]) / 2 / h:.6f} {(b[2] - b[0]) / w:.6f} {(b[3] - b[1]) / h:.6f}"
-                 for b, c in zip(bxs, cls)]
-        (out / folder).mkdir(exist_ok=True)
-        (out / folder / f"{name}.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
+    _write_label_file(out / "labels" / f"{name}.txt", image.shape, boxes, classes)
+    if hidden is not None:
+        _write_label_file(out / HIDDEN_FOLDER / f"{name}.txt", image.shape, *hidden)
+
+
+def _write_label_file(path: Path, shape: tuple, boxes: np.ndarray, classes: np.ndarray) -> None:
+    h, w = shape[:2]
+    lines = [f"{c} {(b[0] + b[2]) / 2 / w:.6f} {(b[1] + b[3]) / 2 / h:.6f} {(b[2] - b[0]) / w:.6f} {(b[3] - b[1]) / h:.6f}"
+             for b, c in zip(boxes, classes)]
+    path.write_text("\n".join(lines) + ("\n" if lines else ""))
 
 
 def write_data_yaml(out: Path) -> Path:

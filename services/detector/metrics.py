@@ -60,11 +60,11 @@ class Evaluator:
         boxes, scores, classes = np.asarray(boxes).reshape(-1, 4), np.asarray(scores), np.asarray(classes)
         gt_boxes, gt_classes = np.asarray(gt_boxes).reshape(-1, 4), np.asarray(gt_classes)
         self._gt_counts.update(gt_classes.tolist())
-        tp = self._true_positives(boxes, scores, classes, gt_boxes, gt_classes)
+        ious = box_iou(boxes, gt_boxes)
+        tp = self._true_positives(ious, scores, classes, gt_classes)
         hidden = box_iou(boxes, np.asarray(hidden_boxes, np.float32).reshape(-1, 4)) >= 0.5
         kept = tp[:, 0] | ~(hidden & (classes[:, None] == np.asarray(hidden_classes)[None])).any(1)
-        boxes, scores, classes, tp = boxes[kept], scores[kept], classes[kept], tp[kept]
-        ious = box_iou(boxes, gt_boxes)
+        ious, scores, classes, tp = ious[kept], scores[kept], classes[kept], tp[kept]
         self._scores.append(scores)
         self._classes.append(classes)
         self._tp.append(tp)
@@ -78,13 +78,13 @@ class Evaluator:
                     self._confusions[(truth, int(classes[i]))] += 1
 
     @staticmethod
-    def _true_positives(boxes, scores, classes, gt_boxes, gt_classes) -> np.ndarray:
-        """[len(boxes), 10]: each box a true positive at each IoU threshold (greedy by score)."""
-        ious = box_iou(boxes, gt_boxes)
+    def _true_positives(ious, scores, classes, gt_classes) -> np.ndarray:
+        """[len(scores), 10]: each box (``ious``: its IoU with each true box) a true positive at each
+        IoU threshold (greedy by score)."""
         order = np.argsort(-scores, kind="stable")
         tp = np.zeros((len(scores), len(IOU_THRESHOLDS)), bool)
         for t, thr in enumerate(IOU_THRESHOLDS):
-            taken = np.zeros(len(gt_boxes), bool)
+            taken = np.zeros(len(gt_classes), bool)
             for i in order:
                 candidates = np.flatnonzero((gt_classes == classes[i]) & ~taken & (ious[i] >= thr))
                 if len(candidates):

@@ -27,7 +27,7 @@ import numpy as np
 from services.core import optics
 from services.core.cards import Card, class_index
 from services.core.cardface import STYLE_NAMES
-from services.core.datasets import contact_sheet, write_data_yaml, write_labels
+from services.core.datasets import HIDDEN_FOLDER, contact_sheet, write_data_yaml, write_labels
 from services.core.decks import Deck, Face, drawn_deck
 
 VISIBLE_FRACTION = 0.9
@@ -144,19 +144,22 @@ class _Canvas:
             region = np.zeros((int(y2) - oy + 2, int(x2) - ox + 2), np.uint8)
             cv2.fillPoly(region, [np.round(quad - [ox, oy]).astype(np.int32)], 1)
             area = region.sum()
-            top, left = max(oy, 0), max(ox, 0)
+            if area < 20:
+                continue
+            top, left = max(oy, 0), max(ox, 0)  # the part of the box inside the image
             owner = self.owner[top:oy + region.shape[0], left:ox + region.shape[1]]
             inside = region[top - oy:top - oy + owner.shape[0], left - ox:left - ox + owner.shape[1]]
             seen = (owner[inside > 0] == ident).sum()
-            if area < 20:
-                continue
             whole = x1 >= 0 and y1 >= 0 and x2 <= w and y2 <= h and seen >= VISIBLE_FRACTION * area
             target = labelled if whole else hidden if seen >= HIDDEN_FLOOR * area else None
             if target is not None:
                 target[0].append(np.clip([x1, y1, x2, y2], 0, [w, h, w, h]))
                 target[1].append(cls)
-        return tuple(np.array(v, dtype).reshape(shape) for boxes, classes in (labelled, hidden)
-                     for v, dtype, shape in ((boxes, np.float32, (-1, 4)), (classes, np.int64, (-1,))))
+        return (*_arrays(*labelled), *_arrays(*hidden))
+
+
+def _arrays(boxes: list, classes: list) -> tuple[np.ndarray, np.ndarray]:
+    return np.array(boxes, np.float32).reshape(-1, 4), np.array(classes, np.int64)
 
 
 def _rack_layout(rng, canvas: _Canvas, cards: list[Card], deck: Deck, w: int, h: int) -> None:
@@ -217,6 +220,7 @@ def write_yolo_dataset(out: Path, count: int, seed: int, decks: tuple[Deck, ...]
     out = Path(out)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "labels").mkdir(parents=True, exist_ok=True)
+    (out / HIDDEN_FOLDER).mkdir(parents=True, exist_ok=True)
     sheet: list[tuple] = []
     deck_of = []
     for i in range(count):
