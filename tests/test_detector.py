@@ -295,6 +295,33 @@ def test_a_stopped_training_run_resumes_as_if_it_had_not_stopped(tmp_path):
         assert torch.allclose(value.float(), again[name].float(), atol=1e-6), name
 
 
+def test_a_fine_tune_leaves_its_frozen_parts_as_the_base_model_has_them(tmp_path):
+    """Frozen parts keep the --from model's weights and normalisation statistics; the rest trains.
+    A part the detector does not have is refused by name before anything is written."""
+    from services.core.errors import ConfigError
+    from services.detector.synthetic import write_yolo_dataset
+    from services.detector.train import TrainSettings, train
+
+    data = write_yolo_dataset(tmp_path / "data", 4, seed=5, progress=False).parent
+
+    def settings(out, **kw):
+        return TrainSettings(train=[str(data)], val=None, out=str(tmp_path / out), epochs=1, steps_per_epoch=2,
+                             batch=2, crop=160, threads=1, onnx=False, **kw)
+
+    base = train(settings("base"), log=lambda *_: None)["pt"]
+    tuned = train(settings("tuned", init=base, lr=1e-2, frozen=("stem", "p3")), log=lambda *_: None)["pt"]
+    before = torch.load(base, weights_only=False)["ema"]
+    after = torch.load(tuned, weights_only=False)["ema"]
+    weights = [name for name, value in before.items() if value.is_floating_point()]
+    unchanged = {name for name in weights if torch.allclose(before[name], after[name], rtol=0, atol=1e-6)}
+    frozen = {name for name in weights if name.startswith(("stem.", "p3."))}
+    assert frozen <= unchanged  # the running average of a weight that stays is itself, to float rounding
+    assert not unchanged & {name for name in weights if name.startswith("p4.")}  # the part after them trains
+    with pytest.raises(ConfigError, match="frozen head: not a part of the detector.*stem, p3, p4"):
+        train(settings("refused", init=base, frozen=("stem", "head")), log=lambda *_: None)
+    assert not (tmp_path / "refused").exists()
+
+
 def test_the_shipped_rack_model_reads_a_twin_photo_through_the_service(sessions, tmp_path):
     """A JPEG of a dealt rack in, through Zenoh: the 13 cards, each in its slot, and the
     annotated picture written and published."""

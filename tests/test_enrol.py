@@ -184,7 +184,7 @@ def test_a_time_limited_fine_tune_on_an_enrolled_deck(tmp_path, capsys):
                               data=DeckData(scenes=6, twin_photos=2, replay=6, held_out=3, face_crops=64,
                                                                  replay_crops=64, held_out_photos=1, box_scenes=4),
                               reserve_s=15, known_accuracy=None, box_known_accuracy=None,  # every one fine-tuned
-                              blend=0.0, log=lambda *_: None)
+                              detector_blend=0.0, box_blend=0.0, log=lambda *_: None)
     assert time.time() - started < 0.75 * 60 + 30  # stopped on its budget (a generous margin for a busy machine)
     assert report["steps"] >= 1 and set(report["before"]) == set(report["after"]) == {"sylly", "known decks"}
     assert report["after"] == report["before"]  # blend 0: the detector's weights taken all the way back to the base's
@@ -223,8 +223,8 @@ def test_a_fine_tune_replays_the_decks_it_is_given_once_each_and_refuses_a_bad_o
         known_decks((str(twin),))
     with pytest.raises(DeckError, match="'nowhere' is neither a deck folder"):
         finetune_on_deck(str(SHIPPED_MODEL), str(own), 5, str(tmp_path / "ft"), replay=("nowhere",))
-    with pytest.raises(ConfigError, match="blend 1.5: the share of the fine-tune's change to keep is between 0 and 1"):
-        finetune_on_deck(str(SHIPPED_MODEL), str(own), 20, str(tmp_path / "ft"), blend=1.5)
+    with pytest.raises(ConfigError, match="box classifier blend 1.5: the share of the fine-tune's change to keep is between 0 and 1"):
+        finetune_on_deck(str(SHIPPED_MODEL), str(own), 20, str(tmp_path / "ft"), box_blend=1.5)
     with pytest.raises(ConfigError, match="--minutes 4: too short a budget .data, export and figures take 5.7 minutes"):
         finetune_on_deck(str(SHIPPED_MODEL), str(own), 4, str(tmp_path / "ft"))
     assert not (tmp_path / "ft").exists()  # nothing written
@@ -335,7 +335,7 @@ def test_the_cell_enrols_its_own_deck_fine_tunes_on_it_and_loads_the_new_models(
     from services.conductor.enrol import SETS, rack_photo_path
     from services.conductor.robot import enrol_deck, start_cell
     from services.core.config import SimConfig
-    from services.detector.finetune import BLEND, DeckData
+    from services.detector.finetune import DETECTOR_BLEND, FROZEN, DeckData
     from services.detector.inference import Model
     from tests.conftest import free_port
 
@@ -354,7 +354,8 @@ def test_the_cell_enrols_its_own_deck_fine_tunes_on_it_and_loads_the_new_models(
     assert all(state["where"] == "play" for state in world.values())  # the last set was played out of the rack
     assert detector["model"] == report["rack_onnx"] and detector["corners"] == report["corners_onnx"]
     assert detector["boxes"] == report["boxes_onnx"] and Path(detector["deck"]) == tmp_path / "cell-deck"
-    assert Model(report["rack_onnx"]).meta["blend"] == str(BLEND) == "0.5"  # taken half-way back to the base
+    meta = Model(report["rack_onnx"]).meta  # its first layers the base's, the rest all its own
+    assert (meta["frozen"], meta["blend"]) == (",".join(FROZEN), str(DETECTOR_BLEND)) == ("stem,p3", "1.0")
     assert report["loaded"]["checked"] == 4 and rack_photo_path(tmp_path / "cell-deck", 3).exists()
     deck, truth = load_deck_folder(tmp_path / "cell-deck"), resolve_deck("sylly")
     for card in full_deck():

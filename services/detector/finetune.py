@@ -7,9 +7,9 @@ given to replay (``--replay``: the decks the model was trained on, where this ma
 it learns the new faces without forgetting those (a deck it was trained on and does not replay is
 partly forgotten: MODEL_CARD.md). So are the corner classifier (on rack crops and faces) and the
 detector's second stage, the box classifier (on the scenes' index boxes), unless it already reads
-the new deck's crops (KNOWN_ACCURACY, BOX_KNOWN_ACCURACY). The fine-tuned detector's and box
-classifier's weights are then taken half-way back to the base's (BLEND, WiSE-FT), which keeps the
-base decks while holding most of what was learnt of the new one. The budget covers the whole
+the new deck's crops (KNOWN_ACCURACY, BOX_KNOWN_ACCURACY). The detector's first layers are not
+trained (FROZEN), and the fine-tuned box classifier's weights are taken half-way back to the base's
+(BOX_BLEND, WiSE-FT): both keep the base decks while the rest learns the new one. The budget covers the whole
 command: data, training, export and the before / after figures on fresh held-out scenes of the new
 deck and of the known decks.
 """
@@ -61,12 +61,19 @@ KNOWN_ACCURACY = 0.98
 # ... the box classifier at this share: fine-tuned on nicu it lost up to 0.016 mAP on a base deck (knoll,
 # with the second stage), kept at 0.989 it read nicu's scenes with the tuned detector 0.987 (MODEL_CARD.md)
 BOX_KNOWN_ACCURACY = 0.98
+# the detector's parts left as the base model has them (train.FROZEN_PARTS): no backward pass through
+# them, so about 1.3 times the steps in the budget (a step 113 ms against 145 ms, session 31)
+FROZEN = ("stem", "p3")
 # the share of its own change the fine-tuned detector keeps, its weights averaged with the base's
-# (WiSE-FT): nicu at 1.0 / 0.7 / 0.5, 400 of its scenes 0.987 / 0.984 / 0.981 and the base decks' most
-# lost -0.017 / -0.022 / -0.008 (with the second stage and the base box classifier; 40 scenes each; MODEL_CARD.md);
-# and the box classifier's: bellot's at 1.0 / 0.7 / 0.5, 400 of its scenes 0.9728 / 0.9709 / 0.9683 with the
-# tuned detector and the base decks' worst of five -0.0175 / -0.0093 / -0.0064 (serif; 200 scenes each; session 29)
-BLEND = 0.5
+# (WiSE-FT). Trained whole, it forgot: nicu at 1.0 / 0.7 / 0.5, 400 of its scenes 0.987 / 0.984 / 0.981
+# and the base decks' most lost -0.017 / -0.022 / -0.008 (40 scenes each; MODEL_CARD.md), so it kept 0.5.
+# With FROZEN left as they were it forgets less: bellot (5,858 steps) at 1.0 / 0.5, 400 of its scenes
+# 0.9812 / 0.9728 and the base decks' most lost -0.0055 / -0.0048 (200 scenes each; session 31)
+DETECTOR_BLEND = 1.0
+# ... and the box classifier's: bellot's at 1.0 / 0.7 / 0.5, 400 of its scenes 0.9728 / 0.9709 / 0.9683 with the
+# tuned detector and the base decks' worst of five -0.0175 / -0.0093 / -0.0064 (serif; 200 scenes each; session 29);
+# with session 31's unblended frozen detector at 1.0 / 0.5, 0.9833 / 0.9812 and serif -0.0154 / -0.0055
+BOX_BLEND = 0.5
 TRAINING_CROPS = ("faces", "rack", "replay")
 
 
@@ -195,11 +202,13 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
                      data: DeckData = DeckData(), reserve_s: float = RESERVE_S, log=print,
                      corners: str | Path = SHIPPED_ENSEMBLE, boxes: str | Path = SHIPPED_BOXES,
                      known_accuracy: float | None = KNOWN_ACCURACY, box_known_accuracy: float | None = BOX_KNOWN_ACCURACY,
-                     blend: float = BLEND, replay: tuple[str, ...] = ()) -> dict:
+                     detector_blend: float = DETECTOR_BLEND, box_blend: float = BOX_BLEND,
+                     replay: tuple[str, ...] = ()) -> dict:
     """Fine-tune ``model``, the corner classifier ``corners`` and the box classifier ``boxes`` on
     the deck in ``deck_dir`` (a classifier already reading the deck's crops ``known_accuracy`` right,
-    the box classifier ``box_known_accuracy``, is kept as it is; None: fine-tuned), keeping ``blend``
-    of the detector's and the box classifier's change (1: all of it), replaying the known decks and those
+    the box classifier ``box_known_accuracy``, is kept as it is; None: fine-tuned), keeping
+    ``detector_blend`` of the detector's change and ``box_blend`` of the box classifier's (1: all of
+    it), replaying the known decks and those
     ``replay`` names (known_decks); the new models (detector at full frame and
     rack input, corner classifier, box classifier) and their figures (the detector's mAP alone and
     with its second stage) land in ``out``."""
@@ -211,8 +220,9 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     deck = load_deck_folder(deck_dir)
     known = tuple(d for d in known_decks(tuple(replay)) if d.name != deck.name)
     needed_s = reserve_s + 10 + 240 * (data == DeckData())  # the default data takes four minutes to write
-    if not 0 <= blend <= 1:
-        raise ConfigError(f"blend {blend:g}: the share of the fine-tune's change to keep is between 0 and 1")
+    for what, share in (("detector", detector_blend), ("box classifier", box_blend)):
+        if not 0 <= share <= 1:
+            raise ConfigError(f"{what} blend {share:g}: the share of the fine-tune's change to keep is between 0 and 1")
     if minutes * 60 <= needed_s:
         raise ConfigError(f"--minutes {minutes:g}: too short a budget (data, export and figures take "
                           f"{needed_s / 60:.1f} minutes of it)")
@@ -247,17 +257,17 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
     settings = TrainSettings(train=[str(work / "deck"), str(work / "replay")], val=None, out=str(out),
                              epochs=1, steps_per_epoch=1_000_000, lr=1e-3, seed=seed, init=model,
                              synthetic=str(work / "twin"), synthetic_ratio=0.25, minutes=left_min,
-                             model_name="cards-detector", freeze_norm=True, onnx=False)
+                             model_name="cards-detector", freeze_norm=True, frozen=FROZEN, onnx=False)
     result = train(settings, log=lambda *_: None)
-    tuned_pt = _blend_with_base(Path(result["pt"]), model, blend)
-    meta = {"finetuned_on": deck.name, "blend": blend}
+    tuned_pt = Path(result["pt"]) if detector_blend == 1 else _blend_with_base(Path(result["pt"]), model, detector_blend)
+    meta = {"finetuned_on": deck.name, "blend": detector_blend, "frozen": ",".join(FROZEN)}
     onnx = export_checkpoint(tuned_pt, Path(out) / "cards-detector.onnx", extra=meta)
     rack = export_checkpoint(tuned_pt, Path(out) / "cards-detector-rack.onnx", RACK_HW, extra=meta)
     corners_onnx, corners_s = (base_corners.path, 0.0) if keep_corners else _finetune_nets(
         corners, {name: [str(c[k]) for k in TRAINING_CROPS] for name, c in crops.items()}, Path(out) / "corners",
         corner_min, seed, deck.name, alone=base_corners.alone, suit=base_corners.suit or None)
     boxes_onnx, boxes_s = (base_boxes.path, 0.0) if keep_boxes else _finetune_nets(
-        boxes, {BOX_VIEW.name: box_crops}, Path(out) / "boxes", box_min, seed, deck.name, zoom=BOX_ZOOM, blend=blend)
+        boxes, {BOX_VIEW.name: box_crops}, Path(out) / "boxes", box_min, seed, deck.name, zoom=BOX_ZOOM, blend=box_blend)
     tuned = Model(onnx)
     after = _scores(tuned, held_out)
     two_stage_after = _scores(TwoStage(tuned, BoxClassifier(boxes_onnx)), held_out)
@@ -266,7 +276,8 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
         boxes_choice = {"base": _scores(TwoStage(tuned, base_boxes), held_out), "fine-tuned": two_stage_after}
         if _base_reads_better(boxes_choice["base"], two_stage_after):
             boxes_onnx, two_stage_after = base_boxes.path, boxes_choice["base"]
-    report = {"onnx": str(onnx), "rack_onnx": str(rack), "blend": blend, "corners_onnx": str(corners_onnx),
+    report = {"onnx": str(onnx), "rack_onnx": str(rack), "blend": {"detector": detector_blend, "box classifier": box_blend},
+              "frozen": list(FROZEN), "corners_onnx": str(corners_onnx),
               "boxes_onnx": str(boxes_onnx), "deck": deck.name,
               "before": before, "after": after, "two_stage_before": two_stage_before,
               "two_stage_after": two_stage_after, "boxes_choice": boxes_choice,
@@ -303,6 +314,8 @@ def report_lines(report: dict) -> list[str]:
         sums = {name: " + ".join(f"{v:.4f}" for v in scores.values()) for name, scores in choice.items()}
         lines.append(f"  the base box classifier kept: with it the second stage read the held-out scenes (the deck + the "
                      f"known decks) {sums['base']}, with the fine-tuned one {sums['fine-tuned']}")
-    blended = "the detector" + ("" if "box classifier" in report["kept"] else " and the fine-tuned box classifier")
-    lines.append(f"  {blended}: {report['blend']:g} of the change kept, the weights averaged with the base's")
+    shares = {what: share for what, share in report["blend"].items() if share < 1 and what not in report["kept"]}
+    lines.append(f"  the detector's {' and '.join(report['frozen']) or 'no parts'} left as they were"
+                 + "".join(f"; the fine-tuned {what}: {share:g} of its change kept, its weights averaged with the base's"
+                           for what, share in shares.items()))
     return lines

@@ -30,6 +30,7 @@ from .model import (_CLASS_TO_INDEX, RANKS, STRIDES, CornerNet, Exported, flatte
 
 EXPORT_HW = (480, 640)
 DEFAULT_WIDTH = 64
+FROZEN_PARTS = ("stem", "p3", "p4")  # CornerNet's backbone, first to last, that a fine-tune may leave as it is
 
 
 @dataclass
@@ -54,6 +55,7 @@ class TrainSettings:
     export_hw: tuple[int, int] = EXPORT_HW
     model_name: str = "cards-detector"
     freeze_norm: bool = False  # keep the --from model's normalisation statistics (short fine-tunes on little data)
+    frozen: tuple[str, ...] = ()  # parts of the --from model (FROZEN_PARTS) trained on no further
     onnx: bool = True  # export the ONNX model at the end (a fine-tune that blends the weights first exports its own)
     # the forward pass in bfloat16 ("bf16"; weights, optimiser and loss stay float32) or not ("fp32");
     # "auto": bf16 where the CPU computes it natively (training_precision)
@@ -328,6 +330,9 @@ def train(settings: TrainSettings, log=print) -> dict:
         raise ConfigError(f"{settings.init}: a width-{width_of(init)} detector cannot be fine-tuned at width "
                           f"{settings.width} (--width must be at least {width_of(init)})")
     s = settings
+    unknown = sorted(set(s.frozen) - set(FROZEN_PARTS))
+    if unknown:
+        raise ConfigError(f"frozen {', '.join(unknown)}: not a part of the detector to freeze ({', '.join(FROZEN_PARTS)})")
     bf16 = training_precision(s.precision) == "bf16"
     torch.manual_seed(s.seed)
     torch.set_num_threads(s.threads)
@@ -339,9 +344,12 @@ def train(settings: TrainSettings, log=print) -> dict:
     net = CornerNet(len(DETECTOR_CLASSES), s.width)
     if init:
         _load_init(net, init)
+    frozen = [getattr(net, part) for part in s.frozen]
+    for part in frozen:
+        part.requires_grad_(False)
     net = for_training(net, bf16)  # the batches are channels-last already
     ema = copy.deepcopy(net).eval()
-    opt = torch.optim.AdamW(net.parameters(), lr=s.lr, weight_decay=5e-4)
+    opt = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=s.lr, weight_decay=5e-4)
     batches = Batches(items, synthetic, s)
     steps_per_epoch = s.steps_per_epoch or max(1, len(items) // s.batch)
     total = steps_per_epoch * s.epochs
@@ -367,6 +375,8 @@ def train(settings: TrainSettings, log=print) -> dict:
 
     for epoch in range(first_epoch, s.epochs):
         net.train()
+        for part in frozen:
+            part.eval()  # its normalisation statistics too
         if s.freeze_norm:
             for module in net.modules():
                 if isinstance(module, torch.nn.BatchNorm2d):
