@@ -62,7 +62,7 @@ KNOWN_ACCURACY = 0.98
 # with the second stage), kept at 0.989 it read nicu's scenes with the tuned detector 0.987 (MODEL_CARD.md)
 BOX_KNOWN_ACCURACY = 0.98
 # the detector's parts left as the base model has them (train.FROZEN_PARTS): no backward pass through
-# them, so about 1.3 times the steps in the budget (a step 113 ms against 145 ms, session 31)
+# them, so about 1.3 times the steps in the budget (a step 112 ms against 142 ms: bench/bench_training.py, session 31)
 FROZEN = ("stem", "p3")
 # the share of its own change the fine-tuned detector keeps, its weights averaged with the base's
 # (WiSE-FT). Trained whole, it forgot: nicu at 1.0 / 0.7 / 0.5, 400 of its scenes 0.987 / 0.984 / 0.981
