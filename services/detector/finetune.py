@@ -186,11 +186,13 @@ def _toward(base: dict, tuned: dict, share: float) -> dict:
 
 def _blend_with_base(checkpoint: Path, base_model: str, share: float) -> Path:
     """The fine-tuned weights in ``checkpoint`` moved back toward ``base_model``'s, keeping ``share``
-    of their change (in place; returns ``checkpoint``)."""
+    of their change (in place; returns ``checkpoint``, as it is where ``share`` is 1)."""
     import torch
 
     from .train import _read_init
 
+    if share == 1:
+        return checkpoint
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     base, _ = _read_init(base_model)
     state["ema"] = _toward(base, state["ema"], share)
@@ -259,7 +261,7 @@ def finetune_on_deck(model: str, deck_dir: str, minutes: float, out: str, seed: 
                              synthetic=str(work / "twin"), synthetic_ratio=0.25, minutes=left_min,
                              model_name="cards-detector", freeze_norm=True, frozen=FROZEN, onnx=False)
     result = train(settings, log=lambda *_: None)
-    tuned_pt = Path(result["pt"]) if detector_blend == 1 else _blend_with_base(Path(result["pt"]), model, detector_blend)
+    tuned_pt = _blend_with_base(Path(result["pt"]), model, detector_blend)
     meta = {"finetuned_on": deck.name, "blend": detector_blend, "frozen": ",".join(FROZEN)}
     onnx = export_checkpoint(tuned_pt, Path(out) / "cards-detector.onnx", extra=meta)
     rack = export_checkpoint(tuned_pt, Path(out) / "cards-detector-rack.onnx", RACK_HW, extra=meta)
