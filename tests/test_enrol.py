@@ -16,7 +16,7 @@ from services.core.config import CellConfig
 from services.core.decks import DeckError, load_deck_folder, resolve_deck
 from services.core.decks import FACE_PX
 from services.detector.enrol import (corner_error, enrol_photos, extract_faces, face_corner_errors, index_box_errors,
-                                     rectify)
+                                     orient_deck, rectify)
 from sim.photos import table_photo, write_card_photos
 from sim.twin import Twin
 
@@ -83,6 +83,49 @@ def test_enrolled_deck_folder_loads_and_its_index_boxes_match_the_measured_ones(
     assert np.median(errors) <= 3.0 and np.mean(np.array(errors) <= 8.0) >= 0.85, sorted(errors)[-8:]  # 2.2 measured
     sheet = cv2.imread(str(out / "contact-sheet.png"))
     assert sheet is not None and sheet.shape[1] >= 13 * FACE_PX[0] // 2
+
+
+def _turned_half(deck, seed: int) -> tuple[dict, set]:
+    """Each face of ``deck`` at the enrolment's size, about half of them turned round: the faces as
+    :func:`extract_faces` gives them, and the names of those turned."""
+    rng = np.random.default_rng(seed)
+    faces, turned = {}, set()
+    for card in full_deck():
+        face = cv2.resize(deck.face(card).image, FACE_PX, interpolation=cv2.INTER_AREA)
+        if rng.random() < 0.5:
+            face = cv2.rotate(face, cv2.ROTATE_180)
+            turned.add(str(card))
+        faces[str(card)] = (face, f"{card}.jpg", np.zeros((4, 2)))
+    return faces, turned
+
+
+def test_faces_are_turned_the_way_they_were_printed_up():
+    """bellot prints each card off its centre, so its lower index turned round sits 2 px from its
+    upper one: every face turned round is turned back. On a deck printed on its centre (spider) only
+    the faces with a centre pip can tell, and the others are left as they came."""
+    from tests.test_decks import SHARED_DECKS
+
+    faces, turned = _turned_half(resolve_deck(str(SHARED_DECKS / "bellot")), seed=1)
+    oriented = orient_deck(faces)
+    assert {n for n in faces if oriented[n][0] is not faces[n][0]} == turned
+    assert all(np.array_equal(oriented[n][2], np.roll(faces[n][2], 2, 0)) for n in turned)
+
+    faces, turned = _turned_half(resolve_deck(str(SHARED_DECKS / "spider")), seed=2)
+    oriented = orient_deck(faces)
+    pips = {n for n in faces if n[:-1] in ("A", "3", "5", "9") and n[-1] != "D"}
+    assert {n for n in faces if oriented[n][0] is not faces[n][0]} == turned & pips
+
+
+def test_a_deck_printed_off_its_centre_is_enrolled_with_its_index_boxes_where_it_prints_them(tmp_path):
+    """bellot from 52 twin photos (seed 2027): a face photographed upside down had its lower index
+    taken for its upper one, 2 px off, and 52 % of the index boxes lay within 2 px of index.json's
+    (96 % with each face turned the way it is printed up)."""
+    from tests.test_decks import SHARED_DECKS
+
+    write_card_photos(tmp_path / "photos", resolve_deck(str(SHARED_DECKS / "bellot")), seed=2027, progress=False)
+    errors = np.array(list(index_box_errors(enrol_photos(tmp_path / "photos", tmp_path / "deck", progress=False),
+                                            SHARED_DECKS / "bellot").values()))
+    assert np.mean(errors <= 2.0) >= 0.9, np.sort(errors)[-10:]
 
 
 def test_a_face_is_cut_where_the_card_is_to_a_fraction_of_a_pixel(tmp_path):

@@ -131,10 +131,9 @@ def _frame_lines(ink: np.ndarray) -> np.ndarray:
     return cv2.dilate(runs[0] | runs[1], np.ones((3, 3), np.uint8))
 
 
-def find_index_box(image: np.ndarray, alpha: np.ndarray) -> Box | None:
-    """The top-left corner index (rank glyph, a 10's two digits, the small suit sign under it) of
-    a face, in face pixels with a margin of 1 px (2 px for faces 150 px wide or more); None when no
-    glyph is found."""
+def find_index_glyphs(image: np.ndarray, alpha: np.ndarray) -> tuple[tuple, tuple | None] | None:
+    """The top-left corner index's rank glyph (a 10's two digits) and the small suit sign under it
+    (None where none is found), each (x1, y1, x2, y2) in face pixels; None when no glyph is found."""
     h, w = alpha.shape
     ink = _ink(image, alpha).astype(np.uint8)
     n, _, stats, _ = cv2.connectedComponentsWithStats(ink, connectivity=8)
@@ -146,7 +145,17 @@ def find_index_box(image: np.ndarray, alpha: np.ndarray) -> Box | None:
     rank = min(blobs, key=lambda b: b[0] + b[1])
     rest = [b for b in blobs if b != rank]
     rank = _merge_row(rank, rest)
-    suit = _below(rank, rest)
+    return rank, _below(rank, rest)
+
+
+def find_index_box(image: np.ndarray, alpha: np.ndarray) -> Box | None:
+    """The top-left corner index (rank glyph, a 10's two digits, the small suit sign under it) of
+    a face, in face pixels with a margin of 1 px (2 px for faces 150 px wide or more); None when no
+    glyph is found."""
+    glyphs = find_index_glyphs(image, alpha)
+    if glyphs is None:
+        return None
+    (rank, suit), (h, w) = glyphs, alpha.shape
     x1, y1, x2, y2 = rank if suit is None else (min(rank[0], suit[0]), rank[1], max(rank[2], suit[2]), suit[3])
     m = 2 if w >= 150 else 1
     return float(max(0, x1 - m)), float(max(0, y1 - m)), float(min(w, x2 + m)), float(min(h, y2 + m))
@@ -413,6 +422,11 @@ def even_light(faces: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {name: face if art_to_the_edge(name) else evened(face, fields[name]) for name, face in faces.items()}
 
 
+def face_mask() -> np.ndarray:
+    """The rounded-corner outline of a face an enrolment writes (FACE_PX), 255 inside."""
+    return cv2.resize(card_mask(), FACE_PX, interpolation=cv2.INTER_AREA)
+
+
 def write_deck(faces: dict[str, tuple[np.ndarray, dict]], out: Path, source: str) -> Path:
     """A deck folder in the collection's layout from rectified faces (card -> (BGR face of FACE_PX,
     where it came from)), index boxes found on each and checked against the others
@@ -421,7 +435,7 @@ def write_deck(faces: dict[str, tuple[np.ndarray, dict]], out: Path, source: str
     if out.exists() and any(out.iterdir()):
         raise DeckError(f"{out}: the folder exists and is not empty; choose a new deck folder")
     w, h = FACE_PX
-    mask = cv2.resize(card_mask(), (w, h), interpolation=cv2.INTER_AREA)
+    mask = face_mask()
     boxes, origin = {}, {}
     evened = even_light({name: face for name, (face, _) in faces.items()})
     with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:

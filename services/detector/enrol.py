@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from services.core.cards import full_deck, parse_card
-from services.core.decks import FACE_PX, DeckError, rectify, write_deck
+from services.core.decks import FACE_PX, DeckError, even_light, face_mask, find_index_glyphs, rectify, write_deck
 from services.core.errors import CardError
 
 PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp"}
@@ -226,11 +226,112 @@ def _ink_at(face: np.ndarray, corner: str) -> float:
     return float((gray < np.median(gray) - 40).mean())
 
 
+def _index_at_bottom_right(face: np.ndarray) -> bool:
+    return _ink_at(face, "bottom-right") > 1.3 * _ink_at(face, "top-left") + 0.01
+
+
+def _index_in_both_corners(face: np.ndarray) -> bool:
+    return not (_index_at_bottom_right(face) or _index_at_bottom_right(cv2.rotate(face, cv2.ROTATE_180)))
+
+
+def _turned(face: np.ndarray, quad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return cv2.rotate(face, cv2.ROTATE_180), np.roll(quad, 2, 0)
+
+
 def upright(face: np.ndarray, quad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The face (and its quad) turned half round when its index sits at the bottom right."""
-    if _ink_at(face, "bottom-right") > 1.3 * _ink_at(face, "top-left") + 0.01:
-        return cv2.rotate(face, cv2.ROTATE_180), np.roll(quad, 2, 0)
-    return face, quad
+    """The face (and its quad) turned half round when its index sits at the bottom right. A face
+    with an index in both corners is left as photographed; :func:`orient_deck` settles it."""
+    return _turned(face, quad) if _index_at_bottom_right(face) else (face, quad)
+
+
+# cards with a pip at the face's centre, which points the way the card is up (diamonds point both ways)
+CENTRE_PIP_RANKS, CENTRE_PIP_SUITS = ("A", "3", "5", "9"), ("S", "H", "C")
+PIP_SCALES = np.geomspace(1.2, 9.0, 14)  # the centre pip's size over the index's suit sign's (an ace's is large)
+PIP_MARGIN = 0.05  # of normalised correlation: how much better one way up must match to count
+# how far apart the index offsets (:func:`index_offset`) of the faces known upright and of those known
+# turned must lie (face px) to tell every face's way up: the print off the card's centre by a quarter
+# of that (bellot: 4.1 px apart; spider, warwick, nicu: under 0.5)
+INDEX_SPLIT_PX = 2.0
+INDEX_ZONE = (0.3, 0.25)  # of the face's width and height, its top-left corner: where the index is
+
+
+def pip_direction(face: np.ndarray, mask: np.ndarray) -> float:
+    """How much better the pip at the face's centre matches the suit sign of its top-left index
+    the right way up than turned round: above 0 where the face is upright, below where it is
+    upside down, about 0 where the face has no such pip or no suit sign is found."""
+    glyphs = find_index_glyphs(face, mask)
+    if glyphs is None or glyphs[1] is None:
+        return 0.0
+    h, w = mask.shape
+    x1, y1, x2, y2 = glyphs[1]
+    gray = cv2.cvtColor(face, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    sign = gray[max(0, y1 - 1):y2 + 1, max(0, x1 - 1):x2 + 1]
+    top, left = int(0.3 * h), int(0.25 * w)
+    zone = gray[top:int(0.7 * h), left:int(0.75 * w)]
+    best = [-1.0, -1.0]
+    for scale in PIP_SCALES:
+        pip = cv2.resize(sign, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR)
+        if pip.shape[0] >= zone.shape[0] or pip.shape[1] >= zone.shape[1] or pip.std() < 1:
+            continue
+        ys, xs = np.mgrid[:zone.shape[0] - pip.shape[0] + 1, :zone.shape[1] - pip.shape[1] + 1]
+        centred = (np.abs(xs + left + pip.shape[1] / 2 - w / 2) < 0.12 * w) & (np.abs(ys + top + pip.shape[0] / 2 - h / 2) < 0.1 * h)
+        if not centred.any():
+            continue
+        for k, template in enumerate((pip, cv2.rotate(pip, cv2.ROTATE_180))):
+            best[k] = max(best[k], float(cv2.matchTemplate(zone, template, cv2.TM_CCOEFF_NORMED)[centred].max()))
+    return best[0] - best[1]
+
+
+def orient_deck(faces: dict[str, tuple[np.ndarray, str, np.ndarray]]) -> dict[str, tuple[np.ndarray, str, np.ndarray]]:
+    """The deck's faces with an index in both corners each turned the way it was printed up. A
+    print sits a little off the card's centre, so a face turned round has its index elsewhere
+    (bellot: 2 px at 4 px/mm), and a court picture that is not double-headed shows its other half.
+    The faces with a centre pip say which way is up (:func:`pip_direction`). Where their index
+    offsets (:func:`index_offset`) tell upright from turned (INDEX_SPLIT_PX), every face is turned
+    the way its own offset says; else only the faces with a centre pip are turned."""
+    names = [n for n, (face, _, _) in faces.items() if _index_in_both_corners(face)]
+    evened = even_light({n: faces[n][0] for n in names})
+    mask = face_mask()
+    pips = {n: pip_direction(evened[n], mask) for n in names if n[:-1] in CENTRE_PIP_RANKS and n[-1] in CENTRE_PIP_SUITS}
+    offsets = {n: index_offset(evened[n]) for n in names}
+    turn = {n: pip < -PIP_MARGIN for n, pip in pips.items()}
+    split = _offset_split([offsets[n] for n, pip in pips.items() if pip >= PIP_MARGIN],
+                          [offsets[n] for n, pip in pips.items() if pip <= -PIP_MARGIN])
+    if split is not None:
+        middle, apart = split
+        turn = {n: (offsets[n] - middle) @ apart < 0 for n in names}
+    out = dict(faces)
+    for n in (n for n in names if turn.get(n)):
+        face, photo, quad = faces[n]
+        face, quad = _turned(face, quad)
+        out[n] = (face, photo, quad)
+    return out
+
+
+def _offset_split(upright: list, turned: list) -> tuple[np.ndarray, np.ndarray] | None:
+    """From the index offsets (:func:`index_offset`) of faces known upright and known turned: the
+    point between the two ways up and the way from turned to upright, or None where the two ways up
+    lie less than INDEX_SPLIT_PX apart. The rectification can shift every face a little
+    whichever way it is up, so the point between is the two kinds' middle where there are both."""
+    if not upright and not turned:
+        return None
+    up = np.median(upright, 0) if upright else None
+    down = np.median(turned, 0) if turned else None
+    middle = (up + down) / 2 if up is not None and down is not None else np.zeros(2)
+    apart = 2 * (up - middle) if up is not None else 2 * (middle - down)
+    return (middle, apart) if np.linalg.norm(apart) >= INDEX_SPLIT_PX else None
+
+
+def index_offset(face: np.ndarray) -> np.ndarray:
+    """Where the index in the face's top-left corner sits from the one in its bottom-right corner,
+    that corner turned round (x, y face pixels, to a fraction of one): the same glyphs, so their
+    phase correlation."""
+    h, w = face.shape[:2]
+    zh, zw = int(INDEX_ZONE[1] * h), int(INDEX_ZONE[0] * w)
+    gray = cv2.cvtColor(face, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    window = cv2.createHanningWindow((zw, zh), cv2.CV_32F)
+    (dx, dy), _ = cv2.phaseCorrelate(cv2.rotate(gray, cv2.ROTATE_180)[:zh, :zw], gray[:zh, :zw], window)
+    return np.array([dx, dy])
 
 
 def _photo_cards(photo: Path) -> list[str]:
@@ -271,7 +372,7 @@ def extract_faces(photos: Path, progress: bool = True) -> dict[str, tuple[np.nda
     missing = [str(c) for c in full_deck() if str(c) not in faces]
     if missing:
         raise DeckError(f"{photos}: no photo of {', '.join(missing)} (52 cards are needed)")
-    return faces
+    return orient_deck(faces)
 
 
 def enrol_photos(photos: Path, out: Path, progress: bool = True) -> Path:
