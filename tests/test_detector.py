@@ -403,6 +403,25 @@ def test_fine_tuning_keeps_the_models_width_and_refuses_to_narrow_it(tmp_path, c
     assert torch.load(tmp_path / "run" / "cards-detector.pt", weights_only=False)["width"] == shipped_width
 
 
+def test_train_from_a_model_leaves_the_parts_it_is_told_as_they_are_and_refuses_others(tmp_path, capsys):
+    from services.detector.cli import main
+    from services.detector.synthetic import write_yolo_dataset
+
+    data = tmp_path / "data"
+    write_yolo_dataset(data, 2, seed=1, progress=False)
+    args = ["train", "--data", str(data), "--epochs", "1", "--steps", "1", "--batch", "2", "--threads", "1", "--lr", "0.1"]
+    assert main([*args, "--from", str(SHIPPED_MODEL), "--out", str(tmp_path / "run"), "--frozen", "stem", "p3"]) == 0
+    before = torch.load(SHIPPED_MODEL.with_suffix(".pt"), weights_only=False)["ema"]
+    after = torch.load(tmp_path / "run" / "cards-detector.pt", weights_only=False)["ema"]
+    changed = {n.split(".")[0] for n, v in before.items() if v.is_floating_point() and not torch.allclose(v, after[n], atol=1e-6)}
+    assert "p4" in changed and not changed & {"stem", "p3"}, changed
+    assert main([*args, "--from", str(SHIPPED_MODEL), "--out", str(tmp_path / "bad"), "--frozen", "neck"]) == 2
+    assert "frozen neck: not a part of the detector to freeze (stem, p3, p4)" in capsys.readouterr().err
+    assert main([*args, "--out", str(tmp_path / "new"), "--frozen", "stem"]) == 2
+    assert "frozen stem: only the parts of a --from model can be left as they are" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists() and not (tmp_path / "new").exists()
+
+
 def test_onnx_runtime_and_opencv_dnn_read_the_same_model_alike(tmp_path):
     """The runtime switch: the same ONNX file through both runtimes gives the same detections, and
     the service's reader runs the detector and the corner classifier each in the runtime the

@@ -76,6 +76,9 @@ def _train(args) -> int:
         return _finetune(args)
     if args.replay:
         raise PokerError("train --replay goes with --decks DECK_DIR (the fine-tune on a deck)")
+    if args.frozen and args.deck:
+        raise PokerError("train --frozen goes with --from and --data: the fine-tune on a deck leaves its own parts "
+                         "as they are")
     data = args.data or []
     synthetic = args.synthetic
     if not data:  # the synthetic recipe of the shipped model
@@ -97,7 +100,8 @@ def _train(args) -> int:
     settings = TrainSettings(train=data, val=val, out=args.out, epochs=args.epochs, batch=args.batch, lr=args.lr,
                              seed=args.seed, width=args.width, threads=args.threads, steps_per_epoch=args.steps,
                              init=args.init, synthetic=synthetic, synthetic_ratio=args.synthetic_ratio,
-                             minutes=args.minutes or 0.0, precision=args.precision, extra={"command": " ".join(sys.argv)})
+                             minutes=args.minutes or 0.0, precision=args.precision, frozen=tuple(args.frozen or ()),
+                             extra={"command": " ".join(sys.argv)})
     return _report(train(settings))
 
 
@@ -221,6 +225,9 @@ def _command(argv: list) -> int:
                    help="channels of the detector's first level (default: the --from model's, or 64); "
                         "a narrower --from model is widened to it")
     p.add_argument("--from", dest="init", help="fine-tune from this model (.onnx with its .pt, or .pt)")
+    p.add_argument("--frozen", nargs="+", metavar="PART",
+                   help="with --from: parts of its detector left as they are, from the first (stem p3: a step costs "
+                        "less and the model forgets less; a part it does not have is refused with the list)")
     p.add_argument("--synthetic", help="synthetic dataset to mix in")
     p.add_argument("--synthetic-ratio", type=float, default=0.0, help="share of synthetic images per batch")
     p.add_argument("--resume", metavar="LAST_PT", help="go on with a stopped run from its last.pt (its own settings)")

@@ -333,6 +333,9 @@ def train(settings: TrainSettings, log=print) -> dict:
     unknown = sorted(set(s.frozen) - set(FROZEN_PARTS))
     if unknown:
         raise ConfigError(f"frozen {', '.join(unknown)}: not a part of the detector to freeze ({', '.join(FROZEN_PARTS)})")
+    if s.frozen and not (s.init or s.resume):
+        raise ConfigError(f"frozen {', '.join(s.frozen)}: only the parts of a --from model can be left as they are "
+                          f"(a new detector's are random)")
     bf16 = training_precision(s.precision) == "bf16"
     torch.manual_seed(s.seed)
     torch.set_num_threads(s.threads)
