@@ -419,7 +419,10 @@ def test_train_from_a_model_leaves_the_parts_it_is_told_as_they_are_and_refuses_
     assert "frozen neck: not a part of the detector to freeze (stem, p3, p4)" in capsys.readouterr().err
     assert main([*args, "--out", str(tmp_path / "new"), "--frozen", "stem"]) == 2
     assert "frozen stem: only the parts of a --from model can be left as they are" in capsys.readouterr().err
-    assert not (tmp_path / "bad").exists() and not (tmp_path / "new").exists()
+    assert main([*args, "--from", str(SHIPPED_MODEL), "--decks", "knoll", "--minutes", "1", "--out", str(tmp_path / "deck"),
+                 "--frozen", "stem"]) == 2
+    assert "train --frozen goes with --from and --data" in capsys.readouterr().err
+    assert not any((tmp_path / name).exists() for name in ("bad", "new", "deck"))
 
 
 def test_onnx_runtime_and_opencv_dnn_read_the_same_model_alike(tmp_path):

@@ -72,13 +72,13 @@ def _train(args) -> int:
 
     if args.resume:
         return _report(train(resume_settings(args.resume)))
+    if args.frozen and args.deck:
+        raise PokerError("train --frozen goes with --from and --data: the fine-tune on a deck leaves its own parts "
+                         "as they are")
     if args.deck:
         return _finetune(args)
     if args.replay:
         raise PokerError("train --replay goes with --decks DECK_DIR (the fine-tune on a deck)")
-    if args.frozen and args.deck:
-        raise PokerError("train --frozen goes with --from and --data: the fine-tune on a deck leaves its own parts "
-                         "as they are")
     data = args.data or []
     synthetic = args.synthetic
     if not data:  # the synthetic recipe of the shipped model
