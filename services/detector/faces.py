@@ -4,9 +4,9 @@ rack slot's visible upper part matched against the deck's own 52 faces.
 The nets read a card from its index and the pips near it; a deck's own faces hold the whole upper
 part of each card, so a slot whose index a lamp's highlight washed out is still matched by its pips
 and picture, and a card the nets and the detector agree on wrongly (most often in the suit) is
-matched against every other. Each face is matched both ways up: an enrolment turns a face upright by its
-index, which a deck printed with the same index in opposite corners shows either way up, and a
-player may put a card in the box either way up too (a court picture that is not double-headed
+matched against every other. Each face is matched both ways up: a deck printed centred with the same
+index in opposite corners gives an enrolment no way to tell up from down on most of its faces
+(:func:`.enrol.orient_deck`), and a player may put a card in the box either way up too (a court picture that is not double-headed
 then shows its other half). Each crop and face is taken off its smooth shading first (a high pass),
 so the light on the rack and the light of the enrolment's photos cancel.
 
