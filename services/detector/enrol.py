@@ -252,6 +252,7 @@ PIP_MARGIN = 0.05  # of normalised correlation: how much better one way up must 
 # turned must lie (face px) to tell every face's way up: the print off the card's centre by a quarter
 # of that (bellot: 4.1 px apart; spider, warwick, nicu: under 0.5)
 INDEX_SPLIT_PX = 2.0
+MIN_PIP_FACES = 3  # faces whose centre pip told their way up, at least, before the others are turned by them
 INDEX_ZONE = (0.3, 0.25)  # of the face's width and height, its top-left corner: where the index is
 
 
@@ -274,7 +275,8 @@ def pip_direction(face: np.ndarray, mask: np.ndarray) -> float:
         if pip.shape[0] >= zone.shape[0] or pip.shape[1] >= zone.shape[1] or pip.std() < 1:
             continue
         ys, xs = np.mgrid[:zone.shape[0] - pip.shape[0] + 1, :zone.shape[1] - pip.shape[1] + 1]
-        centred = (np.abs(xs + left + pip.shape[1] / 2 - w / 2) < 0.12 * w) & (np.abs(ys + top + pip.shape[0] / 2 - h / 2) < 0.1 * h)
+        x, y = xs + left + pip.shape[1] / 2, ys + top + pip.shape[0] / 2  # each place's centre on the face
+        centred = (np.abs(x - w / 2) < 0.12 * w) & (np.abs(y - h / 2) < 0.1 * h)
         if not centred.any():
             continue
         for k, template in enumerate((pip, cv2.rotate(pip, cv2.ROTATE_180))):
@@ -311,9 +313,9 @@ def orient_deck(faces: dict[str, tuple[np.ndarray, str, np.ndarray]]) -> dict[st
 def _offset_split(upright: list, turned: list) -> tuple[np.ndarray, np.ndarray] | None:
     """From the index offsets (:func:`index_offset`) of faces known upright and known turned: the
     point between the two ways up and the way from turned to upright, or None where the two ways up
-    lie less than INDEX_SPLIT_PX apart. The rectification can shift every face a little
+    lie less than INDEX_SPLIT_PX apart or fewer than MIN_PIP_FACES faces are known. The rectification can shift every face a little
     whichever way it is up, so the point between is the two kinds' middle where there are both."""
-    if not upright and not turned:
+    if len(upright) + len(turned) < MIN_PIP_FACES:
         return None
     up = np.median(upright, 0) if upright else None
     down = np.median(turned, 0) if turned else None
