@@ -86,17 +86,20 @@ def test_state_command_and_errors(sessions):
 
 
 def test_state_published_on_change(sessions):
-    service, _ = make_demo(sessions())
+    # the watcher subscribes first: the service's first state, put as it starts, could otherwise still
+    # be on its way through the router when the subscription arrives, and be seen or not
     watcher = sessions()
     seen = []
     sub = watcher.declare_subscriber(f"{PREFIX}/demo/state", lambda s: seen.append(json.loads(s.payload.to_bytes())))
     time.sleep(0.3)
+    service, _ = make_demo(sessions())
+    assert wait_until(lambda: len(seen) >= 1, 3)
     service.update_state(x=1.0)
     service.update_state(x=1.0)  # no change: no publication
     service.update_state(x=2.0)
-    assert wait_until(lambda: len(seen) >= 2, 3)
+    assert wait_until(lambda: len(seen) >= 3, 3)
     time.sleep(0.2)
-    assert seen == [{"x": 1.0}, {"x": 2.0}]
+    assert seen == [{"x": 0.0}, {"x": 1.0}, {"x": 2.0}]
     sub.undeclare()
     service.close()
 
