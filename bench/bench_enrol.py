@@ -12,6 +12,7 @@ styles).
 
     python bench/bench_enrol.py [--decks bellot nicu ...] [--minutes 20] [--photos 1000] [--shipped-replay]
     python bench/bench_enrol.py --decks nicu --reread runs/s21   # the rack reads again, a kept run's models
+    python bench/bench_enrol.py --decks nicu --reread runs/s21 --highlights   # ... first photos glare over an index or two
     python bench/bench_enrol.py --decks nicu --remap runs/s21 --scene-seed 1   # its mAP again, on other scenes
 """
 from __future__ import annotations
@@ -73,8 +74,10 @@ def print_maps(name: str, report: dict, decks_dir: Path, scenes: int, base_scene
               f"({-loss[worst]:+.4f})", flush=True)
 
 
-def print_rack_reads(name: str, source: Path, report: dict, deck_dir: Path, photos: int, seed: int) -> None:
-    """The deck's rack reads before and after the swap to a fine-tune's models (``report``), the same photos."""
+def print_rack_reads(name: str, source: Path, report: dict, deck_dir: Path, photos: int, seed: int,
+                     highlights: bool = False) -> None:
+    """The deck's rack reads before and after the swap to a fine-tune's models (``report``), the same
+    photos; with ``highlights``, a lamp's highlight over one or two indices of each first photo."""
     config = CellConfig()
     swapped = replace(config, detector=replace(config.detector, corners=report["corners_onnx"], boxes=report["boxes_onnx"]))
     readers = {"before, with the corner check": RackReader(config, Model(SHIPPED_DECKS_RACK_MODEL)),
@@ -83,9 +86,10 @@ def print_rack_reads(name: str, source: Path, report: dict, deck_dir: Path, phot
                "after, with the corner check": RackReader(swapped, Model(report["rack_onnx"])),
                "after, with the corner check and the enrolled faces (what poker-robot enrol loads)": RackReader(
                    replace(swapped, detector=replace(swapped.detector, deck=str(deck_dir))), Model(report["rack_onnx"]))}
-    rates = rack_read_rates(readers, photos, seed, deck=str(source), progress=False)
+    rates = rack_read_rates(readers, photos, seed, deck=str(source), progress=False, highlights=highlights)
+    kind = ", a highlight over one or two indices of each first photo" if highlights else ""
     for reader, rack in rates.items():
-        print(f"  rack photos of {name} ({photos}), {reader}: first photo {rack['first_photo_rate']:.1%}, "
+        print(f"  rack photos of {name} ({photos}{kind}), {reader}: first photo {rack['first_photo_rate']:.1%}, "
               f"within 3 {rack['within_3_rate']:.1%}, wrong accepted {rack['wrong_accepted']}"
               + refusal_line(rack["first_refusals"]) + wrong_read_lines(rack), flush=True)
 
@@ -101,7 +105,7 @@ def kept_report(kept: Path, name: str) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--decks", nargs="+", default=list(HELD_OUT_DECKS))
+    parser.add_argument("--decks", nargs="+", default=list(HELD_OUT_DECKS), help="names of decks in --decks-dir")
     parser.add_argument("--decks-dir", default=str(ROOT.parent / "shared" / "decks"))
     parser.add_argument("--minutes", type=float, default=20.0, help="budget of each fine-tune")
     parser.add_argument("--photos", type=int, default=1000, help="rack photos of each deck after the swap")
@@ -117,15 +121,21 @@ def main() -> None:
                         help="replay only the shipped decks and drawn styles (a machine without the trained decks)")
     parser.add_argument("--reread", metavar="DIR", help="no enrolment or fine-tune: the rack reads again with the "
                         "deck and models a run kept in DIR/DECK (--keep), the same photos")
+    parser.add_argument("--highlights", action="store_true", help="with --reread: other photos (from --seed + 3100), "
+                        "each first photo with a lamp's highlight over the index of one or two slots")
     parser.add_argument("--remap", metavar="DIR", help="no enrolment or fine-tune: the mAP figures again for the models "
                         "a run kept in DIR/DECK (--keep), on --scenes / --base-scenes from --scene-seed")
     args = parser.parse_args()
+    for name in args.decks:  # a path would put --keep's files inside the deck's own folder
+        if Path(name).name != name:
+            parser.error(f"--decks {name}: the name of a deck in --decks-dir, not a path")
     replay = () if args.shipped_replay else tuple(deck_spec(d, Path(args.decks_dir)) for d in TRAINED_DECKS)
     for k, name in enumerate(args.decks):
         source = Path(args.decks_dir) / name
         if args.reread:
             kept = Path(args.reread)
-            print_rack_reads(name, source, kept_report(kept, name), kept / name / "deck", args.photos, args.seed + 100 + k)
+            print_rack_reads(name, source, kept_report(kept, name), kept / name / "deck", args.photos,
+                             args.seed + (3100 if args.highlights else 100) + k, args.highlights)
             continue
         if args.remap:
             print_maps(name, kept_report(Path(args.remap), name), Path(args.decks_dir), args.scenes, args.base_scenes,

@@ -220,6 +220,17 @@ def test_the_twin_deals_the_configured_deck():
     assert np.abs(sylly.astype(int) - classic).mean() > 3
 
 
+def test_a_highlight_laid_at_a_point_washes_it_towards_white_where_the_glare_is_laid():
+    image = np.full((480, 640, 3), 90, np.uint8)
+    for seed in range(10):
+        lit = optics.glare_over(np.random.default_rng(seed), image, (300, 200))
+        assert lit[200, 300].min() >= 0.3 * 90 + 0.7 * 255 - 1 and (lit[0, 0] == 90).all()
+        plain = optics.realistic(np.random.default_rng(seed), image)
+        over = optics.realistic(np.random.default_rng(seed), image, highlights_at=[(300, 200)])
+        patch = np.s_[195:205, 295:305]
+        assert over[patch].mean() > plain[patch].mean() + 50
+
+
 def test_optics_are_seeded_and_change_the_photo():
     image = np.full((120, 160, 3), 180, np.uint8)
     cv2.putText(image, "AS", (20, 80), cv2.FONT_HERSHEY_SIMPLEX, 2, (20, 20, 20), 4)

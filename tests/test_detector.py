@@ -449,16 +449,19 @@ def test_onnx_runtime_and_opencv_dnn_read_the_same_model_alike(tmp_path):
 
 
 class _Watching:
-    """A rack reader that notes a digest of each photo it is given; ``refuse``: it then refuses the
-    photo, as a reader that never reads would, so that every deal takes all its photos."""
+    """A rack reader that notes a digest of each photo it is given; with no ``reader``, it then refuses
+    the photo, as a reader that never reads would, so that every deal takes all its photos; ``keep``: it
+    keeps the photos too."""
 
-    def __init__(self, reader=None):
-        self.reader, self.seen = reader, []
+    def __init__(self, reader=None, keep=False):
+        self.reader, self.seen, self.photos, self.keep = reader, [], [], keep
 
     def read(self, photo):
         import hashlib
 
         self.seen.append(hashlib.sha1(photo.tobytes()).hexdigest())
+        if self.keep:
+            self.photos.append(photo)
         return self.reader.read(photo) if self.reader else ({"ok": False, "problem": "refused"}, None)
 
 
@@ -477,6 +480,41 @@ def test_the_rack_read_bench_deals_each_reader_the_same_photos_whichever_readers
     assert len(refusing.seen) == 6 and rates["refusing"]["first_photo_rate"] == 0
     assert rates["refusing"]["first_refusals"] == {"refused": 2}
     assert beside.seen == alone.seen and len(set(alone.seen)) == len(alone.seen)
+
+
+def test_the_rack_read_bench_with_highlights_washes_out_an_index_or_two_of_each_first_photo():
+    """With ``highlights`` the first photo of each deal has a lamp's highlight over one or two slots'
+    indices (the faces' masking is measured on these); the nudged photos after it need not."""
+    from services.core.config import CellConfig
+    from services.core.decks import resolve_deck
+    from services.detector.evaluation import highlight_points, rack_read_rates
+    from services.detector.faces import index_centre_mm
+    from sim.twin import Twin
+
+    config = CellConfig()
+    twin = Twin(config)
+    try:
+        index_pixels = twin.geometry.slot_index_pixels(config.camera.intrinsics, index_centre_mm(resolve_deck(config.sim.deck)))
+    finally:
+        twin.close()
+    for seed in range(20):
+        points = highlight_points(np.random.default_rng(seed), index_pixels)
+        near = np.linalg.norm(points[:, None] - index_pixels[None], axis=-1).argmin(1)
+        assert len(points) in (1, 2) and len(set(near)) == len(points)
+        assert (np.abs(points - index_pixels[near]) <= 10).all()
+
+    def lit_indices(photo):  # slots whose index window outshines the rack's median one by far
+        level = np.array([photo[int(y) - 6:int(y) + 6, int(x) - 6:int(x) + 6].min(-1).mean() for x, y in index_pixels])
+        return int((level > np.median(level) + 80).sum())
+
+    def first_photos_lit(highlights):
+        keeper = _Watching(keep=True)
+        rack_read_rates({"keeper": keeper}, 4, seed=7, progress=False, highlights=highlights)
+        assert len(keeper.photos) == 12
+        return [lit_indices(photo) for photo in keeper.photos[::3]]
+
+    assert all(n in (1, 2) for n in first_photos_lit(True))
+    assert sum(first_photos_lit(False)) <= 1  # the random light alone seldom does it
 
 
 def test_the_rack_read_bench_counts_alike_refusals_together_whatever_their_slot_cards_and_figures():

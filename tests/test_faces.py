@@ -9,15 +9,17 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 
 from services.core import optics
-from services.core.cards import DETECTOR_CLASSES
+from services.core.cards import DETECTOR_CLASSES, parse_card
 from services.core.cell import Geometry
 from services.core.config import CellConfig
 from services.core.decks import Deck, DeckError, Face, resolve_deck
-from services.detector.faces import WIDE_SEARCH_PX, FaceReader, FaceReads, _contrast
+from services.detector.faces import (SURE_LEAD, WIDE_SEARCH_PX, FaceReader, FaceReads, _contrast, paper_level,
+                                     paper_levels, washed)
 from services.detector.service import RackReader
 from tests.conftest import corner_read_parts, twin_rack_photo
 
@@ -69,8 +71,76 @@ def test_the_pairwise_contrast_tells_a_club_from_a_spade_more_surely_than_the_wh
         assert contrast > 1.5 * lead > 0 and _contrast(seen, spade, seen, club) == pytest.approx(-contrast)
 
 
+def _a_two_that_is_a_three_without_its_middle_pip(deck: Deck) -> Deck:
+    """``deck`` with its 2D's face the 3D's, the middle pip painted over with the paper: two faces that
+    differ only where a highlight over the card's centre would hide."""
+    three = deck.face(parse_card("3D"))
+    image = three.image.copy()
+    h, w = image.shape[:2]
+    ink = ((image.min(-1) < 200) & (three.alpha > 0)).astype(np.uint8)
+    _, labels, _, centroids = cv2.connectedComponentsWithStats(ink)
+    middle = 1 + np.linalg.norm(centroids[1:] - (w / 2, h / 2), axis=1).argmin()
+    pip = cv2.dilate((labels == middle).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    image[pip] = np.median(image[(ink == 0) & (three.alpha > 0)], axis=0)
+    return replace(deck, faces={**deck.faces, parse_card("2D"): replace(three, image=image)})
+
+
+def test_a_highlight_over_a_threes_middle_pip_leaves_the_faces_unsure_where_they_read_a_two_before():
+    """A lamp's highlight washes a pip out: matched over the whole crop, a 3D whose middle pip it hides
+    is a 2D (here a 2D that is that 3D without it), surely; matched over the pixels it left, the faces
+    see that the 2D differs from the 3D only where they cannot look, and read neither surely; the whole
+    crop's sure 2D is kept as an objection to a 3D read by the others."""
+    from sim.photos import nudged_camera
+    from sim.twin import Twin
+
+    config = CellConfig()
+    deck = _a_two_that_is_a_three_without_its_middle_pip(resolve_deck("knoll"))
+    cards = [parse_card(c) for c in ("AS", "KH", "QC", "JD", "3D", "9S", "8H", "7C", "6D", "5S", "4H", "10C", "2H")]
+    twin = Twin(config)
+    try:
+        twin.deal(cards=cards, deck=deck)
+        twin.fill_rack(cards)
+        photo = twin.render(nudged_camera(twin.geometry, [0] * 6))
+        reader = FaceReader(deck, twin.geometry, config.camera.intrinsics)
+        middle = twin.geometry.slot_index_pixels(config.camera.intrinsics, (0.0, 0.0))[4]  # the card's centre
+    finally:
+        twin.close()
+    boxes = reader.index_pixels, np.arange(13)
+    three, two = DETECTOR_CLASSES.index("3D"), DETECTOR_CLASSES.index("2D")
+    assert reader.reads(photo, *boxes).sure[4] == three  # the middle pip in sight tells them apart
+    truth = np.array([DETECTOR_CLASSES.index(str(c)) for c in cards])
+    for axes in ((25, 15), (50, 25)):
+        lit = optics.highlight(photo, tuple(int(v) for v in middle), axes, 0.0, 1.0)
+        offsets, search = reader.offsets(*boxes)
+        crop = reader.crop(lit, offsets[4], 4, search[4])
+        assert washed(crop, paper_level(crop)).mean() > 0.05
+        everywhere = reader.read_crop(crop, 255.0)  # a paper this bright: nothing washed, the whole crop matched
+        assert everywhere[0] == two and everywhere[1] >= SURE_LEAD
+        reads = reader.reads(lit, *boxes)
+        assert reads.best[4] in (three, two) and reads.sure[4] == -1 and reads.seconding[4] == -1
+        assert reads.objecting[4] == two  # no read, but a 3D read by the others is refused: the whole crop says 2D
+        sure = reads.sure >= 0  # the other slots, some under the highlight's edge: sure only where right
+        assert sure.sum() >= 10 and reads.sure[sure].tolist() == truth[sure].tolist()
+
+
+def test_the_paper_of_a_slot_a_highlight_covers_is_the_racks_plane_and_only_what_outshines_it_is_washed():
+    places = np.array([[100 + 80 * (k % 7), 300 + 200 * (k // 7)] for k in range(13)], float)
+    plane = 120 + 0.05 * places[:, 0] - 0.02 * places[:, 1]  # the lamp's fall-off across the rack
+    levels = plane.copy()
+    levels[5], levels[9] = 250.0, plane[9] - 30  # a highlight over most of slot 5; slot 9's paper in shadow
+    papers = paper_levels(levels, places)
+    assert papers[5] == pytest.approx(plane[5], abs=0.5) and papers[9] == levels[9]
+    assert np.allclose(np.delete(papers, [5, 9]), np.delete(plane, [5, 9]), atol=0.5)
+    crop = np.full((40, 60, 3), 150, np.uint8)
+    crop[5:15, 5:15] = 30  # ink
+    crop[20:30, 30:40] = (235, 240, 245)  # the highlight
+    spot = washed(crop, 150.0)
+    assert spot[20:30, 30:40].all() and spot[19, 29] and not spot[:15].any() and spot.mean() < 0.1
+    assert not washed(crop, 215.0).any()  # as bright as a well-lit paper: no highlight
+
+
 def test_the_faces_refuse_a_sure_agreement_on_another_card_read_an_index_the_detector_did_not_find_and_side_with_one_reader():
-    from services.detector.corners import arbitrate
+    from services.detector.corners import FACES_OVER_DOUBT, arbitrate
     from services.detector.decode import Detections
 
     reader = RackReader(CellConfig())
@@ -88,6 +158,9 @@ def test_the_faces_refuse_a_sure_agreement_on_another_card_read_an_index_the_det
                f"{DETECTOR_CLASSES[truth[4]]} ({probs[4, truth[4]]:.2f})")
     assert arbitrate(candidates, slots, probs, 0.5, faces=FaceReads(other, other, other))[2] == refused
     assert arbitrate(candidates, slots, probs, 0.5, faces=FaceReads(other, unsure, other))[2] is None  # less sure: no veto
+    # sure of another card over the whole crop, where a highlight left them unsure over the rest: a veto too
+    assert arbitrate(candidates, slots, probs, 0.5, faces=FaceReads(truth, unsure, unsure, other))[2] == refused
+    assert arbitrate(candidates, slots, probs, 0.5, faces=FaceReads(truth, unsure, unsure, unsure))[2] is None
     # ... but a classifier that agrees with the detector less surely than it may read alone is refused
     # where the faces match another card best
     unsure_agreement = probs.copy()
@@ -106,8 +179,9 @@ def test_the_faces_refuse_a_sure_agreement_on_another_card_read_an_index_the_det
         cards, boxes, problem = arbitrate(*unseen, faces=faces)
         assert problem is None and cards.tolist() == truth.tolist() and boxes[3] == -1
     # where the detector found no index, the faces, sure or at their bar to second a reader, read their
-    # card against a classifier in doubt (giving it more than veto), and never against one that is not,
-    # however short of its bar to read alone (sure faces read a bellot 10S as 8S against one at 0.79)
+    # card against a classifier in doubt (giving it more than veto); sure faces also against one less
+    # sure of its own card than FACES_OVER_DOUBT, and never against one surer, however short of its bar
+    # to read alone (sure faces read a bellot 10S as 8S against one at 0.79)
     elsewhere = truth.copy()
     elsewhere[3] = other[4]
     doubt = probs.copy()
@@ -116,9 +190,14 @@ def test_the_faces_refuse_a_sure_agreement_on_another_card_read_an_index_the_det
     for faces in (FaceReads(elsewhere, elsewhere, elsewhere), FaceReads(elsewhere, unsure, elsewhere)):
         cards, boxes, problem = arbitrate(*unseen[:2], doubt, 0.5, veto=0.02, alone=0.97, faces=faces)
         assert problem is None and cards.tolist() == elsewhere.tolist() and boxes[3] == -1
-    assert arbitrate(*unseen[:2], doubt, 0.5, veto=0.5, alone=0.97, faces=FaceReads(elsewhere, elsewhere, elsewhere))[2] == (
+    cards, boxes, problem = arbitrate(*unseen[:2], doubt, 0.5, veto=0.5, alone=0.97, faces=FaceReads(elsewhere, elsewhere, elsewhere))
+    assert FACES_OVER_DOUBT > 0.6 and problem is None and cards.tolist() == elsewhere.tolist() and boxes[3] == -1
+    its_own = doubt.copy()
+    its_own[3, truth[3]], its_own[3, elsewhere[3]] = 0.8, 0.19
+    assert FACES_OVER_DOUBT < 0.79
+    assert arbitrate(*unseen[:2], its_own, 0.5, veto=0.5, alone=0.97, faces=FaceReads(elsewhere, elsewhere, elsewhere))[2] == (
         f"slot 3: the deck's own faces read {DETECTOR_CLASSES[elsewhere[3]]}, the corner check reads "
-        f"{DETECTOR_CLASSES[truth[3]]} (0.60)")
+        f"{DETECTOR_CLASSES[truth[3]]} (0.80)")
     assert arbitrate(*unseen[:2], doubt, 0.5, veto=0.5, alone=0.97, faces=FaceReads(elsewhere, unsure, elsewhere))[2] == (
         "slot 3: no corner index found")
     cards, _, problem = arbitrate(*unseen[:2], doubt, 0.5, veto=0.5, alone=0.5, faces=FaceReads(elsewhere, unsure, elsewhere))

@@ -55,15 +55,30 @@ def glare(rng: np.random.Generator, img: np.ndarray, frame: tuple[float, float] 
     """``frame``: where ``img`` is a crop of a photo, the photo's (w, h) in the crop's pixels; the
     highlight is then sized as on the photo and placed to cross the crop (often wider than it)."""
     h, w = img.shape[:2]
-    mask = np.zeros((h, w), np.float32)
     at = rng.uniform(0, 1, 2)
-    fw, fh = frame or (w, h)
-    axes = (int(rng.uniform(0.03, 0.15) * fw), int(rng.uniform(0.02, 0.08) * fh))
+    axes = _glare_axes(rng, frame or (w, h))
     reach = min(axes) // 2 if frame else 0  # the centre this near the crop: its inner disc crosses it
     centre = tuple(int(v) for v in -reach + at * (np.array([w, h]) + 2 * reach))
-    cv2.ellipse(mask, centre, axes, rng.uniform(0, 180), 0, 360, 1.0, -1)
+    return highlight(img, centre, axes, rng.uniform(0, 180), rng.uniform(0.4, 1.0))
+
+
+def _glare_axes(rng: np.random.Generator, frame: tuple[float, float]) -> tuple[int, int]:
+    return int(rng.uniform(0.03, 0.15) * frame[0]), int(rng.uniform(0.02, 0.08) * frame[1])
+
+
+def glare_over(rng: np.random.Generator, img: np.ndarray, point) -> np.ndarray:
+    """A highlight sized as :func:`glare` sizes them, at least 0.7 strong, centred on ``point`` (x, y pixels)."""
+    axes = _glare_axes(rng, img.shape[1::-1])
+    return highlight(img, tuple(int(v) for v in point), axes, rng.uniform(0, 180), rng.uniform(0.7, 1.0))
+
+
+def highlight(img: np.ndarray, centre: tuple[int, int], axes: tuple[int, int], angle: float, strength: float) -> np.ndarray:
+    """A lamp's specular highlight: an ellipse (``axes`` pixels, turned ``angle`` degrees) about
+    ``centre``, soft at its edge, washing what is under it towards white by up to ``strength``."""
+    mask = np.zeros(img.shape[:2], np.float32)
+    cv2.ellipse(mask, centre, axes, angle, 0, 360, 1.0, -1)
     soft = max(3, int(axes[1]) | 1)
-    mask = cv2.GaussianBlur(mask, (soft, soft), 0) * rng.uniform(0.4, 1.0)
+    mask = cv2.GaussianBlur(mask, (soft, soft), 0) * strength
     out = img.astype(np.float32) * (1 - mask[..., None]) + 255 * mask[..., None]
     return out.astype(np.uint8)
 
@@ -110,10 +125,15 @@ _STEPS = ((light, 0.9), (shadow, 0.3), (glare, 0.25), (vignette, 0.4), (defocus,
           (noise, 0.6), (jpeg, 0.6))
 
 
-def realistic(rng: np.random.Generator, img: np.ndarray, strength: float = 1.0, skip: tuple[str, ...] = ()) -> np.ndarray:
+def realistic(rng: np.random.Generator, img: np.ndarray, strength: float = 1.0, skip: tuple[str, ...] = (),
+              highlights_at=()) -> np.ndarray:
     """``img`` as a camera at a card table would take it; ``strength`` scales each kind's chance,
-    ``skip`` leaves kinds out (a phone held still over a card: no motion blur)."""
+    ``skip`` leaves kinds out (a phone held still over a card: no motion blur); each of
+    ``highlights_at`` (x, y pixels) gets a highlight as well (:func:`glare_over`), where the glare is laid."""
     for step, chance in _STEPS:
+        if step is glare:
+            for point in highlights_at:
+                img = glare_over(rng, img, point)
         if rng.random() < chance * strength and step.__name__ not in skip:
             img = step(rng, img)
     return img

@@ -86,6 +86,10 @@ REGISTERED_SLOTS = 7
 # (``corner_alone``, written by ``corners combine --alone``): a product of more nets is surer, also
 # when wrong, and needs more (MODEL_CARD.md)
 ALONE = 0.85
+# Where the detector found no index, sure faces read their card against a classifier less sure than
+# this of its own. Off until the faces left out what a highlight washed out: a highlight over a 3's
+# pips made sure faces read an ace (MODEL_CARD.md, sessions 32 and 36)
+FACES_OVER_DOUBT = 0.75
 
 
 # A slot read as a black suit whose rank is inked as red as the photo's hearts is refused, where the
@@ -414,8 +418,9 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
     must share its rank or its suit with the detector's card or the faces' best, however unsure:
     where the three agree on nothing, glare has hidden the index (MODEL_CARD.md, session 25). Where
     the detector found no index, the faces at their bar to second read their card against a
-    classifier that gives it more than ``veto``, however unsure of its own card the classifier is
-    (sure faces read a bellot 10S as 8S against a classifier at 0.79); and a card the detector and
+    classifier that gives it more than ``veto``, and sure faces read theirs against a classifier less
+    sure of its own than FACES_OVER_DOUBT, never against a surer one (sure faces read a bellot 10S as 8S
+    against a classifier at 0.79); and a card the detector and
     the classifier agree on, where the faces match another best, needs the classifier at ``alone``
     (MODEL_CARD.md, sessions 26-27)."""
     cards, (boxes, detector_cards) = probs.argmax(1), slot_boxes(candidates, slots)
@@ -428,14 +433,18 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
         outvoted = doubted & (read == detector_cards)
         unseen = doubted & (detector_cards < 0) & registered
         cards = np.where(outvoted | unseen, read, cards)
-        for slot in np.flatnonzero((faces.sure >= 0) & (faces.sure != cards)):
-            return cards, boxes, (f"slot {slot}: the deck's own faces read {DETECTOR_CLASSES[faces.sure[slot]]}, the corner "
-                                  f"check reads {DETECTOR_CLASSES[cards[slot]]} ({probs[slot, cards[slot]]:.2f})")
+        doubting = ((faces.sure >= 0) & (faces.sure != cards) & (detector_cards < 0) & registered
+                    & (probs[rows, cards] < FACES_OVER_DOUBT))
+        cards = np.where(doubting, faces.sure, cards)
+        for read in (faces.sure, faces.sure if faces.objecting is None else faces.objecting):
+            for slot in np.flatnonzero((read >= 0) & (read != cards)):
+                return cards, boxes, (f"slot {slot}: the deck's own faces read {DETECTOR_CLASSES[read[slot]]}, the "
+                                      f"corner check reads {DETECTOR_CLASSES[cards[slot]]} ({probs[slot, cards[slot]]:.2f})")
         for slot in np.flatnonzero(confirmed & (faces.best != cards) & (probs[rows, cards] < alone)):
             return cards, boxes, (f"slot {slot}: the detector and the corner check read {DETECTOR_CLASSES[cards[slot]]} "
                                   f"({probs[slot, cards[slot]]:.2f} < {alone:.2f} to read it alone), the deck's own faces "
                                   f"match {DETECTOR_CLASSES[faces.best[slot]]} best")
-        confirmed |= outvoted | unseen | agreed(probs, faces.seconding, sure)
+        confirmed |= outvoted | unseen | doubting | agreed(probs, faces.seconding, sure)
     for slot in np.flatnonzero(~confirmed):
         best, seen = int(cards[slot]), int(detector_cards[slot])
         p = float(probs[slot, best])

@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from services.core import optics
 from services.core.config import CellConfig, DetectorConfig
 from .dataset import load_dataset
 from .inference import Model
@@ -68,24 +69,28 @@ def rack_read_rate(model: Model, photos: int, seed: int, attempts: int = 3, conf
 
 
 def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, config: CellConfig | None = None,
-                    deck: str | None = None, light: bool = True, progress: bool = True) -> dict[str, dict]:
+                    deck: str | None = None, light: bool = True, progress: bool = True,
+                    highlights: bool = False) -> dict[str, dict]:
     """On ``photos`` seeded random deals in the twin's rack (faces of ``deck``, default the
     config's; cards sitting as real ones do; random light and optics with ``light``): how often
     each of ``readers`` (name -> RackReader) reads the 13 cards exactly right from the first
     photo, and within ``attempts`` photos (nudging the camera as the conductor does), and how often
     it accepted a wrong read (each named: deal, photo, slot, card read, card there), and why it refused
-    first photos (``first_refusals``: :func:`problem_kind` -> count, most first). Every reader sees the same photos,
+    first photos (``first_refusals``: :func:`problem_kind` -> count, most first). With ``highlights``,
+    each first photo also has a lamp's highlight over the index of one or two of its slots
+    (:func:`highlight_points`, :func:`.optics.glare_over`); the nudged photos after it moved the camera off the lamp's reflection. Every reader sees the same photos,
     and each deal's photos come from its own generator (``seed``, deal number), so a deal is the same
     whichever other readers ran and however many photos they took."""
     from services.core.cell import NUDGES
     from sim.photos import nudged_camera
-    from services.core import optics
     from services.core.decks import resolve_deck
     from sim.twin import Twin
+    from .faces import index_centre_mm
 
     config = config or CellConfig()
     faces = resolve_deck(deck or config.sim.deck)
     twin = Twin(config)
+    index_pixels = twin.geometry.slot_index_pixels(config.camera.intrinsics, index_centre_mm(faces))
     tallies = {name: {"first": 0, "within": 0, "wrong": 0, "times": [], "failures": [], "wrong_reads": [],
                      "first_refusals": Counter()} for name in readers}
     try:
@@ -99,7 +104,8 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
             def shot(attempt: int) -> np.ndarray:  # each attempt's photo, taken once for every reader
                 while len(shots) <= attempt:
                     photo = twin.render(nudged_camera(twin.geometry, NUDGES[len(shots) % len(NUDGES)]))
-                    shots.append(optics.realistic(rng, photo) if light else photo)
+                    points = highlight_points(rng, index_pixels) if highlights and not shots else ()
+                    shots.append(optics.realistic(rng, photo, highlights_at=points) if light else photo)
                 return shots[attempt]
 
             for name, reader in readers.items():
@@ -117,6 +123,12 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
                    "read_ms_median": round(float(np.median(t["times"])) * 1e3, 1), "failures": t["failures"][:10],
                    "wrong_reads": t["wrong_reads"], "first_refusals": dict(t["first_refusals"].most_common())}
             for name, t in tallies.items()}
+
+
+def highlight_points(rng: np.random.Generator, index_pixels: np.ndarray) -> np.ndarray:
+    """[1 or 2, 2]: within 10 pixels of the index (``index_pixels``, [13, 2]) of one or two random slots."""
+    slots = rng.choice(13, int(rng.integers(1, 3)), replace=False)
+    return index_pixels[slots] + rng.uniform(-10, 10, (len(slots), 2))
 
 
 def _score_deal(reader, shot, truth: dict, attempts: int, tally: dict, deal: int) -> None:

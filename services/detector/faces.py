@@ -47,11 +47,56 @@ SURE_LEAD = 0.05
 SECONDING_LEAD, SECONDING_CONTRAST = 0.02, 0.1
 # the pairwise contrast looks at this share of the face: where the two cards' faces differ most
 CONTRAST_SHARE = 0.1
+# a crop's pixels a lamp's highlight washed out: their darkest channel at least WASHED_LEVEL and this
+# many times the paper's (:func:`paper_levels`)
+WASHED_OVER_PAPER, WASHED_LEVEL = 1.15, 180
+# a slot's paper: the 75th percentile of its crop's darkest channel (paper on court cards too), or
+# less where a plane fitted across the rack's slots (the lamp's fall-off) puts it lower; a slot whose
+# level is off the plane by more than PAPER_FIT is left out of the fit (at most PAPER_OUTLIERS of them):
+# on 60 bellot rack photos (seed 5127, a highlight forced over one or two indices), 90 % of the slots
+# with no highlight over them lay within 9 % of the plane
+PAPER_FIT, PAPER_OUTLIERS = 0.08, 5
+# a highlight hides too much of a read where some other card's face differs from the best card's
+# mostly (this share of the difference or more) under it: their lead is then no lead
+HIDDEN_DIFFERENCE = 0.5
 
 
-def _high_pass(image: np.ndarray) -> np.ndarray:
+def _high_pass(image: np.ndarray, seen: np.ndarray | None = None) -> np.ndarray:
+    """``image`` less its smooth shading; with ``seen`` ([h, w] 0 or 1), the shading of only the
+    seen pixels, and 0 at the others."""
     f = image.astype(np.float32)
-    return f - cv2.GaussianBlur(f, (0, 0), HIGH_PASS_MM * PX_PER_MM)
+    sigma = HIGH_PASS_MM * PX_PER_MM
+    if seen is None:
+        return f - cv2.GaussianBlur(f, (0, 0), sigma)
+    weight = np.maximum(cv2.GaussianBlur(seen, (0, 0), sigma), 1e-3)[..., None]
+    return (f - cv2.GaussianBlur(f * seen[..., None], (0, 0), sigma) / weight) * seen[..., None]
+
+
+def paper_level(crop: np.ndarray) -> float:
+    return float(np.percentile(crop.min(-1), 75))
+
+
+def paper_levels(levels: np.ndarray, places: np.ndarray) -> np.ndarray:
+    """[13]: each slot's paper level, its own (``levels``, :func:`paper_level`) or the plane's
+    fitted to the slots' levels by their ``places`` ([13, 2] pixels) where that is lower: a
+    highlight over most of a crop puts its own level at the highlight's."""
+    design = np.c_[np.ones(len(levels)), places]
+    fitted = np.ones(len(levels), bool)
+    for _ in range(PAPER_OUTLIERS + 1):
+        plane = design @ np.linalg.lstsq(design[fitted], levels[fitted], rcond=None)[0]
+        off = np.where(fitted, np.abs(levels / np.maximum(plane, 1.0) - 1), -1.0)
+        if off.max() <= PAPER_FIT or fitted.sum() <= len(levels) - PAPER_OUTLIERS:
+            break
+        fitted[np.argmax(off)] = False
+    return np.minimum(levels, plane)
+
+
+def washed(crop: np.ndarray, paper: float) -> np.ndarray:
+    """[h, w] bool: the pixels of ``crop`` (uint8 BGR) a lamp's highlight washed out, and their
+    neighbours: brighter than its ``paper`` level (:func:`paper_levels`) by WASHED_OVER_PAPER."""
+    darkest = crop.min(-1).astype(np.float32)
+    bright = (darkest >= WASHED_LEVEL) & (darkest > WASHED_OVER_PAPER * paper)
+    return cv2.dilate(bright.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
 
 
 def _normalised(images: np.ndarray) -> np.ndarray:
@@ -108,6 +153,7 @@ class FaceReader:
         parts = _upper_parts(deck)
         self.part_hw = parts.shape[2:4]
         self.parts = _normalised(parts.reshape(-1, *parts.shape[2:]))  # [104, D]: card k both ways up at 2k, 2k + 1
+        self.energies = (self.parts.reshape(len(self.parts), -1, 3) ** 2).sum(-1)  # [104, h * w]: per pixel
         self.index_pixels = geometry.slot_index_pixels(intrinsics, index_centre_mm(deck))
 
     def offsets(self, centres: np.ndarray, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -120,43 +166,83 @@ class FaceReader:
         search[slots] = SEARCH_PX
         return offsets, search
 
-    def _correlations(self, photo: np.ndarray, offset_px, slot: int, search: int) -> tuple[np.ndarray, np.ndarray]:
-        """``slot``'s crop as [places, D] windows (every place within ``search`` pixels) and [places,
-        104] their normalised correlations with each face both ways up."""
-        crop = _high_pass(self.views[search].crop(photo, slot, offset_px))
+    def _correlations(self, raw: np.ndarray, paper: float):
+        """A slot's crop (``raw``) as [places, D] windows (every place the crop's margin leaves),
+        [places, h * w] which of their pixels a highlight left seen (None: all; :func:`washed` at
+        ``paper``), and [places, 104] their normalised correlations with each face both ways up, over
+        only the seen pixels."""
         h, w = self.part_hw
+        hidden = washed(raw, paper)
+        if not hidden.any():
+            crop = _high_pass(raw)
+            windows = np.lib.stride_tricks.sliding_window_view(crop, (h, w, 3)).reshape(-1, h * w * 3)
+            # the faces are zero-mean in each channel, so each window need not be: only its norm about its means
+            return windows, None, (windows @ self.parts.T) / _window_norms(crop, h, w)[:, None]
+        seen = (~hidden).astype(np.float32)
+        crop = _high_pass(raw, seen)
         windows = np.lib.stride_tricks.sliding_window_view(crop, (h, w, 3)).reshape(-1, h * w * 3)
-        # the faces are zero-mean in each channel, so each window need not be: only its norm about its means
-        return windows, (windows @ self.parts.T) / _window_norms(crop, h, w)[:, None]
+        seen_windows = np.lib.stride_tricks.sliding_window_view(seen, (h, w)).reshape(-1, h * w)
+        norms = np.sqrt(np.maximum((seen_windows @ self.energies.T) * (windows * windows).sum(1)[:, None], 1e-12))
+        return windows, seen_windows, (windows @ self.parts.T) / norms
+
+    def crop(self, photo: np.ndarray, offset_px, slot: int, search: int = SEARCH_PX) -> np.ndarray:
+        """The part of ``slot``'s card above the board, ``search`` pixels more each way, about ``offset_px``."""
+        return self.views[search].crop(photo, slot, offset_px)
 
     def read(self, photo: np.ndarray, offset_px, slot: int, search: int = SEARCH_PX) -> tuple[int, float, float]:
-        """The card ``slot`` shows, how far its correlation leads the next card's, and the two
-        cards' pairwise contrast (:func:`_contrast`)."""
-        windows, correlation = self._correlations(photo, offset_px, slot, search)
+        """The card ``slot`` shows (its crop's own paper level for :func:`washed`): :meth:`read_crop`."""
+        crop = self.crop(photo, offset_px, slot, search)
+        return self.read_crop(crop, paper_level(crop))
+
+    def read_crop(self, crop: np.ndarray, paper: float) -> tuple[int, float, float]:
+        """The card a slot's ``crop`` shows, how far its correlation leads the next card's, and the
+        two cards' pairwise contrast (:func:`_contrast`), over the pixels a highlight left (``paper``)."""
+        windows, seen, correlation = self._correlations(crop, paper)
         scores = correlation.max(0).reshape(-1, 2).max(1)  # [52]: each card's best place, either way up
         first, second = np.argsort(scores)[::-1][:2]
-        (x1, t1), (x2, t2) = (self._best_match(windows, correlation, card) for card in (first, second))
-        return int(first), float(scores[first] - scores[second]), _contrast(x1, t1, x2, t2)
+        (x1, t1, s1), (x2, t2, s2) = (self._best_match(windows, seen, correlation, card) for card in (first, second))
+        if seen is not None and self._hidden_rival(correlation, seen, first):
+            return int(first), 0.0, 0.0
+        return int(first), float(scores[first] - scores[second]), _contrast(x1, t1, x2, t2, s1 * s2)
 
-    def _best_match(self, windows: np.ndarray, correlation: np.ndarray, card: int) -> tuple[np.ndarray, np.ndarray]:
-        """The window that matches ``card``'s face best and that face, the right way up ([h, w, 3] each)."""
+    def _hidden_rival(self, correlation: np.ndarray, seen: np.ndarray, card: int) -> bool:
+        """Whether some other card's face, the way up ``card``'s matched best, differs from ``card``'s
+        mostly (HIDDEN_DIFFERENCE) where the best window's pixels are not ``seen``: a 3 whose middle pip
+        a highlight washed out is a 2 there."""
+        place, turned = divmod(int(np.argmax(correlation[:, 2 * card:2 * card + 2])), 2)
+        faces = self.parts[turned::2]  # [52, D]: every card the same way up
+        difference = ((faces - faces[card]) ** 2).reshape(len(faces), -1, 3).sum(-1)  # [52, h * w]
+        hidden = difference @ (1 - seen[place]) / np.maximum(difference.sum(1), 1e-12)
+        hidden[card] = 0.0
+        return bool(hidden.max() >= HIDDEN_DIFFERENCE)
+
+    def _best_match(self, windows: np.ndarray, seen, correlation: np.ndarray, card: int):
+        """The window that matches ``card``'s face best, that face the right way up ([h, w, 3] each),
+        and [h, w, 1] which of the window's pixels are seen."""
         place, turned = divmod(int(np.argmax(correlation[:, 2 * card:2 * card + 2])), 2)
         shape = (*self.part_hw, 3)
-        return windows[place].reshape(shape), self.parts[2 * card + turned].reshape(shape)
+        seen_there = np.ones((*self.part_hw, 1), np.float32) if seen is None else seen[place].reshape(*self.part_hw, 1)
+        return windows[place].reshape(shape), self.parts[2 * card + turned].reshape(shape), seen_there
 
     def reads(self, photo: np.ndarray, centres: np.ndarray, slots: np.ndarray) -> FaceReads:
         """Per slot the card the faces read, at each bar; each face looked for about where the
         detector's index boxes (``centres``, one a slot, at ``slots``) put its card (:meth:`offsets`)."""
         best, sure, seconding = (np.full(13, -1, np.int64) for _ in range(3))
         offsets, search = self.offsets(centres, slots)
+        crops = [self.crop(photo, offsets[slot], slot, search[slot]) for slot in range(13)]
+        papers = paper_levels(np.array([paper_level(crop) for crop in crops]), self.index_pixels)
         for slot in range(13):
-            card, lead, contrast = self.read(photo, offsets[slot], slot, search[slot])
+            card, lead, contrast = self.read_crop(crops[slot], papers[slot])
             best[slot] = card
             if lead >= SURE_LEAD:
                 sure[slot] = card
             if lead >= SURE_LEAD or (lead >= SECONDING_LEAD and contrast >= SECONDING_CONTRAST):
                 seconding[slot] = card
-        return FaceReads(best, sure, seconding)
+        objecting = sure.copy()
+        for slot in np.flatnonzero([washed(crop, paper).any() for crop, paper in zip(crops, papers)]):
+            card, lead, _ = self.read_crop(crops[slot], np.inf)  # nothing washed: the whole crop matched
+            objecting[slot] = card if lead >= SURE_LEAD else -1
+        return FaceReads(best, sure, seconding, objecting)
 
 
 @dataclass(frozen=True)
@@ -164,10 +250,12 @@ class FaceReads:
     """Per slot (13) the card the deck's faces match best (``best``), and that card where they are
     sure enough, else -1: ``sure``, at the bar to stand against the other readers (SURE_LEAD), and
     ``seconding``, at the bar to agree with one of them (SECONDING_LEAD and SECONDING_CONTRAST, or
-    SURE_LEAD)."""
+    SURE_LEAD); ``objecting``, the card they are sure of matched over the whole crop, highlight and
+    all (-1 where not sure; None: ``sure``): no read, but a read against it is refused."""
     best: np.ndarray
     sure: np.ndarray
     seconding: np.ndarray
+    objecting: np.ndarray | None = None
 
 
 def _masked_correlation(x: np.ndarray, t: np.ndarray, mask: np.ndarray) -> float:
@@ -176,11 +264,13 @@ def _masked_correlation(x: np.ndarray, t: np.ndarray, mask: np.ndarray) -> float
     return float((mask * x * t).sum() / np.sqrt((mask * x * x).sum() * (mask * t * t).sum() + 1e-12))
 
 
-def _contrast(x1: np.ndarray, t1: np.ndarray, x2: np.ndarray, t2: np.ndarray) -> float:
+def _contrast(x1: np.ndarray, t1: np.ndarray, x2: np.ndarray, t2: np.ndarray, seen: np.ndarray | float = 1.0) -> float:
     """How much better window ``x1`` matches face ``t1`` than ``x2`` matches ``t2``, over only the
-    pixels where the two faces differ most (CONTRAST_SHARE): a club and a spade of one rank differ in
-    a few small pips, which the whole faces' correlations barely tell apart, and a lead that the
-    difference itself contradicts (below 0) is noise."""
+    pixels where the two faces differ most (CONTRAST_SHARE) and both windows are ``seen`` ([h, w, 1]):
+    a club and a spade of one rank differ in a few small pips, which the whole faces' correlations
+    barely tell apart, and a lead that the difference itself contradicts (below 0) is noise."""
     difference = cv2.GaussianBlur(np.abs(t1 - t2).sum(-1), (0, 0), 1.0)
-    mask = (difference >= np.quantile(difference, 1 - CONTRAST_SHARE)).astype(np.float32)[..., None]
+    mask = (difference >= np.quantile(difference, 1 - CONTRAST_SHARE)).astype(np.float32)[..., None] * seen
+    if not mask.any():
+        return 0.0
     return _masked_correlation(x1, t1, mask) - _masked_correlation(x2, t2, mask)
