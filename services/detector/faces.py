@@ -73,7 +73,7 @@ def _high_pass(image: np.ndarray, seen: np.ndarray | None = None) -> np.ndarray:
 
 
 def paper_level(crop: np.ndarray) -> float:
-    return float(np.percentile(crop.min(-1), 75))
+    return float(np.percentile(_darkest(crop), 75))
 
 
 def paper_levels(levels: np.ndarray, places: np.ndarray) -> np.ndarray:
@@ -94,9 +94,16 @@ def paper_levels(levels: np.ndarray, places: np.ndarray) -> np.ndarray:
 def washed(crop: np.ndarray, paper: float) -> np.ndarray:
     """[h, w] bool: the pixels of ``crop`` (uint8 BGR) a lamp's highlight washed out, and their
     neighbours: brighter than its ``paper`` level (:func:`paper_levels`) by WASHED_OVER_PAPER."""
-    darkest = crop.min(-1).astype(np.float32)
+    darkest = _darkest(crop)
     bright = (darkest >= WASHED_LEVEL) & (darkest > WASHED_OVER_PAPER * paper)
+    if not bright.any():  # the usual crop: nothing to dilate
+        return bright
     return cv2.dilate(bright.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+
+
+def _darkest(crop: np.ndarray) -> np.ndarray:
+    """[h, w]: each pixel's darkest channel (``min(-1)``, several times faster on a small crop)."""
+    return np.minimum(np.minimum(crop[..., 0], crop[..., 1]), crop[..., 2])
 
 
 def _normalised(images: np.ndarray) -> np.ndarray:
