@@ -436,10 +436,10 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
         doubting = ((faces.sure >= 0) & (faces.sure != cards) & (detector_cards < 0) & registered
                     & (probs[rows, cards] < FACES_OVER_DOUBT))
         cards = np.where(doubting, faces.sure, cards)
-        for read in (faces.sure, faces.sure if faces.objecting is None else faces.objecting):
-            for slot in np.flatnonzero((read >= 0) & (read != cards)):
-                return cards, boxes, (f"slot {slot}: the deck's own faces read {DETECTOR_CLASSES[read[slot]]}, the "
-                                      f"corner check reads {DETECTOR_CLASSES[cards[slot]]} ({probs[slot, cards[slot]]:.2f})")
+        for objection in (faces.sure,) if faces.objecting is None else (faces.sure, faces.objecting):
+            for slot in np.flatnonzero((objection >= 0) & (objection != cards)):
+                return cards, boxes, (f"slot {slot}: the deck's own faces read {DETECTOR_CLASSES[objection[slot]]}, "
+                                      f"the corner check reads {DETECTOR_CLASSES[cards[slot]]} ({probs[slot, cards[slot]]:.2f})")
         for slot in np.flatnonzero(confirmed & (faces.best != cards) & (probs[rows, cards] < alone)):
             return cards, boxes, (f"slot {slot}: the detector and the corner check read {DETECTOR_CLASSES[cards[slot]]} "
                                   f"({probs[slot, cards[slot]]:.2f} < {alone:.2f} to read it alone), the deck's own faces "

@@ -78,9 +78,10 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
     it accepted a wrong read (each named: deal, photo, slot, card read, card there), and why it refused
     first photos (``first_refusals``: :func:`problem_kind` -> count, most first). With ``highlights``,
     each first photo also has a lamp's highlight over the index of one or two of its slots
-    (:func:`highlight_points`, :func:`.optics.glare_over`); the nudged photos after it moved the camera off the lamp's reflection. Every reader sees the same photos,
-    and each deal's photos come from its own generator (``seed``, deal number), so a deal is the same
-    whichever other readers ran and however many photos they took."""
+    (:func:`highlight_points`, :func:`.optics.glare_over`); the nudged photos after it moved the
+    camera off the lamp's reflection. Every reader sees the same photos, and each deal's photos come
+    from its own generator (``seed``, deal number), so a deal is the same whichever other readers ran
+    and however many photos they took."""
     from services.core.cell import NUDGES
     from sim.photos import nudged_camera
     from services.core.decks import resolve_deck

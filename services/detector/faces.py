@@ -173,21 +173,18 @@ class FaceReader:
         search[slots] = SEARCH_PX
         return offsets, search
 
-    def _correlations(self, raw: np.ndarray, paper: float):
+    def _correlations(self, raw: np.ndarray, hidden: np.ndarray):
         """A slot's crop (``raw``) as [places, D] windows (every place the crop's margin leaves),
-        [places, h * w] which of their pixels a highlight left seen (None: all; :func:`washed` at
-        ``paper``), and [places, 104] their normalised correlations with each face both ways up, over
-        only the seen pixels."""
+        [places, h * w] which of their pixels are seen (None: all, where nothing is ``hidden``, [h, w]
+        bool), and [places, 104] their normalised correlations with each face both ways up, over only
+        the seen pixels."""
         h, w = self.part_hw
-        hidden = washed(raw, paper)
-        if not hidden.any():
-            crop = _high_pass(raw)
-            windows = np.lib.stride_tricks.sliding_window_view(crop, (h, w, 3)).reshape(-1, h * w * 3)
-            # the faces are zero-mean in each channel, so each window need not be: only its norm about its means
-            return windows, None, (windows @ self.parts.T) / _window_norms(crop, h, w)[:, None]
-        seen = (~hidden).astype(np.float32)
+        seen = (~hidden).astype(np.float32) if hidden.any() else None
         crop = _high_pass(raw, seen)
         windows = np.lib.stride_tricks.sliding_window_view(crop, (h, w, 3)).reshape(-1, h * w * 3)
+        if seen is None:
+            # the faces are zero-mean in each channel, so each window need not be: only its norm about its means
+            return windows, None, (windows @ self.parts.T) / _window_norms(crop, h, w)[:, None]
         seen_windows = np.lib.stride_tricks.sliding_window_view(seen, (h, w)).reshape(-1, h * w)
         norms = np.sqrt(np.maximum((seen_windows @ self.energies.T) * (windows * windows).sum(1)[:, None], 1e-12))
         return windows, seen_windows, (windows @ self.parts.T) / norms
@@ -204,7 +201,11 @@ class FaceReader:
     def read_crop(self, crop: np.ndarray, paper: float) -> tuple[int, float, float]:
         """The card a slot's ``crop`` shows, how far its correlation leads the next card's, and the
         two cards' pairwise contrast (:func:`_contrast`), over the pixels a highlight left (``paper``)."""
-        windows, seen, correlation = self._correlations(crop, paper)
+        return self._read(crop, washed(crop, paper))
+
+    def _read(self, crop: np.ndarray, hidden: np.ndarray) -> tuple[int, float, float]:
+        """:meth:`read_crop`, leaving out the ``hidden`` pixels ([h, w] bool)."""
+        windows, seen, correlation = self._correlations(crop, hidden)
         scores = correlation.max(0).reshape(-1, 2).max(1)  # [52]: each card's best place, either way up
         first, second = np.argsort(scores)[::-1][:2]
         (x1, t1, s1), (x2, t2, s2) = (self._best_match(windows, seen, correlation, card) for card in (first, second))
@@ -212,11 +213,16 @@ class FaceReader:
             return int(first), 0.0, 0.0
         return int(first), float(scores[first] - scores[second]), _contrast(x1, t1, x2, t2, s1 * s2)
 
+    @staticmethod
+    def _best_place(correlation: np.ndarray, card: int) -> tuple[int, int]:
+        """The window that matches ``card``'s face best, and whether the face is turned there (0 or 1)."""
+        return divmod(int(np.argmax(correlation[:, 2 * card:2 * card + 2])), 2)
+
     def _hidden_rival(self, correlation: np.ndarray, seen: np.ndarray, card: int) -> bool:
         """Whether some other card's face, the way up ``card``'s matched best, differs from ``card``'s
         mostly (HIDDEN_DIFFERENCE) where the best window's pixels are not ``seen``: a 3 whose middle pip
         a highlight washed out is a 2 there."""
-        place, turned = divmod(int(np.argmax(correlation[:, 2 * card:2 * card + 2])), 2)
+        place, turned = self._best_place(correlation, card)
         faces = self.parts[turned::2]  # [52, D]: every card the same way up
         difference = ((faces - faces[card]) ** 2).reshape(len(faces), -1, 3).sum(-1)  # [52, h * w]
         hidden = difference @ (1 - seen[place]) / np.maximum(difference.sum(1), 1e-12)
@@ -226,7 +232,7 @@ class FaceReader:
     def _best_match(self, windows: np.ndarray, seen, correlation: np.ndarray, card: int):
         """The window that matches ``card``'s face best, that face the right way up ([h, w, 3] each),
         and [h, w, 1] which of the window's pixels are seen."""
-        place, turned = divmod(int(np.argmax(correlation[:, 2 * card:2 * card + 2])), 2)
+        place, turned = self._best_place(correlation, card)
         shape = (*self.part_hw, 3)
         seen_there = np.ones((*self.part_hw, 1), np.float32) if seen is None else seen[place].reshape(*self.part_hw, 1)
         return windows[place].reshape(shape), self.parts[2 * card + turned].reshape(shape), seen_there
@@ -238,16 +244,17 @@ class FaceReader:
         offsets, search = self.offsets(centres, slots)
         crops = [self.crop(photo, offsets[slot], slot, search[slot]) for slot in range(13)]
         papers = paper_levels(np.array([paper_level(crop) for crop in crops]), self.index_pixels)
-        for slot in range(13):
-            card, lead, contrast = self.read_crop(crops[slot], papers[slot])
+        objecting = np.full(13, -1, np.int64)
+        for slot, (crop, paper) in enumerate(zip(crops, papers)):
+            hidden = washed(crop, paper)
+            card, lead, contrast = self._read(crop, hidden)
             best[slot] = card
             if lead >= SURE_LEAD:
                 sure[slot] = card
             if lead >= SURE_LEAD or (lead >= SECONDING_LEAD and contrast >= SECONDING_CONTRAST):
                 seconding[slot] = card
-        objecting = sure.copy()
-        for slot in np.flatnonzero([washed(crop, paper).any() for crop, paper in zip(crops, papers)]):
-            card, lead, _ = self.read_crop(crops[slot], np.inf)  # nothing washed: the whole crop matched
+            if hidden.any():  # the whole crop matched, highlight and all
+                card, lead, _ = self._read(crop, np.zeros_like(hidden))
             objecting[slot] = card if lead >= SURE_LEAD else -1
         return FaceReads(best, sure, seconding, objecting)
 
