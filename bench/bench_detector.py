@@ -235,7 +235,7 @@ def default_table(photos: int, seed: int) -> None:
     config = CellConfig()
     alone = replace(config, detector=replace(config.detector, corners="off"))
     readers = {"detector alone": RackReader(alone), "with the corner check": RackReader(config)}
-    rates = rack_read_rates(readers, photos, seed, config=config, light=False, progress=False)
+    rates = rack_read_rates(readers, photos, seed, config=config, light=False)
     for reader, r in rates.items():
         print(f"default table ({config.sim.deck}, {readers[reader].model.path.name}), {photos} twin "
               f"photos, {reader}: first photo {r['first_photo_rate']:.1%}, within 3 {r['within_3_rate']:.1%}, "
@@ -263,7 +263,7 @@ def rack_reads(rack_model: Model, photos: int, seed: int, decks_dir: Path, corne
     totals = {name: np.zeros(3) for name in readers}
     refusals = {name: Counter() for name in readers}
     for k, name in enumerate(HELD_OUT_DECKS):
-        rates = rack_read_rates(readers, per_deck, seed + k, deck=deck_spec(name, decks_dir), progress=False)
+        rates = rack_read_rates(readers, per_deck, seed + k, deck=deck_spec(name, decks_dir))
         for reader, r in rates.items():
             print(f"  twin rack photos of {name} ({per_deck}, random light), {reader}: first photo "
                   f"{r['first_photo_rate']:.1%}, within 3 {r['within_3_rate']:.1%}, wrong accepted {r['wrong_accepted']}"

@@ -86,7 +86,7 @@ def print_rack_reads(name: str, source: Path, report: dict, deck_dir: Path, phot
                "after, with the corner check": RackReader(swapped, Model(report["rack_onnx"])),
                "after, with the corner check and the enrolled faces (what poker-robot enrol loads)": RackReader(
                    replace(swapped, detector=replace(swapped.detector, deck=str(deck_dir))), Model(report["rack_onnx"]))}
-    rates = rack_read_rates(readers, photos, seed, deck=str(source), progress=False, highlights=highlights)
+    rates = rack_read_rates(readers, photos, seed, deck=str(source), highlights=highlights)
     kind = ", a highlight over one or two indices of each first photo" if highlights else ""
     for reader, rack in rates.items():
         print(f"  rack photos of {name} ({photos}{kind}), {reader}: first photo {rack['first_photo_rate']:.1%}, "

@@ -94,6 +94,8 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
     index_pixels = twin.geometry.slot_index_pixels(config.camera.intrinsics, index_centre_mm(faces))
     tallies = {name: {"first": 0, "within": 0, "wrong": 0, "times": [], "failures": [], "wrong_reads": [],
                      "first_refusals": Counter()} for name in readers}
+    if progress and len(readers) > 1:  # the progress line numbers them: long names would wrap it
+        print("readers: " + "; ".join(f"{n}. {name}" for n, name in enumerate(readers, 1)), file=sys.stderr)
     try:
         for k in range(photos):
             rng = np.random.default_rng([seed, k])
@@ -113,8 +115,8 @@ def rack_read_rates(readers: dict, photos: int, seed: int, attempts: int = 3, co
                 _score_deal(reader, shot, truth, attempts, tallies[name], k)
             if progress:
                 print(f"\rrack photos {k + 1}/{photos}: " + "; ".join(
-                    f"{n} first {t['first']}, within {attempts} {t['within']}, wrong {t['wrong']}"
-                    for n, t in tallies.items()), end="", file=sys.stderr, flush=True)
+                    f"{n}. first {t['first']}, within {attempts} {t['within']}, wrong {t['wrong']}"
+                    for n, t in enumerate(tallies.values(), 1)), end="", file=sys.stderr, flush=True)
     finally:
         twin.close()
     if progress:
