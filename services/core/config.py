@@ -168,8 +168,9 @@ RUNTIMES = ("onnxruntime", "opencv")  # the ONNX runtimes a model can run in
 class DetectorConfig:
     model: str = ""  # an ONNX file or a shipped model's name; empty: the shipped real-deck rack model (cards-decks-rack)
     # the detector's and the corner classifier's runtimes, "opencv" (DNN) or "onnxruntime": each the
-    # one bench/bench_detector.py measured faster on its own model on a 2-core CPU
-    runtime: str = "opencv"
+    # one bench/bench_detector.py measured faster on its own model on a 2-core CPU (the detector:
+    # ONNX Runtime in every run of sessions 28 and 37, OpenCV DNN in sessions 24-25; MODEL_CARD.md)
+    runtime: str = "onnxruntime"
     corner_runtime: str = "onnxruntime"
     confidence: Annotated[float, Range(0, 1, above=True)] = 0.1
     nms_iou: Annotated[float, Range(0, 1, above=True)] = 0.45

@@ -112,7 +112,7 @@ class Model:
     image's pixels with the project's class indices (DETECTOR_CLASSES order)."""
 
     def __init__(self, path: str | Path = "", names_file: str | Path | None = None,
-                 input_hw: tuple[int, int] | None = None, runtime: str = "opencv"):
+                 input_hw: tuple[int, int] | None = None, runtime: str = "onnxruntime"):
         path = existing(model_path(path) if path else SHIPPED_MODEL, "detector model")
         meta, sizes = read_metadata(path)
         graph_hw = next(iter(sizes.values()), None)
