@@ -208,9 +208,9 @@ class FaceReader:
         windows, seen, correlation = self._correlations(crop, hidden)
         scores = correlation.max(0).reshape(-1, 2).max(1)  # [52]: each card's best place, either way up
         first, second = np.argsort(scores)[::-1][:2]
-        (x1, t1, s1), (x2, t2, s2) = (self._best_match(windows, seen, correlation, card) for card in (first, second))
         if seen is not None and self._hidden_rival(correlation, seen, first):
             return int(first), 0.0, 0.0
+        (x1, t1, s1), (x2, t2, s2) = (self._best_match(windows, seen, correlation, card) for card in (first, second))
         return int(first), float(scores[first] - scores[second]), _contrast(x1, t1, x2, t2, s1 * s2)
 
     @staticmethod
