@@ -31,6 +31,7 @@ from services.detector.boxes import SHIPPED_BOXES, BoxClassifier, TwoStage
 from services.detector.dataset import load_dataset
 from services.detector.evaluation import evaluate_dataset, rack_read_rates
 from services.detector.inference import RUNTIMES, SHIPPED_DECKS_MODEL, SHIPPED_DECKS_RACK_MODEL, Model, read_metadata
+from services.detector.pips import PIPS_VIEW, SHIPPED_PIPS
 from services.detector.service import RackReader
 from services.detector.synthetic import write_yolo_dataset
 
@@ -115,6 +116,8 @@ def read_times(path: Path, photos: list[np.ndarray], runs: int = 60, other: str 
         readers[("other", "")] = RackReader(config, models[settings.runtime], CornerClassifier(other, settings.corner_runtime))
     blob = cv2.dnn.blobFromImage(np.zeros((*models[RUNTIMES[0]].input_hw, 3), np.uint8), 1 / 255.0, swapRB=True)
     crops = [np.zeros((13, *view.size_px[::-1], 3), np.uint8) for view in classifiers[RUNTIMES[0]].views]
+    pips = {r: CornerClassifier(SHIPPED_PIPS, r) for r in RUNTIMES}
+    pips_crops = [np.zeros((13, *PIPS_VIEW.size_px[::-1], 3), np.uint8)]
 
     def timed(step) -> float:
         t = time.perf_counter()
@@ -123,7 +126,8 @@ def read_times(path: Path, photos: list[np.ndarray], runs: int = 60, other: str 
 
     steps = {**{key: (lambda photo, r=reader: r.read(photo)[0]["ms"]) for key, reader in readers.items()},  # not its picture
              **{("bare", r): (lambda _, m=m: timed(lambda: m.net.run(blob))) for r, m in models.items()},
-             **{("corners", r): (lambda _, c=c: timed(lambda: c.probabilities(crops))) for r, c in classifiers.items()}}
+             **{("corners", r): (lambda _, c=c: timed(lambda: c.probabilities(crops))) for r, c in classifiers.items()},
+             **{("pips", r): (lambda _, c=c: timed(lambda: c.probabilities(pips_crops))) for r, c in pips.items()}}
     times: dict = {key: [] for key in steps}
     for run in range(runs):
         for key, step in steps.items():
@@ -201,6 +205,7 @@ def main() -> None:
         print("  without the check: " + ", ".join(f"{r} {ms:.1f}" for r, ms in t["alone"].items())
               + "; the detector's bare forward: " + ", ".join(f"{r} {ms:.1f}" for r, ms in t["bare"].items())
               + "; the classifier (every net) on 13 crops: " + ", ".join(f"{r} {ms:.1f}" for r, ms in t["corners"].items())
+              + "; the pips' witness on 13 crops: " + ", ".join(f"{r} {ms:.1f}" for r, ms in t["pips"].items())
               + (f"; checked by {Path(args.time_also).name} instead {t['other']['']:.1f}" if args.time_also else ""))
         print(f"the service's detect verb through Zenoh (decode, read, annotate, encode, write, publish): "
               f"{service_ms(photos[0]):.1f} ms p50 with {settings.runtime} / {settings.corner_runtime}")
@@ -245,20 +250,23 @@ def default_table(photos: int, seed: int) -> None:
 def rack_reads(rack_model: Model, photos: int, seed: int, decks_dir: Path, corners: str = "", also: str = "",
                boxes: str = "") -> None:
     """The held-out decks' rack reads by the detector alone, with the corner check, with the corner
-    check seconded by the box classifier ``boxes`` (the default read) and, where given, with
-    another classifier's check seconded alike; the same photos."""
+    check seconded by the box classifier ``boxes``, with the pips' witness of the suits as well
+    (the default read) and, where given, with another classifier's check seconded and witnessed
+    alike; the same photos."""
     config = CellConfig()
 
-    def checked(classifier: str, second_stage: str = "off") -> RackReader:
-        return RackReader(replace(config, detector=replace(config.detector, corners=classifier, boxes=second_stage)),
-                          rack_model)
+    def checked(classifier: str, second_stage: str = "off", pips: str = "off") -> RackReader:
+        return RackReader(replace(config, detector=replace(config.detector, corners=classifier, boxes=second_stage,
+                                                           pips=pips)), rack_model)
 
     readers = {"detector alone": checked("off"), "with the corner check": checked(corners)}
     if boxes:
-        readers[f"with the corner check seconded by the second stage ({Path(boxes).stem}; the default)"] = \
-            checked(corners, boxes)
+        readers[f"with the corner check seconded by the second stage ({Path(boxes).stem})"] = checked(corners, boxes)
+    readers[f"{'seconded and ' if boxes else ''}witnessed by the pips ({SHIPPED_PIPS.stem}; the default)"] = \
+        checked(corners, boxes or "off", config.detector.pips)
     if also:
-        readers[f"checked by {also}" + (" and seconded" if boxes else "")] = checked(also, boxes or "off")
+        readers[f"checked by {also}" + (" and seconded" if boxes else "") + " and witnessed"] = \
+            checked(also, boxes or "off", config.detector.pips)
     per_deck = max(1, photos // len(HELD_OUT_DECKS))
     totals = {name: np.zeros(3) for name in readers}
     refusals = {name: Counter() for name in readers}

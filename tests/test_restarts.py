@@ -149,9 +149,11 @@ def test_an_arm_killed_mid_get_card_on_the_modbus_cell_asks_a_person(tmp_path):
         arm.wait()
         procs.spawn("arm", config_path)
         # first the card is unknown while no arm answers (card_unknown); then the restarted arm refuses the cut op
-        assert wait_until(lambda: phase(client) == "waiting_for_person" and
-                          "cut in the middle" in client.state("conductor")["hold"]["reason"], 60, 0.1), \
-            client.state("conductor")
+        def held_for_the_cut() -> bool:  # one state read: the card_unknown hold may clear between two
+            state = client.state("conductor")
+            return state["phase"] == "waiting_for_person" and "cut in the middle" in (state["hold"] or {}).get("reason", "")
+
+        assert wait_until(held_for_the_cut, 60, 0.1), client.state("conductor")
         reason = client.state("conductor")["hold"]["reason"]
         assert f"get {SLOT}" in reason and "cut in the middle" in reason and all(a in reason for a in ANSWERS), reason
         seqs = [seq for seq, _ in emulator.executed]

@@ -58,6 +58,10 @@ VIEWS = {v.name: v for v in (
     # Half the pips show: its ranks count half (held-out crops: a 9 read as a 10 at 0.93 outvoted
     # the index; 2 of 2,600 then sure and wrong, none at half)
     View("face", (0.0, CARD_H / 2 + 3 - 26), (70.0, 52.0), (80, 60), rank_weight=0.5),
+    # the face view without the index column (from 13 mm left of the card's centre, right of every
+    # index of the shipped and held-out decks but spaced's 10): the big pips alone, read for their
+    # suit where the index's own sign is lost to glare or dark (MODEL_CARD.md, session 38)
+    View("pips", (11.0, CARD_H / 2 + 3 - 26), (48.0, 52.0), (56, 60)),
     # not on the rack: a square about a box the detector found in any photo, BOX_CONTEXT times the
     # box's longer side (boxes.py, the detector's second stage), at whatever scale the photo has
     View("box", (0.0, 0.0), (0.0, 0.0), (48, 48)),

@@ -29,6 +29,7 @@ from .decode import Detections
 from .faces import FaceReader
 from .filters import RackRead, assign_slots, in_bands, one_per_corner, read_rack
 from .inference import SHIPPED_DECKS_RACK_MODEL, Model
+from .pips import PipsReader, pips_path
 
 STRIP_MARGIN = 0.06  # of the photo's height, above and below each row's band: half an index and more
 
@@ -79,6 +80,8 @@ class RackReader:
         self.intrinsics = intrinsics
         self.faces = faces or (FaceReader(resolve_deck(settings.deck), geometry, intrinsics)
                                if settings.deck and self.corner_classifier else None)
+        self.pips = None if settings.pips == "off" or self.corner_classifier is None else PipsReader(
+            CornerClassifier(pips_path(settings.pips), settings.corner_runtime), geometry, intrinsics)
         self.strips = row_strips(self.bands, intrinsics.height)
 
     def detect(self, image: np.ndarray) -> Detections:
@@ -134,6 +137,8 @@ class RackReader:
                                          self.seconded, self.suit_alone, faces)
         if problem is None and settings.ink_check:
             problem = self._ink_problem(image, candidates, boxes, cards)
+        if problem is None and self.pips is not None:
+            problem = self.pips.objection(image, offset, cards, settings.pips_sure)
         if problem is None:  # each card in the detector's box, or the crop's where it found none
             read = Detections(np.zeros((13, 4), np.float32), probs[np.arange(13), cards], cards)
             seen = np.flatnonzero(boxes >= 0)
