@@ -62,17 +62,25 @@ def twin_rack_photo(seed: int, nudge=(0, 0, 0, 0, 0, 0), deck=None, racked: int 
         twin.close()
 
 
+def crop_offset(reader, candidates):
+    """The registration offset (camera pixels) ``reader``'s second look places every slot's crops
+    at: the geometry's places moved onto the detector's ``candidates``, one a corner."""
+    from services.detector.corners import registration
+    from services.detector.filters import assign_slots, one_per_corner
+
+    corners = one_per_corner(candidates)
+    return registration((corners.boxes[:, :2] + corners.boxes[:, 2:]) / 2, assign_slots(corners, reader.slot_pixels),
+                        reader.slot_pixels)
+
+
 def corner_read_parts(reader, photo):
     """What ``reader``'s second look decides a photo's read from: the detector's candidates in the
     rows' bands, their slots, and the corner classifier's [13, 52] probabilities of each slot's
     crops (registered on the detector's boxes, every net)."""
-    from services.detector.corners import registration
-    from services.detector.filters import assign_slots, in_bands, one_per_corner
+    from services.detector.filters import assign_slots, in_bands
 
     candidates = in_bands(reader.detect(photo), reader.bands)
     slots = assign_slots(candidates, reader.slot_pixels)
-    corners = one_per_corner(candidates)
-    offset = registration((corners.boxes[:, :2] + corners.boxes[:, 2:]) / 2, assign_slots(corners, reader.slot_pixels),
-                          reader.slot_pixels)
+    offset = crop_offset(reader, candidates)
     return candidates, slots, reader.corner_classifier.probabilities([view.crops(photo, offset) for view in reader.views])
 

@@ -18,7 +18,7 @@ from services.detector.pips import SHIPPED_PIPS, PipsReader, pips_objection, sui
 from services.detector.service import RackReader
 from sim.photos import nudged_camera
 from sim.twin import Twin
-from tests.conftest import twin_rack_photo
+from tests.conftest import crop_offset, twin_rack_photo
 
 
 def card_indices(*names: str) -> np.ndarray:
@@ -77,14 +77,9 @@ def test_the_shipped_pips_read_each_number_cards_suit_on_a_twin_rack_photo():
     assert reader.pips.classifier.path == SHIPPED_PIPS
     reply, _ = reader.read(photo)
     assert reply["ok"], reply["problem"]
-    from services.detector.corners import registration
-    from services.detector.filters import assign_slots, in_bands, one_per_corner
+    from services.detector.filters import in_bands
 
-    candidates = in_bands(reader.detect(photo), reader.bands)
-    corners = one_per_corner(candidates)
-    offset = registration((corners.boxes[:, :2] + corners.boxes[:, 2:]) / 2, assign_slots(corners, reader.slot_pixels),
-                          reader.slot_pixels)
-    suits = reader.pips.suits(photo, offset)
+    suits = reader.pips.suits(photo, crop_offset(reader, in_bands(reader.detect(photo), reader.bands)))
     numbers = [s for s, c in enumerate(map(str, cards)) if c[:-1] not in ("J", "Q", "K", "A")]
     assert [SUITS[int(suits[s].argmax())] for s in numbers] == [str(cards[s])[-1] for s in numbers]
 

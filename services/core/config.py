@@ -220,9 +220,9 @@ class DetectorConfig:
     # a slot read as a black suit is refused where its rank is inked as red as the photo's hearts
     # (corners.INK_GAP; off: false)
     ink_check: bool = True
-    # the big pips' witness of each number card's and ace's suit (services/detector/pips.py): a read
-    # whose suit the pips classifier reads as another at least ``pips_sure`` is refused, and the
-    # conductor takes another photo; "" = the shipped one (cards-pips), a path, or "off"
+    # the big pips' witness of each number card's suit (services/detector/pips.py; not of courts and
+    # aces): a read whose number card the pips classifier reads in another suit at least ``pips_sure``
+    # is refused, and the conductor takes another photo; "" = the shipped one (cards-pips), a path, or "off"
     pips: str = ""
     pips_sure: Fraction = 0.85
     # the deck the cell plays with, where it knows it: a deck folder (an enrolment's, or any in the
