@@ -9,12 +9,15 @@ import cv2
 import numpy as np
 import pytest
 
-from services.core.cards import DETECTOR_CLASSES, SUITS, parse_card
+from services.core.cards import DETECTOR_CLASSES, RANKS, SUITS, parse_card
 from services.core.config import CellConfig
 from services.core.decks import SHIPPED_DECKS, resolve_deck
 from services.core.errors import ConfigError
 from services.detector.corners import SHIPPED_CORNERS, CornerClassifier
-from services.detector.pips import SHIPPED_PIPS, PipsReader, pips_objection, suit_probabilities
+from services.core.optics import highlight
+from services.detector.filters import in_bands
+from services.detector.pips import (SHIPPED_PIPS, PipsReader, pips_objection, rank_objection, rank_probabilities,
+                                    suit_probabilities)
 from services.detector.service import RackReader
 from sim.photos import nudged_camera
 from sim.twin import Twin
@@ -40,6 +43,30 @@ def test_suit_probabilities_sum_each_suits_cards():
     suits = suit_probabilities(cards)
     assert suits[0] == pytest.approx([0.8 if s == "C" else 0.2 if s == "S" else 0.0 for s in SUITS])
     assert suits[1] == pytest.approx([0.25] * 4)
+
+
+def test_rank_probabilities_sum_each_ranks_cards():
+    cards = np.zeros((1, 52))
+    cards[0, card_indices("9C", "9H")] = 0.35
+    cards[0, DETECTOR_CLASSES.index("5C")] = 0.3
+    ranks = rank_probabilities(cards)[0]
+    assert ranks[RANKS.index("9")] == pytest.approx(0.7) and ranks[RANKS.index("5")] == pytest.approx(0.3)
+
+
+def test_a_card_read_alone_on_a_washed_rank_needs_its_pips_to_read_that_rank():
+    read = card_indices("5C", "KD", "9H")
+    ranks = np.zeros((3, len(RANKS)))
+    ranks[0, RANKS.index("9")], ranks[0, RANKS.index("5")] = 0.9, 0.1  # a 9's pips under a 5's washed index
+    ranks[1, RANKS.index("K")] = 1.0
+    ranks[2, RANKS.index("9")] = 0.6
+    none = np.zeros(3, bool)
+    assert rank_objection(read, ranks, none, 0.5) is None  # nothing read alone on a washed rank
+    assert rank_objection(read, ranks, np.array([True, False, False]), 0.5) == (
+        "slot 0: read 5C with its rank washed out and no index found, and its pips do not read a 5 (0.10 < 0.50)")
+    assert rank_objection(read, ranks, np.array([True, False, False]), 0.1) is None
+    assert rank_objection(read, ranks, np.array([False, False, True]), 0.5) is None  # its pips read its 9
+    assert rank_objection(read, ranks, np.array([False, True, False]), 0.5).startswith(
+        "slot 1: read KD with its rank washed out and no index found, and a court's or an ace's pips do not show its rank")
 
 
 def test_the_pips_refuse_a_number_card_whose_suit_they_surely_read_otherwise_never_a_court_or_an_ace():
@@ -77,9 +104,7 @@ def test_the_shipped_pips_read_each_number_cards_suit_on_a_twin_rack_photo():
     assert reader.pips.classifier.path == SHIPPED_PIPS
     reply, _ = reader.read(photo)
     assert reply["ok"], reply["problem"]
-    from services.detector.filters import in_bands
-
-    suits = reader.pips.suits(photo, crop_offset(reader, in_bands(reader.detect(photo), reader.bands)))
+    suits = suit_probabilities(reader.pips.cards(photo, crop_offset(reader, in_bands(reader.detect(photo), reader.bands))))
     numbers = [s for s, c in enumerate(map(str, cards)) if c[:-1] not in ("J", "Q", "K", "A")]
     assert [SUITS[int(suits[s].argmax())] for s in numbers] == [str(cards[s])[-1] for s in numbers]
 
@@ -109,3 +134,31 @@ def test_an_index_whose_suit_sign_lies_is_refused_by_the_pips(tmp_path):
     assert off["ok"] and off["cards"][1]["card"] == "2S"  # the index alone is believed
     on = RackReader(config).read(photo)[0]
     assert not on["ok"] and on["problem"].startswith("slot 1: read 2S, but its pips read as C")
+
+
+def test_a_highlight_over_a_rank_washes_it_out_and_the_pips_then_witness_a_card_read_alone_there():
+    """A lamp's highlight over slot 1's rank (a 5D): that slot's rank is washed out and the others'
+    are not; read alone there, a 9D is refused by its pips and the 5D is not; a court read alone
+    there is refused, as the pips of a court show no rank; read with its index found, no objection."""
+    photo, cards = twin_rack_photo(31)
+    assert [str(c) for c in cards[:5]] == ["9D", "5D", "7H", "8C", "JC"]
+    reader = RackReader(CellConfig())
+    offset = crop_offset(reader, in_bands(reader.detect(photo), reader.bands))
+    x, y = reader.slot_pixels[1] + offset
+    lit = highlight(photo, (int(x), int(y) - 12), (30, 20), 0, 1.0)
+    washed = reader.pips.washed_ranks(lit, offset)
+    assert washed[1] >= 0.5 and np.delete(washed, 1).max() < 0.05
+    assert reader.pips.washed_ranks(photo, offset).max() < 0.05
+    settings = reader.config.detector
+    read = card_indices(*map(str, cards))
+    alone = np.arange(13) == 1
+
+    def objection(card: str, alone_there=alone):
+        read[1] = DETECTOR_CLASSES.index(card)
+        return reader.pips.objection(lit, offset, read, settings.pips_sure, alone_there, settings.alone_washed,
+                                     settings.pips_rank_sure)
+
+    assert objection("5D") is None
+    assert objection("9D").startswith("slot 1: read 9D with its rank washed out and no index found, and its pips do not read a 9")
+    assert objection("QD").startswith("slot 1: read QD with its rank washed out")
+    assert objection("9D", np.zeros(13, bool)) is None  # the index found: the detector and the classifier read it
