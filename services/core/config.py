@@ -228,7 +228,8 @@ class DetectorConfig:
     # and the rank of a card the corner classifier read alone where the detector found no index: where a
     # lamp's highlight washed out at least ``alone_washed`` of its rank (the index crop's upper half), its
     # pips must read its rank at least ``pips_rank_sure`` (a court's or an ace's cannot: refused), else the
-    # conductor takes another photo (the index nets read a washed-out nicu 9C as 5C at 0.96)
+    # conductor takes another photo (the index nets read a washed-out nicu 9C as 5C at 0.96); where the cell
+    # knows its deck, its faces at their bar to second the card witness it instead
     alone_washed: Fraction = 0.25
     pips_rank_sure: Fraction = 0.5
     # the deck the cell plays with, where it knows it: a deck folder (an enrolment's, or any in the

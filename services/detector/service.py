@@ -138,7 +138,10 @@ class RackReader:
         if problem is None and settings.ink_check:
             problem = self._ink_problem(image, candidates, boxes, cards)
         if problem is None and self.pips is not None:
-            problem = self.pips.objection(image, offset, cards, settings.pips_sure, boxes < 0, settings.alone_washed,
+            alone = boxes < 0
+            if faces is not None:  # the deck's own faces, at their bar to second, witness the card they match
+                alone &= faces.seconding != cards
+            problem = self.pips.objection(image, offset, cards, settings.pips_sure, alone, settings.alone_washed,
                                           settings.pips_rank_sure)
         if problem is None:  # each card in the detector's box, or the crop's where it found none
             read = Detections(np.zeros((13, 4), np.float32), probs[np.arange(13), cards], cards)
