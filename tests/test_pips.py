@@ -13,8 +13,8 @@ from services.core.cards import DETECTOR_CLASSES, RANKS, SUITS, parse_card
 from services.core.config import CellConfig
 from services.core.decks import SHIPPED_DECKS, resolve_deck
 from services.core.errors import ConfigError
-from services.detector.corners import SHIPPED_CORNERS, CornerClassifier
 from services.core.optics import highlight
+from services.detector.corners import SHIPPED_CORNERS, CornerClassifier
 from services.detector.filters import in_bands
 from services.detector.pips import (SHIPPED_PIPS, PipsReader, pips_objection, rank_objection, rank_probabilities,
                                     suit_probabilities)

@@ -114,10 +114,10 @@ def rank_objection(cards: np.ndarray, ranks: np.ndarray, doubted: np.ndarray, su
     cannot witness it; None: nothing."""
     for slot in np.flatnonzero(doubted):
         card = DETECTOR_CLASSES[cards[slot]]
+        read = f"slot {slot}: read {card} with its rank washed out and no index found, and"
         if not WITNESSED[cards[slot]]:
-            return f"slot {slot}: read {card} with its rank washed out and no index found, and a court's or an ace's pips do not show its rank"
+            return f"{read} a court's or an ace's pips do not show its rank"
         p = ranks[slot, _RANK_OF[cards[slot]]]
         if p < sure:
-            return (f"slot {slot}: read {card} with its rank washed out and no index found, and its pips do not read a "
-                    f"{card[:-1]} ({p:.2f} < {sure:.2f})")
+            return f"{read} its pips do not read a {card[:-1]} ({p:.2f} < {sure:.2f})"
     return None
