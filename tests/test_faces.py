@@ -3,8 +3,9 @@ own faces, either way up; a card the nets and the detector agree on is refused w
 read another surely, a slot whose index no one found is read where the faces and the classifier
 agree, and the faces and the detector together outvote a classifier that gives their card more than
 it may give the detector's card to read its own alone. Where no index was found, the faces outvote a
-classifier in doubt; where the faces match another card best, an agreement needs the classifier sure
-enough to read alone."""
+classifier in doubt; where the faces match another card best, and it disputes the agreed card (it leads
+it, or matches better where the two faces differ), an agreement needs the classifier sure enough to read
+alone."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -18,7 +19,7 @@ from services.core.cards import DETECTOR_CLASSES, parse_card
 from services.core.cell import Geometry
 from services.core.config import CellConfig
 from services.core.decks import Deck, DeckError, Face, resolve_deck
-from services.detector.faces import (SURE_LEAD, WIDE_SEARCH_PX, FaceReader, FaceReads, _contrast, paper_level,
+from services.detector.faces import (SECONDING_LEAD, SURE_LEAD, WIDE_SEARCH_PX, FaceReader, FaceReads, _contrast, paper_level,
                                      paper_levels, washed)
 from services.detector.service import RackReader
 from tests.conftest import corner_read_parts, twin_rack_photo
@@ -83,6 +84,39 @@ def _a_two_that_is_a_three_without_its_middle_pip(deck: Deck) -> Deck:
     pip = cv2.dilate((labels == middle).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     image[pip] = np.median(image[(ink == 0) & (three.alpha > 0)], axis=0)
     return replace(deck, faces={**deck.faces, parse_card("2D"): replace(three, image=image)})
+
+
+def _a_queen_of_spades_that_is_the_queen_of_clubs_but_for_its_indices(deck: Deck) -> Deck:
+    """``deck`` with its QS's face the QC's, the QS's own indices pasted over the QC's: two faces that
+    differ only in two small suit signs, as a nicu QC and QS differ in little more than their colours."""
+    club, spade = deck.face(parse_card("QC")), deck.face(parse_card("QS"))
+    image = club.image.copy()
+    for x1, y1, x2, y2 in (tuple(map(int, box)) for box in spade.boxes):
+        image[y1:y2, x1:x2] = spade.image[y1:y2, x1:x2]
+    return replace(deck, faces={**deck.faces, parse_card("QS"): replace(club, image=image, boxes=spade.boxes)})
+
+
+def test_the_faces_best_disputes_another_card_only_where_it_leads_or_matches_better_where_the_two_differ():
+    config = CellConfig()
+    deck = _a_queen_of_spades_that_is_the_queen_of_clubs_but_for_its_indices(resolve_deck("knoll"))
+    reader = FaceReader(deck, Geometry(config.cell), config.camera.intrinsics)
+    for seed, queen, other in ((32, "QC", "QS"), (43, "QS", "QC")):
+        photo, truth = _lit_photo(seed, deck)
+        slot = int(np.flatnonzero(truth == DETECTOR_CLASSES.index(queen))[0])
+        offsets, search = reader.offsets(reader.index_pixels, np.arange(13))
+        crop = reader.crop(photo, offsets[slot], slot, search[slot])
+        windows, seen, correlation = reader._correlations(crop, washed(crop, paper_level(crop)))
+        scores = correlation.max(0).reshape(-1, 2).max(1)
+        best, rival = truth[slot], DETECTOR_CLASSES.index(other)
+        assert scores.argmax() == best and scores[best] - scores[rival] < SECONDING_LEAD  # the whole faces barely tell
+        assert reader._disputes(windows, seen, correlation, scores, best, rival)  # the suit signs do
+        assert not reader._disputes(windows, seen, correlation, scores, rival, best)  # a best so led would not
+        boxes = reader.index_pixels, np.arange(13)
+        assert not reader.reads(photo, *boxes, against=truth).disputed.any()
+        misread = truth.copy()
+        misread[slot] = rival
+        reads = reader.reads(photo, *boxes, against=misread)
+        assert np.flatnonzero(reads.disputed).tolist() == [slot] and reads.best[slot] == best
 
 
 def test_a_highlight_over_a_threes_middle_pip_leaves_the_faces_unsure_where_they_read_a_two_before():
@@ -171,6 +205,11 @@ def test_the_faces_refuse_a_sure_agreement_on_another_card_read_an_index_the_det
         f"slot 4: the detector and the corner check read {DETECTOR_CLASSES[truth[4]]} (0.90 < 0.97 to read it alone), "
         f"the deck's own faces match {DETECTOR_CLASSES[other[4]]} best")
     assert arbitrate(candidates, slots, unsure_agreement, 0.5, alone=0.97, faces=FaceReads(truth, unsure, unsure))[2] is None
+    # ... unless their best does not dispute the classifier's card (it barely leads, and matches worse where the two differ)
+    undisputed = FaceReads(other, unsure, unsure, None, np.zeros(13, bool))
+    assert arbitrate(candidates, slots, unsure_agreement, 0.5, alone=0.97, faces=undisputed)[2] is None
+    assert arbitrate(candidates, slots, unsure_agreement, 0.5, alone=0.97, faces=replace(undisputed, disputed=other != truth))[2] == (
+        arbitrate(candidates, slots, unsure_agreement, 0.5, alone=0.97, faces=FaceReads(other, unsure, unsure))[2])
     seen = np.flatnonzero(slots != 3)  # the detector found no index at slot 3
     unseen = candidates.take(seen), slots[seen], probs, 0.5
     assert arbitrate(*unseen)[2] == "slot 3: no corner index found"

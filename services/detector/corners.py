@@ -425,8 +425,8 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
     classifier that gives it more than ``veto``, and sure faces read theirs against a classifier less
     sure of its own than FACES_OVER_DOUBT, never against a surer one (sure faces read a bellot 10S as 8S
     against a classifier at 0.79); and a card the detector and
-    the classifier agree on, where the faces match another best, needs the classifier at ``alone``
-    (MODEL_CARD.md, sessions 26-27)."""
+    the classifier agree on, where the faces match another best that disputes it (``faces.disputed``),
+    needs the classifier at ``alone`` (MODEL_CARD.md, sessions 26-27 and 40)."""
     cards, (boxes, detector_cards) = probs.argmax(1), slot_boxes(candidates, slots)
     registered = len(np.unique(slots)) >= REGISTERED_SLOTS
     confirmed = agreed(probs, detector_cards, sure)
@@ -444,7 +444,8 @@ def arbitrate(candidates: Detections, slots: np.ndarray, probs: np.ndarray, sure
             for slot in np.flatnonzero((objection >= 0) & (objection != cards)):
                 return cards, boxes, (f"slot {slot}: the deck's own faces read {DETECTOR_CLASSES[objection[slot]]}, "
                                       f"the corner check reads {DETECTOR_CLASSES[cards[slot]]} ({probs[slot, cards[slot]]:.2f})")
-        for slot in np.flatnonzero(confirmed & (faces.best != cards) & (probs[rows, cards] < alone)):
+        disputed = faces.best != cards if faces.disputed is None else faces.disputed & (faces.best != cards)
+        for slot in np.flatnonzero(confirmed & disputed & (probs[rows, cards] < alone)):
             return cards, boxes, (f"slot {slot}: the detector and the corner check read {DETECTOR_CLASSES[cards[slot]]} "
                                   f"({probs[slot, cards[slot]]:.2f} < {alone:.2f} to read it alone), the deck's own faces "
                                   f"match {DETECTOR_CLASSES[faces.best[slot]]} best")

@@ -59,6 +59,9 @@ PAPER_FIT, PAPER_OUTLIERS = 0.08, 5
 # a highlight hides too much of a read where some other card's face differs from the best card's
 # mostly (this share of the difference or more) under it: their lead is then no lead
 HIDDEN_DIFFERENCE = 0.5
+# the faces' best card disputes another reader's card where, over the pixels where the two faces differ
+# most (:func:`_contrast`), it matches at least this much better, or leads it by SECONDING_LEAD
+DISPUTE_CONTRAST = 0.0
 
 
 def _high_pass(image: np.ndarray, seen: np.ndarray | None = None) -> np.ndarray:
@@ -201,17 +204,31 @@ class FaceReader:
     def read_crop(self, crop: np.ndarray, paper: float) -> tuple[int, float, float]:
         """The card a slot's ``crop`` shows, how far its correlation leads the next card's, and the
         two cards' pairwise contrast (:func:`_contrast`), over the pixels a highlight left (``paper``)."""
-        return self._read(crop, washed(crop, paper))
+        return self._read(crop, washed(crop, paper))[:3]
 
-    def _read(self, crop: np.ndarray, hidden: np.ndarray) -> tuple[int, float, float]:
-        """:meth:`read_crop`, leaving out the ``hidden`` pixels ([h, w] bool)."""
+    def _read(self, crop: np.ndarray, hidden: np.ndarray, against: int = -1) -> tuple[int, float, float, bool]:
+        """:meth:`read_crop`, leaving out the ``hidden`` pixels ([h, w] bool), and whether the best
+        card disputes card ``against`` (:meth:`_disputes`; False where it is that card, or none is given)."""
         windows, seen, correlation = self._correlations(crop, hidden)
         scores = correlation.max(0).reshape(-1, 2).max(1)  # [52]: each card's best place, either way up
         first, second = np.argsort(scores)[::-1][:2]
+        disputes = 0 <= against != first and self._disputes(windows, seen, correlation, scores, int(first), against)
         if seen is not None and self._hidden_rival(correlation, seen, first):
-            return int(first), 0.0, 0.0
+            return int(first), 0.0, 0.0, disputes
+        return int(first), float(scores[first] - scores[second]), self._pair_contrast(windows, seen, correlation, first, second), disputes
+
+    def _pair_contrast(self, windows: np.ndarray, seen, correlation: np.ndarray, first: int, second: int) -> float:
+        """:func:`_contrast` of the two cards' best matches."""
         (x1, t1, s1), (x2, t2, s2) = (self._best_match(windows, seen, correlation, card) for card in (first, second))
-        return int(first), float(scores[first] - scores[second]), _contrast(x1, t1, x2, t2, s1 * s2)
+        return _contrast(x1, t1, x2, t2, s1 * s2)
+
+    def _disputes(self, windows: np.ndarray, seen, correlation: np.ndarray, scores: np.ndarray, best: int, card: int) -> bool:
+        """Whether the best card's lead over ``card`` means anything: it leads by SECONDING_LEAD, or
+        the crop matches it better where the two faces differ most (DISPUTE_CONTRAST). A nicu QC and
+        QS differ in their picture's colours and two small suit signs: a plain QC matched QS best by
+        0.007, and QC by 0.17 better where the two differ."""
+        return bool(scores[best] - scores[card] >= SECONDING_LEAD
+                    or self._pair_contrast(windows, seen, correlation, best, card) >= DISPUTE_CONTRAST)
 
     @staticmethod
     def _best_place(correlation: np.ndarray, card: int) -> tuple[int, int]:
@@ -237,26 +254,29 @@ class FaceReader:
         seen_there = np.ones((*self.part_hw, 1), np.float32) if seen is None else seen[place].reshape(*self.part_hw, 1)
         return windows[place].reshape(shape), self.parts[2 * card + turned].reshape(shape), seen_there
 
-    def reads(self, photo: np.ndarray, centres: np.ndarray, slots: np.ndarray) -> FaceReads:
-        """Per slot the card the faces read, at each bar; each face looked for about where the
+    def reads(self, photo: np.ndarray, centres: np.ndarray, slots: np.ndarray, against: np.ndarray | None = None) -> FaceReads:
+        """Per slot the card the faces read, at each bar, and whether their best disputes the card
+        ``against`` it ([13], the classifier's; :meth:`_disputes`); each face looked for about where the
         detector's index boxes (``centres``, one a slot, at ``slots``) put its card (:meth:`offsets`)."""
         best, sure, seconding = (np.full(13, -1, np.int64) for _ in range(3))
+        disputed = np.zeros(13, bool)
+        against = np.full(13, -1) if against is None else against
         offsets, search = self.offsets(centres, slots)
         crops = [self.crop(photo, offsets[slot], slot, search[slot]) for slot in range(13)]
         papers = paper_levels(np.array([paper_level(crop) for crop in crops]), self.index_pixels)
         objecting = np.full(13, -1, np.int64)
         for slot, (crop, paper) in enumerate(zip(crops, papers)):
             hidden = washed(crop, paper)
-            card, lead, contrast = self._read(crop, hidden)
+            card, lead, contrast, disputed[slot] = self._read(crop, hidden, int(against[slot]))
             best[slot] = card
             if lead >= SURE_LEAD:
                 sure[slot] = card
             if lead >= SURE_LEAD or (lead >= SECONDING_LEAD and contrast >= SECONDING_CONTRAST):
                 seconding[slot] = card
             if hidden.any():  # the whole crop matched, highlight and all
-                card, lead, _ = self._read(crop, np.zeros_like(hidden))
+                card, lead, _, _ = self._read(crop, np.zeros_like(hidden))
             objecting[slot] = card if lead >= SURE_LEAD else -1
-        return FaceReads(best, sure, seconding, objecting)
+        return FaceReads(best, sure, seconding, objecting, disputed)
 
 
 @dataclass(frozen=True)
@@ -265,11 +285,13 @@ class FaceReads:
     sure enough, else -1: ``sure``, at the bar to stand against the other readers (SURE_LEAD), and
     ``seconding``, at the bar to agree with one of them (SECONDING_LEAD and SECONDING_CONTRAST, or
     SURE_LEAD); ``objecting``, the card they are sure of matched over the whole crop, highlight and
-    all (-1 where not sure; None: ``sure``): no read, but a read against it is refused."""
+    all (-1 where not sure; None: ``sure``): no read, but a read against it is refused; ``disputed``,
+    [13] bool, where ``best`` disputes the card the faces were asked about (None: wherever it is another)."""
     best: np.ndarray
     sure: np.ndarray
     seconding: np.ndarray
     objecting: np.ndarray | None = None
+    disputed: np.ndarray | None = None
 
 
 def _masked_correlation(x: np.ndarray, t: np.ndarray, mask: np.ndarray) -> float:

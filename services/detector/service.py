@@ -131,7 +131,7 @@ class RackReader:
         if len(contested) and settings.corner_zooms:  # a second look at the slots the detector does not confirm
             probs[contested] = zoomed_looks(self.corner_classifier, self.views, image, offset, contested,
                                             {name: p[contested] for name, p in products.items()}, settings.corner_zooms)
-        faces = None if self.faces is None else self.faces.reads(image, centres, corner_slots)
+        faces = None if self.faces is None else self.faces.reads(image, centres, corner_slots, probs.argmax(1))
         cards, boxes, problem = arbitrate(candidates, slots, probs, settings.corner_sure, self.corner_alone,
                                          settings.corner_veto, self._seconds(image, candidates, slot_box, detector_cards, probs),
                                          self.seconded, self.suit_alone, faces)
