@@ -13,7 +13,7 @@ import pytest
 from services.core import optics
 from services.core.cards import DETECTOR_CLASSES, full_deck, parse_card
 from services.core.config import ConfigError, load_config
-from services.core.decks import (SHIPPED_DECKS, DeckError, drawn_deck, find_index_box, find_index_boxes,
+from services.core.decks import (SHIPPED_DECKS, DeckError, _lost_top, drawn_deck, find_index_box, find_index_boxes,
                                  load_deck_folder, resolve_deck, shipped_deck_names)
 from services.detector.dataset import load_dataset
 from services.detector.synthetic import _Canvas, write_yolo_dataset
@@ -86,6 +86,23 @@ def test_an_index_merged_with_the_picture_under_it_is_taken_back_to_its_peers():
     untouched = [c for c in full_deck() if c != card]
     assert np.mean([iou(found[c], deck.face(c).boxes[0]) for c in untouched]) >= \
         np.mean([iou(find_index_box(*faces[c]), deck.face(c).boxes[0]) for c in untouched])
+
+
+def test_a_top_that_lost_its_glyphs_apex_climbs_the_ink_above_it_and_a_rank_printed_lower_keeps_its_own():
+    """A photographed red 4's thin apex can break off its glyph and go uncounted (bellot's enrolled
+    4D and 4H lost 5 and 2 px of their tops); the rows of ink above such a top take it back up to
+    the glyph's own top, never past it. knoll prints its 10H lower than its other 10s, paper above."""
+    deck = resolve_deck("knoll")
+    four, ten = (deck.face(parse_card(card)) for card in ("4H", "10H"))
+    found = find_index_box(four.image, four.alpha)
+    lowered = (found[0], found[1] + 5, found[2], found[3])
+    for peers_top in (found[1], found[1] - 4):
+        assert _lost_top(four.image, four.alpha, lowered, peers_top) == found[1]
+    own = find_index_box(ten.image, ten.alpha)
+    tens = [find_index_box(deck.face(parse_card(c)).image, deck.face(parse_card(c)).alpha)[1] for c in ("10C", "10D", "10S")]
+    assert own[1] - np.median(tens) >= 3 and _lost_top(ten.image, ten.alpha, own, float(np.median(tens))) == own[1]
+    faces = {card: (deck.face(card).image, deck.face(card).alpha) for card in full_deck()}
+    assert find_index_boxes(faces)[parse_card("10H")][1] == own[1]
 
 
 def test_boxes_come_from_the_finder_when_index_json_has_none(tmp_path):

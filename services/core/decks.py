@@ -96,6 +96,7 @@ def _paper_colour(image: np.ndarray, alpha: np.ndarray) -> np.ndarray:
 
 
 ROUNDED_CORNER = 0.12  # of the card's width: the largest corner radius printed decks have
+INK_LEVEL = 70  # how far (the largest channel's difference) a pixel of ink is from the paper colour
 
 
 def _ink(image: np.ndarray, alpha: np.ndarray) -> np.ndarray:
@@ -105,7 +106,7 @@ def _ink(image: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     zh, zw = int(0.45 * h), int(0.34 * w)
     paper = _paper_colour(image, alpha)
     diff = np.abs(image[:zh, :zw].astype(np.int32) - paper).max(2)
-    ink = ((diff > 70) & (alpha[:zh, :zw] > 127)).astype(np.uint8)
+    ink = ((diff > INK_LEVEL) & (alpha[:zh, :zw] > 127)).astype(np.uint8)
     ink &= ~_frame_lines(ink)  # a suit sign touching a printed frame would go with the frame
     inside = cv2.copyMakeBorder((alpha > 127).astype(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     band = max(2.5, 0.03 * w)
@@ -157,8 +158,27 @@ def find_index_box(image: np.ndarray, alpha: np.ndarray) -> Box | None:
         return None
     (rank, suit), (h, w) = glyphs, alpha.shape
     x1, y1, x2, y2 = rank if suit is None else (min(rank[0], suit[0]), rank[1], max(rank[2], suit[2]), suit[3])
-    m = 2 if w >= 150 else 1
+    m = _margin(w)
     return float(max(0, x1 - m)), float(max(0, y1 - m)), float(min(w, x2 + m)), float(min(h, y2 + m))
+
+
+def _margin(width: int) -> int:
+    """The pixels a found index box leaves about its glyphs on a face ``width`` pixels wide."""
+    return 2 if width >= 150 else 1
+
+
+def _lost_top(image: np.ndarray, alpha: np.ndarray, box, peers_top: float) -> float:
+    """``box``'s top raised over the rows of ink that run on from its glyph's top up towards
+    ``peers_top`` (a box top), within its columns: a stroke the photo broke off the glyph (the
+    thin apex of a red 4) is a blob of its own, too small to count; a deck that prints a rank
+    lower than its peers has paper there, and its top stays."""
+    m = _margin(alpha.shape[1])
+    x1, y1, x2 = int(box[0]) + m, int(box[1]) + m, int(box[2]) - m
+    paper = _paper_colour(image, alpha)
+    top = y1
+    while top - 1 >= peers_top + m and (np.abs(image[top - 1, x1:x2].astype(np.int32) - paper).max(1) > INK_LEVEL).sum() >= 2:
+        top -= 1
+    return float(top - m) if top < y1 else float(box[1])
 
 
 # An edge of a found box that fewer than two of its peers share within this share of the deck's
@@ -168,6 +188,12 @@ def find_index_box(image: np.ndarray, alpha: np.ndarray) -> Box | None:
 # at their own size, boxes agreeing with index.json (IoU 0.7) 95.3 -> 96.6 %. At 0.05 and 0.04 some
 # decks' right boxes moved off.
 PEER_TOLERANCE = 0.08
+# ... and a top edge more than this share of it (at least a pixel) below both the median top of its
+# rank's other suits and that of its suit's other cards of its kind is raised over the ink above it
+# (:func:`_lost_top`): the thin apex of a red 4, photographed and rectified, broke off its glyph, and
+# bellot's enrolled 4D and 4H lost 5 and 2 px of their boxes' tops. knoll prints its 10H 4 px below its
+# other 10s and 2 px below its other hearts, with paper above it
+LOST_TOP = 0.02
 COURTS = ("J", "Q", "K")
 
 
@@ -184,7 +210,8 @@ def find_index_boxes(faces: dict[Card, tuple[np.ndarray, np.ndarray]]) -> dict[C
     if len(cards) < 3:
         return first
     boxes = np.array([first[card] for card in cards], np.float64)
-    tolerance = max(2.0, PEER_TOLERANCE * float(np.median(boxes[:, 3] - boxes[:, 1])))
+    index_height = float(np.median(boxes[:, 3] - boxes[:, 1]))
+    tolerance = max(2.0, PEER_TOLERANCE * index_height)
     ranks = np.array([card.rank for card in cards])
     suits = np.array([card.suit for card in cards])
     court = np.array([card.rank_text in COURTS for card in cards])
@@ -200,6 +227,11 @@ def find_index_boxes(faces: dict[Card, tuple[np.ndarray, np.ndarray]]) -> dict[C
             if max(int(np.sum(near & group)) for group in peers) < 2 and kind.sum() >= 2:
                 source = rank if edge == 2 and rank.sum() >= 2 else kind
                 box[edge] = float(np.median(boxes[source, edge]))
+        suit = (suits == suits[i]) & kind
+        if rank.sum() >= 2 and suit.sum() >= 2:  # a top below both its rank's and its suit's may have lost a stroke
+            top = max(float(np.median(boxes[rank, 1])), float(np.median(boxes[suit, 1])))
+            if box[1] - top > max(1.0, LOST_TOP * index_height):
+                box[1] = _lost_top(*faces[card], box, top)
         out[card] = tuple(float(v) for v in box)
     return out
 
