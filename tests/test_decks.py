@@ -13,8 +13,8 @@ import pytest
 from services.core import optics
 from services.core.cards import DETECTOR_CLASSES, full_deck, parse_card
 from services.core.config import ConfigError, load_config
-from services.core.decks import (SHIPPED_DECKS, DeckError, _lost_top, drawn_deck, find_index_box, find_index_boxes,
-                                 load_deck_folder, resolve_deck, shipped_deck_names)
+from services.core.decks import (FACE_PX, SHIPPED_DECKS, DeckError, _below, _lost_top, drawn_deck, find_index_box,
+                                 find_index_boxes, find_index_glyphs, load_deck_folder, resolve_deck, shipped_deck_names)
 from services.detector.dataset import load_dataset
 from services.detector.synthetic import _Canvas, write_yolo_dataset
 from tests.conftest import ROOT
@@ -86,6 +86,34 @@ def test_an_index_merged_with_the_picture_under_it_is_taken_back_to_its_peers():
     untouched = [c for c in full_deck() if c != card]
     assert np.mean([iou(found[c], deck.face(c).boxes[0]) for c in untouched]) >= \
         np.mean([iou(find_index_box(*faces[c]), deck.face(c).boxes[0]) for c in untouched])
+
+
+def test_a_left_edge_that_took_the_cards_edge_shade_goes_back_to_its_peers():
+    """A shade along an enrolled face's left edge can join its glyph (bellot's KD 4 px too far
+    left): an edge left of both its rank's and its suit's medians by more than SNUG_LEFT of the index
+    height, too little for the peer check, goes back to them. No other card's box moves."""
+    deck = resolve_deck(str(SHARED_DECKS / "spider"))
+    faces = {card: (cv2.resize(deck.face(card).image, FACE_PX, interpolation=cv2.INTER_AREA),
+                    cv2.resize(deck.face(card).alpha, FACE_PX, interpolation=cv2.INTER_AREA)) for card in full_deck()}
+    clean = find_index_boxes(faces)
+    card = parse_card("4C")
+    shaded = faces[card][0].copy()
+    (x1, y1, _, y2), _ = find_index_glyphs(*faces[card])
+    cv2.rectangle(shaded, (x1 - 5, (y1 + y2) // 2), (x1 + 3, (y1 + y2) // 2 + 2), (40, 40, 40), -1)
+    assert find_index_box(shaded, faces[card][1])[0] <= clean[card][0] - 5  # the glyph took the shade
+    found = find_index_boxes({**faces, card: (shaded, faces[card][1])})
+    assert abs(found[card][0] - clean[card][0]) <= 1
+    assert all(found[c] == clean[c] for c in full_deck() if c != card)
+
+
+def test_the_pieces_of_a_suit_sign_join_it_on_its_own_rows():
+    """bellot's enrolled KC: a piece of the picture touched the club's foot by a row, and a second
+    piece beside that one, under the first's rows, took the box's right edge 5 px out."""
+    rank, sign = (9, 5, 41, 55), (10, 62, 31, 87)
+    touching, beside = (23, 86, 31, 103), (38, 87, 46, 102)
+    assert _below(rank, [sign, touching, beside])[2] == sign[2]
+    half = (10, 70, 31, 80)  # a sign printed in two pieces side by side joins whole
+    assert _below(rank, [sign, (32, 64, 40, 85)]) == (10, 62, 40, 87) and _below(rank, [sign, half]) == sign
 
 
 def test_a_top_that_lost_its_glyphs_apex_climbs_the_ink_above_it_and_a_rank_printed_lower_keeps_its_own():

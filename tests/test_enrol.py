@@ -14,7 +14,7 @@ import pytest
 from services.core.cards import full_deck, parse_cards
 from services.core.config import CellConfig
 from services.core.decks import DeckError, load_deck_folder, resolve_deck
-from services.core.decks import FACE_PX
+from services.core.decks import FACE_PX, even_light, face_mask, find_index_box
 from services.detector.enrol import (corner_error, enrol_photos, extract_faces, face_corner_errors, index_box_errors,
                                      orient_deck, rectify)
 from sim.photos import table_photo, write_card_photos
@@ -70,6 +70,31 @@ def test_a_deck_with_a_bold_index_under_uneven_light_is_enrolled(tmp_path):
     # finder took the frame with the suit, or the table's corner for the rank (127 px median, 3.9 now)
     errors = index_box_errors(tmp_path / "deck", SHARED_DECKS / "nicu")
     assert errors["KC"] <= 5.0 and np.median(list(errors.values())) <= 5.0, sorted(errors.items(), key=lambda e: -e[1])[:8]
+
+
+def test_a_soft_shadow_across_a_face_is_taken_off_with_the_light():
+    """A phone photo's shadow (a hand) darkened the lower two thirds of spider's enrolled 5D by half:
+    the paper plane left it in the face, whose corner's paper colour came out the shadow's grey, and
+    the index finder boxed the white paper above it as ink (8 px off). Each face of knoll here lies
+    under a light falling across it and the half of them under such a shadow."""
+    deck = resolve_deck("knoll")
+    y, x = np.mgrid[:FACE_PX[1], :FACE_PX[0]].astype(np.float32)
+    ramp = 0.75 + 0.25 * x / FACE_PX[0]
+    edge = cv2.GaussianBlur((y > 0.3 * FACE_PX[1]).astype(np.float32), (0, 0), 8)
+    clean, lit = {}, {}
+    for k, card in enumerate(full_deck()[:12]):
+        face = cv2.resize(deck.face(card).image, FACE_PX, interpolation=cv2.INTER_AREA)
+        shade = ramp * (1 - 0.5 * edge) if k % 2 else ramp
+        clean[str(card)], lit[str(card)] = face, (face * shade[..., None]).astype(np.uint8)
+    evened = even_light(lit)
+    mask = cv2.erode(face_mask(), np.ones((15, 15), np.uint8)) > 0
+    alpha = face_mask()
+    for name, face in clean.items():
+        paper = mask & (face.min(2) > 230)
+        off = np.abs(evened[name].astype(np.int32) - face)[paper].max(1)
+        assert np.percentile(off, 99) <= 25, (name, np.percentile(off, 99))
+        found, true = find_index_box(evened[name], alpha), find_index_box(face, alpha)
+        assert np.abs(np.subtract(found, true)).max() <= 1, (name, found, true)
 
 
 def test_enrolled_deck_folder_loads_and_its_index_boxes_match_the_measured_ones(photos, tmp_path):

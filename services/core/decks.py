@@ -17,7 +17,7 @@ import json
 import shutil
 import tempfile
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import lru_cache, partial
 from pathlib import Path
 
 import cv2
@@ -194,6 +194,10 @@ PEER_TOLERANCE = 0.08
 # bellot's enrolled 4D and 4H lost 5 and 2 px of their boxes' tops. knoll prints its 10H 4 px below its
 # other 10s and 2 px below its other hearts, with paper above it
 LOST_TOP = 0.02
+# ... and a left edge more than this share of it (at least 2 px) left of both those medians goes to the
+# nearer: a shade along the card's edge joined the glyph (bellot's enrolled KD 4 px too far left, spider's
+# 2D, 6D and AD 2-3 px), too near its peers for the check above. No box of the 22 deck folders moves.
+SNUG_LEFT = 0.03
 COURTS = ("J", "Q", "K")
 
 
@@ -228,7 +232,11 @@ def find_index_boxes(faces: dict[Card, tuple[np.ndarray, np.ndarray]]) -> dict[C
                 source = rank if edge == 2 and rank.sum() >= 2 else kind
                 box[edge] = float(np.median(boxes[source, edge]))
         suit = (suits == suits[i]) & kind
-        if rank.sum() >= 2 and suit.sum() >= 2:  # a top below both its rank's and its suit's may have lost a stroke
+        if rank.sum() >= 2 and suit.sum() >= 2:
+            lefts = (float(np.median(boxes[rank, 0])), float(np.median(boxes[suit, 0])))
+            if min(lefts) - box[0] > max(2.0, SNUG_LEFT * index_height):
+                box[0] = min(lefts)
+            # a top below both its rank's and its suit's may have lost a stroke
             top = max(float(np.median(boxes[rank, 1])), float(np.median(boxes[suit, 1])))
             if box[1] - top > max(1.0, LOST_TOP * index_height):
                 box[1] = _lost_top(*faces[card], box, top)
@@ -263,10 +271,12 @@ def _below(rank: tuple, blobs: list) -> tuple | None:
     under = [b for b in blobs if b[1] >= rank[3] - 2 and b[1] - rank[3] < 1.2 * rh and centred(b)]
     if not under:
         return None
-    suit = min(under, key=lambda b: b[1])
-    # a suit sign drawn in pieces: the pieces on its line join it
+    sign = min(under, key=lambda b: b[1])
+    # a suit sign drawn in pieces: the pieces on its line join it (on the sign's own rows: a piece
+    # of the picture that touched bellot's KC's club took more of the picture with it)
+    suit = sign
     for b in under:
-        if b is not suit and b[1] < suit[3] and b[3] > suit[1]:
+        if b is not sign and b[1] < sign[3] and b[3] > sign[1]:
             suit = (min(suit[0], b[0]), min(suit[1], b[1]), max(suit[2], b[2]), max(suit[3], b[3]))
     return suit
 
@@ -411,9 +421,19 @@ PAPER_BAND_MM = (1.5, 4.0)  # inside a face's edge, where its paper shows on nea
 ART_HUE = 0.08  # a band further from the deck's paper hue than a light's tint takes it is the face's art
 
 
-def _paper_field(face: np.ndarray) -> np.ndarray:
-    """The paper's colour over a face (h x w x 3) as the light left it: a plane per channel fitted
-    to the bright pixels of the band inside its edge (past the outline, clear of the rounded corners)."""
+def _inside(h: int, w: int, inset_mm: float) -> np.ndarray:
+    """A face's pixels at least ``inset_mm`` inside its rounded outline."""
+    y, x = np.mgrid[:h, :w].astype(np.float32)
+    dx, dy = np.minimum(x, w - 1 - x), np.minimum(y, h - 1 - y)
+    r, inset = ROUNDED_CORNER * w, inset_mm * PX_PER_MM
+    beyond_corner = (dx < r) & (dy < r) & ((r - dx) ** 2 + (r - dy) ** 2 > (r - inset) ** 2)
+    return (np.minimum(dx, dy) >= inset) & ~beyond_corner
+
+
+def _paper_plane(face: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(plane, hue): the paper's colour over a face (h x w x 3) as one plane per channel fitted to
+    the bright pixels of the band inside its edge (past the outline, clear of the rounded corners),
+    and the paper's hue there (each channel's share of the pixel's sum)."""
     h, w = face.shape[:2]
     y, x = np.mgrid[:h, :w].astype(np.float32)
     inset = np.minimum(np.minimum(x, w - 1 - x), np.minimum(y, h - 1 - y)) / PX_PER_MM
@@ -429,7 +449,56 @@ def _paper_field(face: np.ndarray) -> np.ndarray:
         bright = paper_hued
     design = np.stack([x[bright], y[bright], np.ones(bright.sum(), np.float32)], 1)
     planes = np.linalg.lstsq(design, face[bright].astype(np.float32), rcond=None)[0]  # 3 x 3 channels
-    return np.stack([x, y, np.ones_like(x)], -1) @ planes
+    return np.stack([x, y, np.ones_like(x)], -1) @ planes, paper
+
+
+# A shadow across the card (a hand, the phone) is soft and only darkens: the paper under it keeps its
+# hue and at least SHADOW_FLOOR of the plane's light. Ink is darker than the paper around it by more
+# than INK_SHARE. The field is the paper pixels' average about each pixel, from the finest of
+# FIELD_SIGMAS_MM that has PAPER_SUPPORT of paper near it (a big pip or a court's picture take wider).
+SHADOW_FLOOR = 0.35
+INK_SHARE = 0.15
+PAPER_HUE = 0.03
+FIELD_SIGMAS_MM = (2.0, 6.0, 16.0)
+PAPER_SUPPORT = 0.25
+
+
+def _paper_field(face: np.ndarray, plane: np.ndarray, hue: np.ndarray) -> np.ndarray:
+    """The paper's colour over a face (h x w x 3) as the light left it, a shadow across it included:
+    its :func:`_paper_plane` as a first guess, then the local average of the pixels that look like
+    paper under it (its hue, not much darker than the field around them), twice."""
+    h, w = face.shape[:2]
+    pixels = face.astype(np.float32)
+    inside = _inside(h, w, PAPER_BAND_MM[0])
+    chroma = pixels / np.maximum(pixels.sum(2, keepdims=True), 1.0)
+    hued = inside & (np.abs(chroma - hue).max(2) <= PAPER_HUE)
+    grey = pixels.min(2)
+    paper = hued & (grey >= SHADOW_FLOOR * np.maximum(plane.min(2), 1.0))
+    field = plane
+    for _ in range(2):
+        field = _local_average(pixels, paper, plane)
+        paper = hued & (grey >= (1 - INK_SHARE) * np.maximum(field.min(2), 1.0))
+    return field
+
+
+def _local_average(pixels: np.ndarray, weight: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """Each pixel's average of ``pixels`` where ``weight`` (a normalised Gaussian average) at the
+    finest of FIELD_SIGMAS_MM with PAPER_SUPPORT; ``fallback`` where none has. Averaged at a pixel a
+    millimetre: the field is smooth, and full-size blurs this wide took half a second a face."""
+    h, w = weight.shape
+    small = (max(1, round(w / PX_PER_MM)), max(1, round(h / PX_PER_MM)))
+    shrink = partial(cv2.resize, dsize=small, interpolation=cv2.INTER_AREA)
+    grow = partial(cv2.resize, dsize=(w, h), interpolation=cv2.INTER_LINEAR)
+    weights = weight.astype(np.float32)
+    mass, amount = shrink(weights), shrink(pixels * weights[..., None])
+    out, open_ = fallback.copy(), np.ones(weight.shape, bool)
+    for sigma in FIELD_SIGMAS_MM:
+        blur = partial(cv2.GaussianBlur, ksize=(0, 0), sigmaX=sigma, borderType=cv2.BORDER_REPLICATE)
+        support = blur(mass)
+        take = open_ & (grow(support) >= PAPER_SUPPORT)
+        out[take] = grow(blur(amount) / np.maximum(support, 1e-6)[..., None])[take]
+        open_ &= ~take
+    return out
 
 
 def even_light(faces: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -438,8 +507,9 @@ def even_light(faces: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     colour at full brightness, its darkest ink black (a face printed to its edge, where no paper
     shows, as photographed). The faces are the cards' print, not the photos' light, which the twin
     and training add again."""
-    fields = {name: np.maximum(_paper_field(face), 1.0) for name, face in faces.items()}
-    centres = {name: f[f.shape[0] // 2, f.shape[1] // 2] for name, f in fields.items()}
+    planes = {name: _paper_plane(face) for name, face in faces.items()}
+    fields = {name: np.maximum(_paper_field(face, *planes[name]), 1.0) for name, face in faces.items()}
+    centres = {name: plane[plane.shape[0] // 2, plane.shape[1] // 2] for name, (plane, _) in planes.items()}
     paper = np.median(list(centres.values()), 0)
     hue = paper / paper.sum()
     paper = 255 * paper / paper.max()  # a cream paper stays cream
