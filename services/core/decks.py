@@ -208,7 +208,8 @@ def find_index_boxes(faces: dict[Card, tuple[np.ndarray, np.ndarray]]) -> dict[C
     (within PEER_TOLERANCE of the median index height) is the finder's mistake, a glyph merged with
     the art beside it or lost to glare, and is taken from them: the right edge from its rank's median
     (a rank is as wide on every suit), the others from its kind's (the index sits at one place, each
-    suit sign as tall within a kind)."""
+    suit sign as tall within a kind). Then, against the medians of both its rank and its suit, a left
+    edge too far left goes to the nearer (SNUG_LEFT) and a top too low climbs the ink above it (LOST_TOP)."""
     first = {card: find_index_box(image, alpha) for card, (image, alpha) in faces.items()}
     cards = [card for card, box in first.items() if box is not None]
     if len(cards) < 3:
@@ -224,14 +225,14 @@ def find_index_boxes(faces: dict[Card, tuple[np.ndarray, np.ndarray]]) -> dict[C
         others = np.arange(len(cards)) != i
         kind = (court == court[i]) & others
         rank = (ranks == ranks[i]) & others
-        peers = (rank, (suits == suits[i]) & kind, kind)
+        suit = (suits == suits[i]) & kind
+        peers = (rank, suit, kind)
         box = boxes[i].copy()
         for edge in range(4):
             near = np.abs(boxes[:, edge] - box[edge]) <= tolerance
             if max(int(np.sum(near & group)) for group in peers) < 2 and kind.sum() >= 2:
                 source = rank if edge == 2 and rank.sum() >= 2 else kind
                 box[edge] = float(np.median(boxes[source, edge]))
-        suit = (suits == suits[i]) & kind
         if rank.sum() >= 2 and suit.sum() >= 2:
             lefts = (float(np.median(boxes[rank, 0])), float(np.median(boxes[suit, 0])))
             if min(lefts) - box[0] > max(2.0, SNUG_LEFT * index_height):
